@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from jaxforce.contacts import ContactSet  # noqa: E402
 from jaxforce.objects import Object  # noqa: E402
 from jaxforce.operations import operations_on_face  # noqa: E402
-from jaxforce.stability import configuration_margins  # noqa: E402
+from jaxforce.stability import DEFAULT_CHUNK_LPS, configuration_margins  # noqa: E402
 
 
 def random_edge_grasps(board: Object, n_configs: int, rng) -> ContactSet:
@@ -57,10 +57,12 @@ def main(argv=None):
     per_config = 1 + len(ops) * 5  # gravity, then nominal + 4 primitives per operation
     n_configs = max(1, n_lps // per_config)
     contacts = random_edge_grasps(board, n_configs, rng)
+    # Every load of every configuration is solved (screen=False), so LPs/s counts real LPs.
     # Warm up the compiled solver on one chunk's shape so the timing is steady-state.
-    configuration_margins(contacts.take(slice(0, 2)), ops, board, np.eye(3), progress=False)
+    per_chunk = min(n_configs, DEFAULT_CHUNK_LPS // per_config)
+    configuration_margins(contacts.take(slice(0, per_chunk)), ops, board, np.eye(3), progress=False, screen=False)
     start = time.perf_counter()
-    result = configuration_margins(contacts, ops, board, np.eye(3), progress=True)
+    result = configuration_margins(contacts, ops, board, np.eye(3), progress=True, screen=False)
     seconds = time.perf_counter() - start
     peak_gib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # ru_maxrss is KiB on Linux
     total = n_configs * per_config

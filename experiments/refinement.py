@@ -83,7 +83,7 @@ def study_board(args, rng, n_refine, steps, n_configs):
     contacts = friction_contacts(gripper, grasps, configs.left, configs.right)
     t0 = time.perf_counter()
     full = configuration_margins(contacts, task.operations, obj, cand.rotations, model=task.model,
-                                 n_primitives=task.n_primitives, progress=not args.no_progress)
+                                 n_primitives=task.n_primitives, progress=not args.no_progress, screen=False)
     margins_s = time.perf_counter() - t0
     pick = rng.choice(len(configs), size=min(n_refine, len(configs)), replace=False)
     robot = _robot(task)

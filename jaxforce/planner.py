@@ -730,6 +730,14 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
     stable, margin = feasibility_tensor(result.margin, configs.pose_index, configs.left, configs.right,
                                         n_poses=n_poses, n_left=n_grasps, n_right=n_grasps, stable=result.stable)
     lap("stability")
+    hopeless = np.flatnonzero(~stable.reshape(n_ops, -1).any(axis=1))
+    if hopeless.size:
+        # Screening leaves margins below 1 as upper bounds: name each hopeless operation's best
+        # margin exactly before raising.
+        exact = configuration_margins(contacts, ops[hopeless], obj, rotations, model=task.model,
+                                      n_primitives=task.n_primitives, progress=False, screen=False)
+        margin[hopeless] = feasibility_tensor(exact.margin, configs.pose_index, configs.left, configs.right,
+                                              n_poses=n_poses, n_left=n_grasps, n_right=n_grasps)[1]
     check_feasible(stable, margin)
     valid = np.zeros((n_poses, n_grasps, n_grasps), dtype=bool)
     valid[configs.pose_index, configs.left, configs.right] = True

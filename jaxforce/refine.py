@@ -388,7 +388,8 @@ def refine_grasps(
             raise ValueError(f"object_poses must be ({n_cfg}, 4, 4), got {object_poses.shape}")
 
     original = [grasps.subset(idx[:, h]) for h in range(n_hands)]
-    stab_kw = dict(model=model, n_primitives=n_primitives, edges=edges, s_max=s_max, progress=False)
+    # Exact margins below 1 too (screen=False): refinement compares them before and after.
+    stab_kw = dict(model=model, n_primitives=n_primitives, edges=edges, s_max=s_max, progress=False, screen=False)
     before = configuration_margins(_contact_set(gripper, original, soft), ops, obj, R, **stab_kw)
 
     # loads of every configuration: gravity alone, then gravity + each force (as stability.py)

@@ -15,9 +15,10 @@ How it is solved (one problem per kernel, vmapped at the edge, STYLE.md 3):
   the largest torsion coefficient); the wrench is rescaled to a unit-size column ``v`` and
   ``s = t / rho``. Iteration counts then do not depend on units (newtons or millinewtons,
   metres or millimetres) or on the load's magnitude.
-* Mehrotra predictor-corrector on the scaled LP, a fixed number of iterations
-  (:data:`N_ITERATIONS`, chosen from measured convergence, see ``experiments/solver_notes.md``);
-  a problem that has converged is frozen so later iterations cannot divide by its zeros.
+* Mehrotra predictor-corrector on the scaled LP, at most :data:`N_ITERATIONS` iterations (chosen
+  from measured convergence, see ``experiments/solver_notes.md``); a problem that has converged is
+  frozen so later iterations cannot divide by its zeros, and a batch stops once all of its
+  problems are frozen.
 * Structure. The per-contact budget rows are block-diagonal: they are eliminated with
   Sherman-Morrison, so the normal equations shrink to a ``(6 + m) x (6 + m)`` Schur complement
   (6 equilibrium rows plus the ``m`` rows of ``H``), factorized by an unrolled Cholesky of
@@ -49,6 +50,7 @@ __all__ = [
     "N_ITERATIONS",
     "SafetyFactorSolution",
     "Status",
+    "certified_safety_factor",
     "safety_factor",
     "safety_factor_mixed",
     "sharded_map",
@@ -383,7 +385,20 @@ def _lp_kernel(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges
     Z0 = mu0 / P0 if _CENTRED else const(1.0, N)
     y0 = const(0.0, 6)
     inf = jnp.full(batch, np.inf, dtype)
-    P, Z, y, best = jax.lax.fori_loop(0, n_iter, iteration, (P0, Z0, y0, (P0, Z0, y0, inf)))
+    freeze = _FREEZE_TOL[np.dtype(dtype)]
+
+    # Up to n_iter iterations, stopping early once every problem of the batch is frozen. A frozen
+    # problem's state no longer changes, so the result is bitwise the one of all n_iter
+    # iterations; a small batch of easy LPs (CPU pieces) stops after ~15.
+    def running(state):
+        k, (_, _, _, best) = state
+        return (k < n_iter) & ~jnp.all(best[3] < freeze)
+
+    def step(state):
+        k, inner = state
+        return k + 1, iteration(k, inner)
+
+    _, (P, Z, y, best) = jax.lax.while_loop(running, step, (0, (P0, Z0, y0, (P0, Z0, y0, inf))))
     err = measure(P, Z, residuals(P, Z, y))
     better = err < best[3]
     P, Z, y, residual = jax.tree_util.tree_map(lambda b, c: jnp.where(better, c, b), best, (P, Z, y, err))
@@ -410,24 +425,31 @@ def _solve_batched(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, e
                       n_iter=n_iter)
 
 
-# On CPU the batch is solved in pieces of this many rows of its first axis: a piece's iteration
-# state stays in cache between XLA's fused passes (measured on 2 cores: ~5e3 LP/s at 256 rows,
-# ~1.3e3 at 4096). GPUs want the whole batch at once.
-CPU_CHUNK = 256
+# On CPU the batch is solved in pieces of about this many LPs (rows of its first axis times the
+# LPs each row holds): a piece's iteration state stays in cache between XLA's fused passes, and a
+# piece of easy LPs stops iterating early. Measured on 2 cores: ~4.4e3 LP/s with 200-LP pieces,
+# ~2.1e3 with 26k-LP pieces (256 configurations x 101 loads). GPUs want the whole batch at once.
+CPU_CHUNK_LPS = 256
+# Core (per-LP) dimensions of the kernel's array arguments, in order.
+_CORE_NDIM = (2, 2, 1, 1, 1, 1, 2, 1)
 
 
 def _solve_chunked(*args, edges, soft, n_iter):
-    """:func:`_solve_batched` over the first batch axis in padded pieces of ``CPU_CHUNK`` rows
-    (CPU only; one compiled shape for all pieces)."""
-    lead0 = max(a.shape[0] if a.ndim > 1 else 1 for a in args[:8])
-    n_lead_ok = all(a.ndim > 1 for a in args[:8])
-    if jax.default_backend() != "cpu" or not n_lead_ok or lead0 <= CPU_CHUNK or args[0].ndim < 3:
+    """:func:`_solve_batched` over the first batch axis in padded pieces of about
+    ``CPU_CHUNK_LPS`` LPs (CPU only; one compiled shape for all pieces)."""
+    arrays = args[:8]
+    batch = jnp.broadcast_shapes(*(a.shape[:a.ndim - n] for a, n in zip(arrays, _CORE_NDIM)))
+    if jax.default_backend() != "cpu" or len(batch) == 0:
+        return _solve_batched(*args, edges=edges, soft=soft, n_iter=n_iter)
+    lead0 = batch[0]
+    rows_per_piece = max(1, CPU_CHUNK_LPS // max(1, math.prod(batch[1:])))
+    if lead0 <= rows_per_piece:
         return _solve_batched(*args, edges=edges, soft=soft, n_iter=n_iter)
     pieces = []
-    for start in range(0, lead0, CPU_CHUNK):
-        stop = min(start + CPU_CHUNK, lead0)
-        rows = np.minimum(np.arange(start, start + CPU_CHUNK), stop - 1)
-        sub = [a[rows] if a.shape[0] == lead0 else a for a in args[:8]]
+    for start in range(0, lead0, rows_per_piece):
+        stop = min(start + rows_per_piece, lead0)
+        rows = np.minimum(np.arange(start, start + rows_per_piece), stop - 1)
+        sub = [a[rows] if a.ndim > n and a.shape[0] == lead0 else a for a, n in zip(arrays, _CORE_NDIM)]
         out = _solve_batched(*sub, args[8], edges=edges, soft=soft, n_iter=n_iter)
         pieces.append([o[: stop - start] for o in out])
     return tuple(jnp.concatenate(parts, axis=0) for parts in zip(*pieces))
@@ -654,44 +676,100 @@ MIXED_BAND = 0.05
 MIXED_RESIDUAL = 1e-5
 
 
+def _highs_safety_factor(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft):
+    """``s*`` of one LP by HiGHS (``scipy.optimize.linprog``), from the library's generators: the
+    last resort for an LP the interior-point method leaves INACCURATE."""
+    from scipy.optimize import linprog
+
+    C = points.shape[0]
+    G = np.asarray(contact_generators(points, normals, mu, edges=edges, torsion=torsion if soft else None))
+    G = G.reshape(-1, 6).T  # (6, C*K), contact-major columns
+    K = G.shape[1] // C
+    budget = np.kron(np.eye(C), np.ones((1, K)))
+    A_ub = np.vstack([budget, H]) if len(h) else budget
+    b_ub = np.concatenate([fmax, h])
+    A_ub = np.hstack([A_ub, np.zeros((len(b_ub), 1))])  # s takes part in no inequality row
+    cost = np.zeros(C * K + 1)
+    cost[-1] = -1.0
+    res = linprog(cost, A_ub=A_ub, b_ub=b_ub, A_eq=np.hstack([G, wrench[:, None]]), b_eq=np.zeros(6),
+                  bounds=[(0, None)] * (C * K) + [(0, s_max)], method="highs",
+                  options=dict(primal_feasibility_tolerance=1e-9, dual_feasibility_tolerance=1e-9))
+    if res.status != 0:  # cannot happen for a feasible, bounded LP; never return a guess
+        raise RuntimeError(f"HiGHS failed on a safety-factor LP: {res.message}")
+    return -res.fun
+
+
+def _resolve_float64(idx, batch, points, normals, wrench, mu, fmax, edges, torsion, s_max, limits):
+    """Re-solve the LPs at flat indices ``idx`` of the broadcast ``batch`` in float64 with three
+    times the iterations, then by HiGHS those still not CONVERGED. Returns their ``s*`` (NumPy)."""
+
+    def pick(a, n_core, per_contact=False):
+        a = np.asarray(a, dtype=float)
+        if per_contact and a.ndim == 0:
+            return a
+        full = np.broadcast_to(a, batch + a.shape[a.ndim - n_core:])
+        return full.reshape((-1,) + full.shape[len(batch):])[padded]
+
+    # Pad the subset to a power of two (>= 64) so re-solves reuse a few compiled shapes.
+    size = max(64, 1 << int(np.ceil(np.log2(idx.size))))
+    padded = np.concatenate([idx, np.full(size - idx.size, idx[0])])
+    sub = dict(points=pick(points, 2), normals=pick(normals, 2), wrench=pick(wrench, 1), mu=pick(mu, 1, True),
+               fmax=pick(fmax, 1, True), torsion=torsion if _is_point_contact(torsion) else pick(torsion, 1, True),
+               limits=None if limits is None else (pick(limits[0], 2), pick(limits[1], 1)))
+    sol = solve_safety_factor(**sub, edges=edges, s_max=s_max, n_iter=3 * N_ITERATIONS)
+    s = np.asarray(sol.s)[: idx.size].copy()
+    stuck = np.flatnonzero(np.asarray(sol.status)[: idx.size] != Status.CONVERGED)
+    if stuck.size:
+        with jax.enable_x64(True):
+            args, static, _, _ = _prepare(sub["points"], sub["normals"], sub["wrench"], sub["mu"], sub["fmax"], edges,
+                                          sub["torsion"], s_max, sub["limits"], np.float64)
+        arrays = [np.broadcast_to(np.asarray(a), (size,) + a.shape[1:]) for a in args]
+        for k in stuck:
+            s[k] = _highs_safety_factor(*(a[k] for a in arrays), s_max, **static)
+    return s
+
+
+def certified_safety_factor(points, normals, wrench, *, mu, fmax, edges=8, torsion=0.0, s_max=10.0, limits=None,
+                            dtype=None):
+    """Safety factors ``s* (...,)`` whose every value comes from a CONVERGED solve.
+
+    Arguments as :func:`safety_factor` (host arrays; not traceable, not differentiable). Every LP
+    is solved in ``dtype``; those not CONVERGED (see :class:`Status`) are solved again in float64
+    with three times the iterations, and any still not CONVERGED by HiGHS. The stability
+    functions use this, so that no decision rests on an inaccurate solve. Returns float64 NumPy.
+    """
+    sol = solve_safety_factor(points, normals, wrench, mu=mu, fmax=fmax, edges=edges, torsion=torsion, s_max=s_max,
+                              limits=limits, dtype=dtype)
+    s = np.array(sol.s, dtype=np.float64)  # a writable copy
+    idx = np.flatnonzero(np.asarray(sol.status).ravel() != Status.CONVERGED)
+    if idx.size:
+        flat = s.reshape(-1)
+        flat[idx] = _resolve_float64(idx, s.shape, points, normals, wrench, mu, fmax, edges, torsion, s_max, limits)
+        s = flat.reshape(s.shape)
+    return s
+
+
 def safety_factor_mixed(points, normals, wrench, *, mu, fmax, edges=8, torsion=0.0, s_max=10.0, limits=None,
                         band=MIXED_BAND, return_info=False):
     """Safety factors solved in float32, re-solved in float64 where the decision is uncertain.
 
-    Every LP is solved in float32; those whose residual exceeds :data:`MIXED_RESIDUAL` or whose ``s`` lies within
-    ``band`` (relative) of 1 are solved again in float64, so decisions ``s >= 1`` follow float64's
-    wherever float32 is unsure. Arguments as :func:`safety_factor` (host arrays; not
-    differentiable). Returns ``s (...,)`` as float64 NumPy, and with ``return_info`` also a dict
-    (``rechecked_share``, ``band``, ``n_rechecked``).
+    Every LP is solved in float32; those whose residual exceeds :data:`MIXED_RESIDUAL` or whose
+    ``s`` lies within ``band`` (relative) of 1 are solved again in float64 (and by HiGHS where
+    float64 does not converge either, as :func:`certified_safety_factor`), so decisions
+    ``s >= 1`` follow float64's wherever float32 is unsure. Arguments as :func:`safety_factor`
+    (host arrays; not differentiable). Returns ``s (...,)`` as float64 NumPy, and with
+    ``return_info`` also a dict (``rechecked_share``, ``band``, ``n_rechecked``).
     """
     if not (np.isfinite(band) and band >= 0):
         raise ValueError(f"band must be finite and >= 0; got {band!r}")
     sol = solve_safety_factor(points, normals, wrench, mu=mu, fmax=fmax, edges=edges, torsion=torsion, s_max=s_max,
                               limits=limits, dtype=np.float32)
-    s = np.asarray(sol.s, dtype=np.float64)
+    s = np.array(sol.s, dtype=np.float64)  # a writable copy
     uncertain = ~(np.asarray(sol.residual) <= MIXED_RESIDUAL) | (np.abs(s - 1.0) <= band)
     idx = np.flatnonzero(uncertain.ravel())
     if idx.size:
-        batch = s.shape
-        C = np.shape(points)[-2]
-
-        def pick(a, n_core, per_contact=False):
-            a = np.asarray(a, dtype=float)
-            if per_contact and a.ndim == 0:
-                return a
-            full = np.broadcast_to(a, batch + a.shape[a.ndim - n_core:])
-            return full.reshape((-1,) + full.shape[len(batch):])[padded]
-
-        # Pad the subset to a power of two (>= 64) so re-checks reuse a few compiled shapes.
-        size = max(64, 1 << int(np.ceil(np.log2(idx.size))))
-        padded = np.concatenate([idx, np.full(size - idx.size, idx[0])])
-        sub_limits = None if limits is None else (pick(limits[0], 2), pick(limits[1], 1))
-        sub_torsion = torsion if _is_point_contact(torsion) else pick(torsion, 1, True)
-        s64 = solve_safety_factor(pick(points, 2), pick(normals, 2), pick(wrench, 1), mu=pick(mu, 1, True),
-                                  fmax=pick(fmax, 1, True), edges=edges, torsion=sub_torsion, s_max=s_max,
-                                  limits=sub_limits).s
         flat = s.reshape(-1)
-        flat[idx] = np.asarray(s64)[: idx.size]
+        flat[idx] = _resolve_float64(idx, s.shape, points, normals, wrench, mu, fmax, edges, torsion, s_max, limits)
         s = flat.reshape(s.shape)
     if return_info:
         return s, dict(rechecked_share=idx.size / max(s.size, 1), band=band, n_rechecked=int(idx.size))

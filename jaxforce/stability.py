@@ -8,6 +8,7 @@ margin is the smallest of those safety factors.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Literal, NamedTuple
 
@@ -53,15 +54,20 @@ def _rotations_per_config(rotation_world_object, n_configs):
     return R
 
 
-def _solve_chunked(contacts: ContactSet, com, loads, *, edges, s_max, pyramid, chunk_lps, progress, dtype, label):
-    """Safety factors ``(n_configs, n_loads)`` of each configuration against its loads
-    ``(n_configs, n_loads, 6)``, in fixed-size chunks of configurations so that memory stays
-    bounded and every chunk reuses one compiled solver."""
-    n_configs, n_loads = loads.shape[:2]
+def _solve_chunked(contacts: ContactSet, com, rows, loads_of, *, edges, s_max, pyramid, chunk_lps, progress, dtype,
+                   label):
+    """Safety factors ``(n_rows, n_loads)``: row ``k`` is configuration ``rows[k]`` against the
+    loads ``loads_of(ks)[j]`` (``loads_of`` maps row positions ``ks`` to ``(len(ks), n_loads, 6)``
+    loads). Rows go through the solver in fixed-size chunks, so memory stays bounded (neither the
+    loads nor the rows' contact data exist for all rows at once) and every chunk reuses one
+    compiled solver."""
+    rows = np.asarray(rows)
+    n_rows = len(rows)
+    n_loads = loads_of(np.zeros(1, dtype=int)).shape[1]
     mu = contacts.mu if pyramid == "inner" else outer_pyramid_mu(contacts.mu, edges)
-    per_chunk = max(1, min(n_configs, chunk_lps // max(n_loads, 1)))
-    n_chunks = math.ceil(n_configs / per_chunk)
-    total = n_configs * n_loads
+    per_chunk = max(1, min(n_rows, chunk_lps // max(n_loads, 1)))
+    n_chunks = math.ceil(n_rows / per_chunk)
+    total = n_rows * n_loads
     show = progress if progress is not None else total >= PROGRESS_THRESHOLD_LPS
     bar = None
     if show:
@@ -69,17 +75,18 @@ def _solve_chunked(contacts: ContactSet, com, loads, *, edges, s_max, pyramid, c
 
         bar = tqdm(total=total, desc=label, unit="LP", unit_scale=True, leave=False)
     points = contacts.points - np.asarray(com, dtype=float)
-    out = np.empty((n_configs, n_loads))
+    out = np.empty((n_rows, n_loads))
     for k in range(n_chunks):
-        lo, hi = k * per_chunk, min((k + 1) * per_chunk, n_configs)
-        # Pad the last chunk by repeating its final configuration: every call has one shape.
-        idx = np.minimum(np.arange(lo, lo + per_chunk), hi - 1)
+        lo, hi = k * per_chunk, min((k + 1) * per_chunk, n_rows)
+        # Pad the last chunk by repeating its final row: every call has one shape.
+        ks = np.minimum(np.arange(lo, lo + per_chunk), hi - 1)
+        idx = rows[ks]
         chunk = contacts.take(idx)
         limits = None if chunk.limits is None else tuple(a[:, None] for a in chunk.limits)
-        s = solver.safety_factor(
+        s = solver.certified_safety_factor(
             points[idx][:, None],
             chunk.normals[:, None],
-            loads[idx],
+            loads_of(ks),
             mu=mu[idx][:, None],
             fmax=chunk.fmax[:, None],
             edges=edges,
@@ -110,6 +117,7 @@ def configuration_margins(
     chunk_lps: int = DEFAULT_CHUNK_LPS,
     progress: bool | None = None,
     dtype=None,
+    screen: bool = True,
 ) -> StabilityResult:
     """Margins and stable masks of configurations against operations (DESIGN.md).
 
@@ -128,6 +136,11 @@ def configuration_margins(
       chunk_lps: LPs per solver call (bounds memory).
       progress: show a progress bar; ``None`` shows one for long runs.
       dtype: solver precision; ``None`` is float64.
+      screen: solve in stages (gravity, then each operation's nominal force, then its cone
+        primitives) and skip the loads of a configuration-operation pair once one has failed.
+        ``stable`` is unchanged and ``margin`` is exact wherever it is >= 1; below 1 it is the
+        smallest safety factor among the loads solved, so an upper bound of the exact margin
+        that is itself below 1. ``False`` solves every load (exact margins everywhere).
 
     Returns:
       :class:`StabilityResult` with ``margin`` and ``stable`` of shape ``(n_ops, n_configs)``.
@@ -139,14 +152,36 @@ def configuration_margins(
     w_g = gravity_wrench(obj.mass, R)  # (n_configs, 6)
     w_ops = operation_wrenches(ops, obj.com, model=model, n_primitives=n_primitives)  # (n_ops, n_f, 6)
     n_ops, n_forces = w_ops.shape[:2]
-    loads = np.concatenate(
-        [w_g[:, None], w_g[:, None] + w_ops.reshape(1, n_ops * n_forces, 6)], axis=1
-    )  # (n_configs, 1 + n_ops * n_forces, 6): gravity alone first
-    s = _solve_chunked(contacts, obj.com, loads, edges=edges, s_max=s_max, pyramid=pyramid,
-                       chunk_lps=chunk_lps, progress=progress, dtype=dtype, label=f"stability ({model})")
-    gravity = s[:, 0]
-    per_force = s[:, 1:].reshape(n_configs, n_ops, n_forces).min(axis=-1)  # (n_configs, n_ops)
-    margin = np.minimum(per_force, gravity[:, None]).T
+    solve = functools.partial(_solve_chunked, contacts, obj.com, edges=edges, s_max=s_max, pyramid=pyramid,
+                              chunk_lps=chunk_lps, dtype=dtype)
+    everyone = np.arange(n_configs)
+    if not screen:
+        all_forces = w_ops.reshape(1, n_ops * n_forces, 6)
+        s = solve(everyone, lambda k: np.concatenate([w_g[k, None], w_g[k, None] + all_forces], axis=1),
+                  progress=progress, label=f"stability ({model})")  # gravity alone first
+        gravity = s[:, 0]
+        per_force = s[:, 1:].reshape(n_configs, n_ops, n_forces).min(axis=-1)  # (n_configs, n_ops)
+        margin = np.minimum(per_force, gravity[:, None]).T
+        return StabilityResult(margin=margin, stable=margin >= 1.0, gravity_margin=gravity)
+
+    show = progress if progress is not None else n_configs * (1 + n_ops * n_forces) >= PROGRESS_THRESHOLD_LPS
+    # Stage 1: gravity alone, every configuration. One that cannot hold its own object fails
+    # every operation.
+    gravity = solve(everyone, lambda k: w_g[k, None], progress=show, label="stability: gravity")[:, 0]
+    margin = np.repeat(gravity[:, None], n_ops, axis=1)  # (n_configs, n_ops)
+    # Stage 2: gravity plus each nominal force, for the configurations that hold gravity.
+    alive = np.flatnonzero(gravity >= 1.0)
+    if alive.size:
+        nominal = solve(alive, lambda k: w_g[alive[k], None] + w_ops[None, :, 0], progress=show,
+                        label="stability: nominal forces")
+        margin[alive] = np.minimum(margin[alive], nominal)
+    # Stage 3: the cone primitives, for the (configuration, operation) pairs still stable.
+    cfg, op = np.nonzero(margin >= 1.0)
+    if n_forces > 1 and cfg.size:
+        primitive = solve(cfg, lambda k: w_g[cfg[k], None] + w_ops[op[k], 1:], progress=show,
+                          label=f"stability: {n_forces - 1} cone primitives")
+        margin[cfg, op] = np.minimum(margin[cfg, op], primitive.min(axis=1))
+    margin = margin.T
     return StabilityResult(margin=margin, stable=margin >= 1.0, gravity_margin=gravity)
 
 
@@ -169,7 +204,7 @@ def gravity_margins(
     for r in R:
         _rotations_per_config(r, 1)
     w_g = gravity_wrench(obj.mass, R)  # (n_poses, 6)
-    loads = np.broadcast_to(w_g[None], (contacts.n_configs,) + w_g.shape)
-    s = _solve_chunked(contacts, obj.com, loads, edges=edges, s_max=s_max, pyramid="inner",
-                       chunk_lps=chunk_lps, progress=progress, dtype=dtype, label="gravity")
+    s = _solve_chunked(contacts, obj.com, np.arange(contacts.n_configs),
+                       lambda k: np.broadcast_to(w_g[None], (len(k),) + w_g.shape), edges=edges, s_max=s_max,
+                       pyramid="inner", chunk_lps=chunk_lps, progress=progress, dtype=dtype, label="gravity")
     return s.T

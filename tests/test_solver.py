@@ -244,6 +244,21 @@ def test_known_inaccurate_unresistable_load():
     np.testing.assert_allclose(s1, s0, rtol=F64_REL_TOL, atol=F64_REL_TOL * S_FLOOR)
 
 
+def test_certified_safety_factor_fixes_the_inaccurate_case():
+    """The case above through certified_safety_factor (what the stability functions use): the
+    INACCURATE solve is re-solved, and s* matches HiGHS for both the original and moved scene."""
+    rng = np.random.default_rng(187)
+    P = random_problems(rng, 6, 3, soft=True)
+    Q = rigidly_moved(P, cube_rotations()[2], rng.normal(size=3) * 0.3)
+    raw = solve_jax(Q, S_MAX)
+    assert np.any(np.asarray(raw.status) != Status.CONVERGED)  # the case still needs the fallback
+    for X in (P, Q):
+        s = solver.certified_safety_factor(X["points"], X["normals"], X["wrench"], mu=X["mu"], fmax=X["fmax"],
+                                           edges=X["edges"], torsion=X["torsion"], s_max=S_MAX)
+        ref = solve_reference(X, S_MAX)
+        np.testing.assert_allclose(s, ref, rtol=F64_REL_TOL, atol=F64_REL_TOL * S_FLOOR)
+
+
 @PROPERTY_SETTINGS
 @given(seed=st.integers(0, 2**31 - 1))
 def test_adding_a_contact_never_lowers_s(seed):

@@ -52,12 +52,27 @@ def reference_margins(board, contacts, ops, R, model):
 @pytest.mark.parametrize("model", ["ideal", "conic"])
 def test_margins_match_highs(scene, model):
     board, contacts, ops, R = scene
-    result = configuration_margins(contacts, ops, board, R, model=model, edges=EDGES)
+    result = configuration_margins(contacts, ops, board, R, model=model, edges=EDGES, screen=False)
     expected = reference_margins(board, contacts, ops, R, model)
     assert result.margin.shape == (len(ops), contacts.n_configs)
     assert np.all(np.abs(result.margin - expected) <= REL_TOL * np.maximum(expected, 1e-3))
     assert np.array_equal(result.stable, result.margin >= 1.0)
     assert 0 < result.stable.sum() < result.stable.size  # the scene tests both outcomes
+
+
+@pytest.mark.parametrize("model", ["ideal", "conic"])
+def test_screened_margins_decide_like_highs(scene, model):
+    """Screening skips loads once one fails: the same decisions, exact margins where stable, and
+    below 1 an upper bound of HiGHS's margin that is itself below 1."""
+    board, contacts, ops, R = scene
+    result = configuration_margins(contacts, ops, board, R, model=model, edges=EDGES, screen=True)
+    expected = reference_margins(board, contacts, ops, R, model)
+    assert np.array_equal(result.stable, expected >= 1.0)
+    stable = result.stable
+    assert np.all(np.abs(result.margin - expected)[stable] <= REL_TOL * expected[stable])
+    assert np.all(result.margin[~stable] >= expected[~stable] - REL_TOL)
+    assert np.all(result.margin[~stable] < 1.0)
+    assert np.any(result.margin[~stable] > expected[~stable] + 1e-3)  # some loads were skipped
 
 
 def test_conic_stable_implies_ideal_stable_and_chunking_is_invisible(scene):
@@ -74,8 +89,8 @@ def test_conic_stable_implies_ideal_stable_and_chunking_is_invisible(scene):
 
 def test_outer_pyramid_brackets_inner(scene):
     board, contacts, ops, R = scene
-    inner = configuration_margins(contacts, ops, board, R, pyramid="inner")
-    outer = configuration_margins(contacts, ops, board, R, pyramid="outer")
+    inner = configuration_margins(contacts, ops, board, R, pyramid="inner", screen=False)
+    outer = configuration_margins(contacts, ops, board, R, pyramid="outer", screen=False)
     assert np.all(outer.margin >= inner.margin - 1e-9)
 
 
