@@ -197,22 +197,19 @@ def bench_naive(P, batch, repeats, dtype=np.float64):
 
 
 def solver_flops_per_lp(P, batch, dtype):
-    """XLA's flop count of one solver call, per LP (the while body is counted n_iter times)."""
+    """XLA's flop count per LP: of one solver call at the full iteration budget, and of one
+    iteration. XLA counts a while loop's body once whatever its trip count, so a call's count is
+    about one iteration's (plus set-up): the iteration's share is taken as the whole."""
     args, kw = jax_inputs(P, slice(0, batch))
     with jax.enable_x64(True):
         prepared, static, _, _ = solver._prepare(*args, kw["mu"], kw["fmax"], EDGES, kw["torsion"], S_MAX, None,
                                                  dtype)
-        per = []
-        for n_iter in (1, 2):
-            comp = solver._solve_batched.lower(*prepared, jnp.asarray(S_MAX, prepared[0].dtype), n_iter=n_iter,
-                                               **static).compile()
-            ca = comp.cost_analysis()
-            ca = ca[0] if isinstance(ca, (list, tuple)) else ca
-            per.append(ca.get("flops", float("nan")) / batch)
-    per_iter = per[1] - per[0]
-    if not per_iter > 0:  # XLA counts a while body once whatever the trip count
-        per_iter = per[0]
-    return per[0] - per_iter + per_iter * solver.N_ITERATIONS, per_iter
+        comp = solver._solve_batched_jit.lower(*prepared, jnp.asarray(S_MAX, prepared[0].dtype),
+                                               jnp.int32(solver.N_ITERATIONS), **static).compile()
+    ca = comp.cost_analysis()
+    ca = ca[0] if isinstance(ca, (list, tuple)) else ca
+    per_iter = ca.get("flops", float("nan")) / batch
+    return per_iter * solver.N_ITERATIONS, per_iter
 
 
 def jax_inputs(P, idx=slice(None)):

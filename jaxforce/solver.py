@@ -65,8 +65,10 @@ N_ITERATIONS = 40
 
 # A problem whose scaled residual falls below this is frozen (float64; float32 uses its own).
 _FREEZE_TOL = {np.dtype(np.float64): 1e-12, np.dtype(np.float32): 1e-6}
-# Status CONVERGED needs the final scaled residual below this.
+# Status CONVERGED needs the final scaled residual below this,
 _CONVERGED_TOL = {np.dtype(np.float64): 1e-9, np.dtype(np.float32): 1e-5}
+# and the uncertainty the balance residual leaves in s, relative to max(s, 1), below this.
+_S_UNCERTAINTY_TOL = {np.dtype(np.float64): 1e-7, np.dtype(np.float32): 1e-2}
 # Fraction of the distance to the boundary an iterate may move (keeps iterates interior).
 _STEP_FRACTION = 0.995
 # Tolerance on |n| - 1 for unit normals (loose enough for float32-normalized input).
@@ -108,6 +110,12 @@ class SafetyFactorSolution(NamedTuple):
 # --------------------------------------------------------------------------------------------
 
 
+# Systems up to this size are factorized by fully unrolled code (fast: the common R = 6 + 0);
+# larger ones (joint-torque rows, R = 20 or 34) by loops over columns, whose trace stays small:
+# unrolled, R = 34 took 14 s to compile on 2 cores, more than the LPs it is used for.
+_UNROLL_MAX_ROWS = 12
+
+
 def _cholesky(M, floor):
     """Cholesky factor of small SPD matrices ``M (R, R, ...)``, column by column, vector ops.
 
@@ -118,22 +126,48 @@ def _cholesky(M, floor):
     R = M.shape[0]
     huge = jnp.asarray(1e64 if M.dtype == jnp.float64 else 1e18, M.dtype)
     rows = np.arange(R).reshape((R,) + (1,) * (M.ndim - 2))
+
+    def finish(col, j):
+        d = col[j]
+        ljj = jnp.sqrt(jnp.where(d > floor, d, huge))
+        col = jnp.where(rows > j, col / ljj, 0.0)
+        return jnp.where(rows == j, ljj, col)
+
+    if R > _UNROLL_MAX_ROWS:
+        def column(j, L):
+            # L's columns j.. are still zero, so the full sum subtracts exactly columns < j.
+            col = M[:, j] - jnp.sum(L * L[j][None], axis=1)
+            return L.at[:, j].set(finish(col, j))
+
+        return jax.lax.fori_loop(0, R, column, jnp.zeros_like(M))
     cols = []  # columns of L, stacked at the end: no scatter (slow on CPU under vmap)
     for j in range(R):
         # column j of M minus the contribution of the columns already factored
         col = M[:, j]
         for k in range(j):
             col = col - cols[k] * cols[k][j]
-        d = col[j]
-        ljj = jnp.sqrt(jnp.where(d > floor, d, huge))
-        col = jnp.where(rows > j, col / ljj, 0.0)
-        cols.append(jnp.where(rows == j, ljj, col))
+        cols.append(finish(col, j))
     return jnp.stack(cols, axis=1)
 
 
 def _cholesky_solve(L, b):
     """Solve ``L L^T x = b`` (``L (R, R, ...)``, ``b (R, ...)``) by column-oriented substitution."""
     R = L.shape[0]
+    if R > _UNROLL_MAX_ROWS:
+        def forward(i, zx):
+            z, x = zx
+            xi = z[i] / L[i, i]
+            return z - L[:, i] * xi, x.at[i].set(xi)
+
+        def backward(k, zx):
+            i = R - 1 - k
+            z, x = zx
+            xi = z[i] / L[i, i]
+            return z - L[i, :] * xi, x.at[i].set(xi)
+
+        _, z = jax.lax.fori_loop(0, R, forward, (b, jnp.zeros_like(b)))
+        _, x = jax.lax.fori_loop(0, R, backward, (z, jnp.zeros_like(b)))
+        return x
     z = b
     out = []
     for i in range(R):
@@ -346,11 +380,14 @@ def _lp_kernel(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges
         vpad = jnp.concatenate([v, jnp.zeros((m,) + v.shape[1:], dtype)], axis=0)
         # Entry by entry over the lower triangle: one product tensor (R, R, C, K, ...) would be
         # materialized by XLA instead of fused into its reduction.
-        entries = {}
-        for i in range(R):
-            for j in range(i + 1):
-                entries[i, j] = entries[j, i] = jnp.sum(A[i] * B[j], axis=(0, 1))
-        M = jnp.stack([jnp.stack([entries[i, j] for j in range(R)]) for i in range(R)])
+        if R > _UNROLL_MAX_ROWS:  # a contraction: R (R + 1) / 2 unrolled reductions compile slowly
+            M = jnp.einsum("ick...,jck...->ij...", A, B)
+        else:
+            entries = {}
+            for i in range(R):
+                for j in range(i + 1):
+                    entries[i, j] = entries[j, i] = jnp.sum(A[i] * B[j], axis=(0, 1))
+            M = jnp.stack([jnp.stack([entries[i, j] for j in range(R)]) for i in range(R)])
         M = M + (th_q * dt_scale) * vpad[:, None] * vpad[None, :]
         if m:
             diag = jnp.concatenate([jnp.zeros((6,) + th_r.shape[1:], dtype), th_r], axis=0)
@@ -402,8 +439,19 @@ def _lp_kernel(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges
     err = measure(P, Z, residuals(P, Z, y))
     better = err < best[3]
     P, Z, y, residual = jax.tree_util.tree_map(lambda b, c: jnp.where(better, c, b), best, (P, Z, y, err))
+    # The balance residual r_E = A x + v t is absolute; what it leaves uncertain in s is
+    # |r_E| / |w_hat| (v t = w_hat s). Where the load is tiny next to the grasp's capacity (rho =
+    # cap / s_max, so |v| << 1), a small r_E can hide any s: a load no grasp resists once ended
+    # "converged" at s ~ s_max with nothing balancing it. Count that uncertainty, relative to
+    # max(s, 1), in the status.
+    _, t, _, _, _ = split(P)
+    r_E = residuals(P, Z, y)[2]
+    v_norm = jnp.sqrt(jnp.sum(v * v, axis=0))
+    rho_t = jnp.broadcast_to(rho, batch)
+    s_uncertainty = jnp.max(jnp.abs(r_E), axis=0) / jnp.maximum(v_norm * jnp.maximum(t, rho_t), tiny)
 
     ok = jnp.isfinite(residual) & (residual < _CONVERGED_TOL[np.dtype(dtype)])
+    ok = ok & (s_uncertainty < _S_UNCERTAINTY_TOL[np.dtype(dtype)])
     status = jnp.where(ok, Status.CONVERGED, Status.INACCURATE).astype(jnp.int32)
     x, t, _, _, _ = split(P)
     s = jnp.clip(t / rho, 0.0, s_max)
@@ -419,40 +467,55 @@ def _lp_kernel(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges
     return s, status, residual, lam, dual, budget_dual, limit_dual
 
 
-@functools.partial(jax.jit, static_argnames=("edges", "soft", "n_iter"))
-def _solve_batched(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, n_iter):
+@functools.partial(jax.jit, static_argnames=("edges", "soft"))
+def _solve_batched_jit(points, normals, wrench, mu, fmax, torsion, H, h, s_max, n_iter, *, edges, soft):
     return _lp_kernel(points, normals, wrench, mu, fmax, torsion, H, h, s_max, edges=edges, soft=soft,
                       n_iter=n_iter)
 
 
-# On CPU the batch is solved in pieces of about this many LPs (rows of its first axis times the
-# LPs each row holds): a piece's iteration state stays in cache between XLA's fused passes, and a
-# piece of easy LPs stops iterating early. Measured on 2 cores: ~4.4e3 LP/s with 200-LP pieces,
-# ~2.1e3 with 26k-LP pieces (256 configurations x 101 loads). GPUs want the whole batch at once.
-CPU_CHUNK_LPS = 256
+def _solve_batched(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, n_iter):
+    # The iteration budget is a traced argument (it only bounds the while loop): a re-solve with
+    # more iterations reuses the compiled solver (a compile of the 34-row joint-torque LP takes
+    # ~15 s on 2 cores).
+    return _solve_batched_jit(points, normals, wrench, mu, fmax, torsion, H, h, s_max, jnp.int32(n_iter),
+                              edges=edges, soft=soft)
+
+
+# On CPU the batch is solved in pieces of exactly this many LPs: a piece's iteration state stays in
+# cache between XLA's fused passes, a piece of easy LPs stops iterating early, and one compiled
+# shape serves every batch shape (a compile takes 3-16 s on 2 cores, more than most batches).
+# Measured on 2 cores (4096 grasp LPs): 1.05e4 LP/s with 64-LP pieces, 6.3e3 with 256, 4.2e3 with
+# 512. GPUs want the whole batch at once.
+CPU_CHUNK_LPS = 64
 # Core (per-LP) dimensions of the kernel's array arguments, in order.
 _CORE_NDIM = (2, 2, 1, 1, 1, 1, 2, 1)
 
 
 def _solve_chunked(*args, edges, soft, n_iter):
-    """:func:`_solve_batched` over the first batch axis in padded pieces of about
-    ``CPU_CHUNK_LPS`` LPs (CPU only; one compiled shape for all pieces)."""
+    """:func:`_solve_batched` over the flattened batch in padded pieces of ``CPU_CHUNK_LPS`` LPs
+    (CPU, concrete arrays only; elsewhere one call). Gathers run in NumPy: eager JAX indexing
+    costs a dispatch, and a compile per new shape, for every piece."""
     arrays = args[:8]
-    batch = jnp.broadcast_shapes(*(a.shape[:a.ndim - n] for a, n in zip(arrays, _CORE_NDIM)))
-    if jax.default_backend() != "cpu" or len(batch) == 0:
+    batch = tuple(np.broadcast_shapes(*(a.shape[:a.ndim - n] for a, n in zip(arrays, _CORE_NDIM))))
+    n_lps = math.prod(batch)
+    if jax.default_backend() != "cpu" or n_lps == 0 or not all(_is_concrete(a) for a in arrays):
         return _solve_batched(*args, edges=edges, soft=soft, n_iter=n_iter)
-    lead0 = batch[0]
-    rows_per_piece = max(1, CPU_CHUNK_LPS // max(1, math.prod(batch[1:])))
-    if lead0 <= rows_per_piece:
-        return _solve_batched(*args, edges=edges, soft=soft, n_iter=n_iter)
+    host = [np.asarray(a) for a in arrays]
+    if not batch:  # one LP: a batch of one, so it too runs in the piece shape
+        batch, host = (1,), [a[None] for a in host]
     pieces = []
-    for start in range(0, lead0, rows_per_piece):
-        stop = min(start + rows_per_piece, lead0)
-        rows = np.minimum(np.arange(start, start + rows_per_piece), stop - 1)
-        sub = [a[rows] if a.ndim > n and a.shape[0] == lead0 else a for a, n in zip(arrays, _CORE_NDIM)]
+    for start in range(0, n_lps, CPU_CHUNK_LPS):
+        stop = min(start + CPU_CHUNK_LPS, n_lps)
+        flat = np.minimum(np.arange(start, start + CPU_CHUNK_LPS), n_lps - 1)  # pad with the last LP
+        multi = np.unravel_index(flat, batch)
+        sub = []
+        for a, n_core in zip(host, _CORE_NDIM):
+            lead = a.shape[:a.ndim - n_core]  # as many axes as batch (see _prepare), each full or 1
+            sub.append(a[tuple(m if d > 1 else np.zeros_like(m) for m, d in zip(multi, lead))])
         out = _solve_batched(*sub, args[8], edges=edges, soft=soft, n_iter=n_iter)
-        pieces.append([o[: stop - start] for o in out])
-    return tuple(jnp.concatenate(parts, axis=0) for parts in zip(*pieces))
+        pieces.append([np.asarray(o)[: stop - start] for o in out])
+    shape = tuple(np.broadcast_shapes(*(a.shape[:a.ndim - n] for a, n in zip(arrays, _CORE_NDIM))))
+    return tuple(jnp.asarray(np.concatenate(parts).reshape(shape + parts[0].shape[1:])) for parts in zip(*pieces))
 
 
 # --------------------------------------------------------------------------------------------
@@ -599,7 +662,8 @@ def solve_safety_factor(points, normals, wrench, *, mu, fmax, edges=8, torsion=0
       s_max: cap on ``s`` (> 0); a load the grasp resists ``s_max`` times or more returns it.
       limits: ``None`` or ``(H (..., m, C*K), h (..., m))``, extra ``H lam <= h`` with ``h >= 0``.
       dtype: ``None`` (float64, the library default) or float32.
-      n_iter: interior-point iterations (fixed; the default is measured to suffice).
+      n_iter: most interior-point iterations (a batch stops once all its LPs are frozen; the
+        default is measured to suffice).
 
     Leading axes ``...`` of every argument broadcast against each other; axes of size 1 are
     shared, not copied (e.g. points ``(n_cfg, 1, C, 3)`` with wrench ``(n_cfg, n_w, 6)``).
@@ -681,6 +745,13 @@ def _highs_safety_factor(points, normals, wrench, mu, fmax, torsion, H, h, s_max
     last resort for an LP the interior-point method leaves INACCURATE."""
     from scipy.optimize import linprog
 
+    # s* is unchanged when lam, fmax and h are divided by |w| along with w. Solved that way, HiGHS's
+    # absolute feasibility tolerance is relative to the load: a load a million times below the
+    # grasp's capacity can no longer pass as balanced by nothing.
+    scale = float(np.linalg.norm(wrench))
+    if scale == 0.0:
+        return float(s_max)  # nothing to balance
+    wrench, fmax, h = wrench / scale, fmax / scale, h / scale
     C = points.shape[0]
     G = np.asarray(contact_generators(points, normals, mu, edges=edges, torsion=torsion if soft else None))
     G = G.reshape(-1, 6).T  # (6, C*K), contact-major columns
@@ -696,7 +767,7 @@ def _highs_safety_factor(points, normals, wrench, mu, fmax, torsion, H, h, s_max
                   options=dict(primal_feasibility_tolerance=1e-9, dual_feasibility_tolerance=1e-9))
     if res.status != 0:  # cannot happen for a feasible, bounded LP; never return a guess
         raise RuntimeError(f"HiGHS failed on a safety-factor LP: {res.message}")
-    return -res.fun
+    return min(max(-res.fun, 0.0), float(s_max))
 
 
 def _resolve_float64(idx, batch, points, normals, wrench, mu, fmax, edges, torsion, s_max, limits):
@@ -753,9 +824,10 @@ def safety_factor_mixed(points, normals, wrench, *, mu, fmax, edges=8, torsion=0
                         band=MIXED_BAND, return_info=False):
     """Safety factors solved in float32, re-solved in float64 where the decision is uncertain.
 
-    Every LP is solved in float32; those whose residual exceeds :data:`MIXED_RESIDUAL` or whose
-    ``s`` lies within ``band`` (relative) of 1 are solved again in float64 (and by HiGHS where
-    float64 does not converge either, as :func:`certified_safety_factor`), so decisions
+    Every LP is solved in float32; those that are not CONVERGED, whose residual exceeds
+    :data:`MIXED_RESIDUAL`, or whose ``s`` lies within ``band`` (relative) of 1 are solved again in
+    float64 (and by HiGHS where float64 does not converge either, as
+    :func:`certified_safety_factor`), so decisions
     ``s >= 1`` follow float64's wherever float32 is unsure. Arguments as :func:`safety_factor`
     (host arrays; not differentiable). Returns ``s (...,)`` as float64 NumPy, and with
     ``return_info`` also a dict (``rechecked_share``, ``band``, ``n_rechecked``).
@@ -765,7 +837,8 @@ def safety_factor_mixed(points, normals, wrench, *, mu, fmax, edges=8, torsion=0
     sol = solve_safety_factor(points, normals, wrench, mu=mu, fmax=fmax, edges=edges, torsion=torsion, s_max=s_max,
                               limits=limits, dtype=np.float32)
     s = np.array(sol.s, dtype=np.float64)  # a writable copy
-    uncertain = ~(np.asarray(sol.residual) <= MIXED_RESIDUAL) | (np.abs(s - 1.0) <= band)
+    uncertain = ~(np.asarray(sol.residual) <= MIXED_RESIDUAL) | (np.asarray(sol.status) != Status.CONVERGED)
+    uncertain |= np.abs(s - 1.0) <= band
     idx = np.flatnonzero(uncertain.ravel())
     if idx.size:
         flat = s.reshape(-1)
