@@ -175,7 +175,8 @@ def make_figure(result, path):
     for k, h in enumerate(result["highs"]):
         a1.axhline(h["lp_per_s"], color="k", ls="--" if k == 0 else ":", lw=1,
                    label=f"HiGHS, one at a time ({_short(h['device'])})")
-    a1.legend(fontsize=7)
+    a1.set_ylim(top=a1.get_ylim()[1] * 30)  # room for the legend above the curves
+    a1.legend(fontsize=7, loc="upper left")
     a1.set_title("safety-factor LPs (4 soft contacts, k = 8)", fontsize=9)
     plan = {}
     for r in result["planning"]:
@@ -189,7 +190,8 @@ def make_figure(result, path):
                 curves2[f"{dev}, {stage}"] = tuple(np.array(pts).T)
         plots.plot_curves(None, curves2, ax=a2, xlabel="grasps per arm", ylabel="planning time [s]",
                           logx=True, logy=True)
-        a2.set_title("default task (20 cuts, conic nF = 4), cold IK cache", fontsize=9)
+        a2.set_title("default task (20 cuts, conic nF = 4), cold IK cache;\n"
+                     "the first size of a device also pays the XLA compiles", fontsize=9)
     return plots.save_figure(fig, path)
 
 

@@ -56,6 +56,7 @@ def summarize(task, plan, info) -> dict:
             "naive": int(seqs["naive"].cost),
         },
         "baselines_from_plan": {k: int(v) for k, v in plan.baselines.items()},
+        "greedy_executable": bool((plan.baselines_executable or {}).get("greedy", False)),
         "distinct_configurations": {name: len({tuple(c) for c in np.asarray(s.configs).tolist()})
                                     for name, s in seqs.items()},
         # "dp": the executable plan; "dp_tensor": the DP optimum before lazy re-planning
@@ -95,7 +96,7 @@ def timing_table(rows) -> str:
 
 def main(argv=None):
     parser = common.add_common_arguments(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
-    parser.add_argument("--grasps", type=int, help="candidate grasps per arm (default: the task's 200; quick 16)")
+    parser.add_argument("--grasps", type=int, help="candidate grasps per arm (default: the task's, 100; quick 16)")
     parser.add_argument("--ops", type=int, help="plan only the first OPS operations (default all 20; quick 6)")
     parser.add_argument("--warm-cache", action="store_true", help="reuse the default IK cache (quick runs do)")
     args = parser.parse_args(argv)

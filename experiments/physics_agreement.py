@@ -495,6 +495,9 @@ def main(argv=None):
     ap.add_argument("--mjx-float32", action="store_true",
                     help="MJX in float32 (faster; diverged from C at impratio 100 on CPU, see jaxforce/physics.py)")
     ap.add_argument("--board-only", action="store_true", help="skip the single-gripper block group (one MJX compile less)")
+    ap.add_argument("--no-long-hold", action="store_true",
+                    help=f"skip re-running the LP-unstable-but-held cases with a {LONG_HOLD:g} s hold (one more compile and "
+                         "a long simulation on MJX)")
     ap.add_argument("--tag", default="", help="suffix of the JSON/figure names")
     ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
     ap.add_argument("--figures", default=str(ROOT / "figures"))
@@ -542,11 +545,11 @@ def main(argv=None):
         "fraction_inside_bracket": float(bracketed.mean()),
     }
     print(f"  cone bracket: {cone_bracket}", flush=True)
-    long_hold = recheck_long_hold(groups, params, backend, chunk)
-    print(f"  LP-unstable-but-held cases rerun with a {LONG_HOLD:g} s hold: {long_hold}", flush=True)
-    sim_cases = sum(len(g["s"]) for g in groups)
     print(f"  agreement {summary['agreement']:.1%}; away from the boundary "
           f"{summary['agreement_away_from_boundary']:.1%} of {summary['n_away_from_boundary']}", flush=True)
+    long_hold = None if args.no_long_hold else recheck_long_hold(groups, params, backend, chunk)
+    print(f"  LP-unstable-but-held cases rerun with a {LONG_HOLD:g} s hold: {long_hold}", flush=True)
+    sim_cases = sum(len(g["s"]) for g in groups)
     print(f"  LP cross-check: {lp_check}", flush=True)
 
     n_settle, n_ramp, n_hold = params.steps

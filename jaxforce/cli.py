@@ -26,7 +26,24 @@ def _parser():
     plan.add_argument("--seed", type=int, help="sampling seed (overrides the task)")
     plan.add_argument("--no-figure", action="store_true", help="skip the plan figure")
     plan.add_argument("--quiet", action="store_true", help="no progress bars")
+    plan.add_argument("--no-compile-cache", action="store_true",
+                      help="do not keep XLA compilations on disk (default: $JAXFORCE_CACHE/xla, "
+                           "or ~/.cache/jaxforce/xla)")
     return parser
+
+
+def _enable_compile_cache():
+    """Keep XLA's compiled solvers on disk between runs: on a small CPU compiling takes a good
+    share of a plan's time. Only the command does this; the library leaves the user's JAX
+    configuration alone. A cache the user configured (``JAX_COMPILATION_CACHE_DIR``) wins."""
+    import jax
+
+    from .kinematics import default_cache_dir
+
+    if jax.config.jax_compilation_cache_dir:
+        return
+    jax.config.update("jax_compilation_cache_dir", str(default_cache_dir() / "xla"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
 def _load(args):
@@ -54,8 +71,11 @@ def format_plan(task, summary: dict) -> str:
     lines.append("")
     base = summary.get("baselines", {})
     moves = f"gripper moves: {summary['gripper_moves']} (DP)"
+    executable = summary.get("baselines_executable", {})
     if base:
-        moves += ", " + ", ".join(f"{k} {v}" for k, v in base.items())
+        moves += ", " + ", ".join(
+            f"{k} {v}" + ("" if executable.get(k, True) else " (not executable: a regrasp in the air fails)")
+            for k, v in base.items())
     lines.append(moves)
     for t in summary["transitions"]:
         steps = "; ".join(" ".join(str(x) for x in s) if isinstance(s, (list, tuple)) else str(s)
@@ -70,6 +90,8 @@ def _plan(args) -> int:
     from . import planner
 
     start = time.perf_counter()
+    if not args.no_compile_cache:
+        _enable_compile_cache()
     task = _load(args)
     plan = planner.plan_task(task, progress=not args.quiet)
     summary = plan.to_dict()

@@ -36,6 +36,7 @@ __all__ = [
     "check_feasible",
     "count_moves",
     "executable_sequence",
+    "sequence_is_executable",
     "feasibility_tensor",
     "greedy_sequence",
     "min_regrasp_sequence",
@@ -540,11 +541,14 @@ class Plan:
       n_task_poses: number of task poses.
       grasps: the candidate ``grasps.Grasps`` the grasp indices refer to.
       joints_intermediate: ``{(pose, arm, grasp): q}`` joint solutions at intermediate poses.
-      baselines: gripper moves of the baselines, ``{"greedy": n, "naive": n}``.
+      baselines: gripper moves of the baselines, ``{"greedy": n, "naive": n}``, planned on the
+        feasibility tensor (their regrasps in the air are not planned).
+      baselines_executable: ``{"greedy": bool}``: whether every regrasp of the greedy sequence
+        can be made in the air (naive's many regrasps are not checked).
       n_configurations: number of valid dual-arm configurations considered.
       replans: DP re-runs caused by infeasible regrasps.
       timings: seconds per stage (sampling, ik, configurations, stability, dp, transitions,
-        joint_limits).
+        joint_limits, baseline_check).
       stable, margin: ``(n_ops, n_task_poses, n_grasps, n_grasps)`` the feasibility tensor the
         DP ran on (figures, studies); not part of the JSON summary.
       sequences: ``{"dp", "greedy", "naive": RegraspSequence}`` on that tensor before regrasps
@@ -572,6 +576,7 @@ class Plan:
     stable: np.ndarray | None = None
     margin: np.ndarray | None = None
     sequences: dict | None = None
+    baselines_executable: dict | None = None
 
     def to_dict(self) -> dict:
         """A JSON-ready summary (plain lists, ints, floats, strings)."""
@@ -597,6 +602,7 @@ class Plan:
             "n_task_poses": int(self.n_task_poses),
             "grasps": {str(g): self.grasps.poses[g].tolist() for g in used},
             "baselines": {k: int(v) for k, v in self.baselines.items()},
+            "baselines_executable": dict(self.baselines_executable or {}),
             "n_grasps": len(self.grasps),
             "n_configurations": int(self.n_configurations),
             "replans": int(self.replans),
@@ -644,6 +650,16 @@ def executable_sequence(stable, margin, transition_of, *, poses: bool = True, ma
         f"no executable sequence found within {max_replans} re-plans ({sum(map(len, forbidden.values()))} "
         f"transitions were found impossible)"
     )
+
+
+def sequence_is_executable(configs, transition_of, *, poses: bool = True) -> bool:
+    """Whether every configuration change of ``configs`` (a sequence of
+    :func:`min_regrasp_sequence`'s layout) has a transition, ``transition_of`` as in
+    :func:`executable_sequence`."""
+    configs = np.asarray(configs)
+    states = _configs_to_states(configs, poses, configs.shape[1] - int(poses))
+    return all(transition_of(i, tuple(states[i - 1]), tuple(states[i])) is not None
+               for i in range(1, len(states)) if not np.array_equal(states[i - 1], states[i]))
 
 
 def _verify_joint_limits(task, obj, grasps, reach, configs, verified, stable, margin):
@@ -758,6 +774,12 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
     else:
         raise InfeasibleTaskError(f"task {task.name!r}: joint-torque limits rejected every plan "
                                   f"within {max_replans} re-plans")
+    object_poses, joints = np.stack(tp.poses), dict(tp.joints)  # before the baseline check adds any
+    # The baselines are planned on the tensor alone. Check the greedy one's regrasps in the air as
+    # well (it makes few), so that the DP's executable plan is compared with what greedy could
+    # execute: the DP never needs more moves than an executable greedy sequence.
+    greedy_executable = sequence_is_executable(sequences["greedy"].configs, tp.transition)
+    lap("baseline_check")
     cfg = seq.configs
     margins = margin[np.arange(n_ops), cfg[:, 0], cfg[:, 1], cfg[:, 2]]
     return Plan(
@@ -771,11 +793,12 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
         gripper_moves=seq.cost,
         pose_changes=seq.pose_changes,
         min_margin=float(margins.min()),
-        object_poses=np.stack(tp.poses),
+        object_poses=object_poses,
         n_task_poses=n_poses,
         grasps=grasps,
-        joints_intermediate=dict(tp.joints),
+        joints_intermediate=joints,
         baselines={k: sequences[k].cost for k in ("greedy", "naive")},
+        baselines_executable={"greedy": greedy_executable},
         n_configurations=len(configs),
         replans=replans,
         timings=timings,

@@ -444,7 +444,7 @@ def _lp_kernel(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges
     # cap / s_max, so |v| << 1), a small r_E can hide any s: a load no grasp resists once ended
     # "converged" at s ~ s_max with nothing balancing it. Count that uncertainty, relative to
     # max(s, 1), in the status.
-    _, t, _, _, _ = split(P)
+    x, t, _, _, _ = split(P)
     r_E = residuals(P, Z, y)[2]
     v_norm = jnp.sqrt(jnp.sum(v * v, axis=0))
     rho_t = jnp.broadcast_to(rho, batch)
@@ -453,7 +453,6 @@ def _lp_kernel(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges
     ok = jnp.isfinite(residual) & (residual < _CONVERGED_TOL[np.dtype(dtype)])
     ok = ok & (s_uncertainty < _S_UNCERTAINTY_TOL[np.dtype(dtype)])
     status = jnp.where(ok, Status.CONVERGED, Status.INACCURATE).astype(jnp.int32)
-    x, t, _, _, _ = split(P)
     s = jnp.clip(t / rho, 0.0, s_max)
     lam = _to_leading(x * _to_trailing(fmax, 1)[:, None], 2)  # (.., C, K)
     lam = lam.reshape(lam.shape[:-2] + (CK,))

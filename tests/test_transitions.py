@@ -144,7 +144,9 @@ def test_plan_task_end_to_end(scene):
     cfg = plan.configurations
     assert cfg.shape == (3, 3)
     assert plan.gripper_moves == count_moves(cfg[:, 1:])[0]
-    assert plan.gripper_moves <= plan.baselines["greedy"] and plan.gripper_moves <= plan.baselines["naive"]
+    assert plan.sequences["dp"].cost <= min(plan.baselines.values())  # on the tensor
+    if plan.baselines_executable["greedy"]:  # the executable plan against an executable greedy
+        assert plan.gripper_moves <= plan.baselines["greedy"]
     assert np.all(plan.margins >= 1.0) and plan.min_margin == plan.margins.min()
     changes = [i for i in range(1, 3) if tuple(cfg[i - 1]) != tuple(cfg[i])]
     assert [t.before_op for t in plan.transitions] == changes

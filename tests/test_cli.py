@@ -1,0 +1,51 @@
+"""``jaxforce plan``: the default task end to end at a small size, and bad input as a clear error."""
+
+import json
+
+import pytest
+
+from jaxforce import cli
+
+DEFAULT_TASK_SIZE = ["--grasps", "20"]  # CI-sized; the built-in default is 100 per arm
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("JAXFORCE_CACHE", str(tmp_path / "cache"))
+    return tmp_path / "cache"
+
+
+@pytest.mark.slow
+def test_plan_default_task_end_to_end(tmp_path, cache, capsys):
+    out = tmp_path / "out"
+    rc = cli.main(["plan", *DEFAULT_TASK_SIZE, "--out", str(out), "--quiet"])
+    printed = capsys.readouterr().out
+    assert rc == 0
+    plan = json.loads((out / "plan.json").read_text())
+    assert (out / "plan.png").stat().st_size > 10_000
+    assert len(plan["configurations"]) == 20  # one per cutting force of the circle
+    assert all(c["margin"] >= 1.0 for c in plan["configurations"])
+    moves = plan["gripper_moves"]
+    # The DP is minimal over sequences whose regrasps can be made in the air: never above an
+    # executable greedy sequence (baselines are planned on the tensor alone, see Plan).
+    if plan["baselines_executable"]["greedy"]:
+        assert moves <= plan["baselines"]["greedy"]
+    assert moves <= plan["baselines"]["naive"]
+    assert set(plan["timings"]) >= {"sampling", "ik", "stability", "dp", "transitions"}
+    assert len(plan["transitions"]) == sum(
+        (a["pose"], a["left"], a["right"]) != (b["pose"], b["left"], b["right"])
+        for a, b in zip(plan["configurations"], plan["configurations"][1:]))
+    assert f"gripper moves: {moves} (DP)" in printed and "timings [s]:" in printed
+    # the command keeps its XLA compilations on disk for the next run
+    assert any((cache / "xla").iterdir())
+
+
+def test_bad_task_file_is_a_clear_error(tmp_path, cache, capsys):
+    task = tmp_path / "bad.toml"
+    task.write_text('name = "bad"\n[object]\nshape = "box"\nextents = [0.4, 0.3, 0.02]\ndensity = 600.0\n'
+                    '[gripper]\nmu = 0.0\n[[operations]]\ntype = "puncture"\npoints = [[0, 0, 0.01]]\n')
+    rc = cli.main(["plan", str(task), "--out", str(tmp_path / "out"), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert err.startswith("jaxforce: error:") and "mu" in err
+    assert not (tmp_path / "out" / "plan.json").exists()
