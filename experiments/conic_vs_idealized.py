@@ -139,7 +139,7 @@ def main(argv=None):
     parser = common.add_common_arguments(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     parser.add_argument("--n-ops", type=int, help="operations per category (default 20; quick 4)")
     parser.add_argument("--n-draw", type=int, help="configurations per operation (default 50; quick 10)")
-    parser.add_argument("--grasps", type=int, help="candidate grasps per arm (default: the task's 200; quick 30)")
+    parser.add_argument("--grasps", type=int, help="candidate grasps per arm (default: the task's, 100; quick 30)")
     parser.add_argument("--joint-limits", action="store_true",
                         help="include the arms' joint-torque rows in every check (about 12x slower on a CPU)")
     parser.add_argument("--candidates", type=int, default=600,
