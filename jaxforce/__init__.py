@@ -32,7 +32,15 @@ from .planner import (
     plan_task,
 )
 from .refine import HoldPoses, RefinedGrasps, optimize_hold_pose, refine_grasps
-from .solver import SafetyFactorSolution, Status, safety_factor, safety_factor_mixed, sharded_map, solve_safety_factor
+from .solver import (
+    SafetyFactorSolution,
+    Status,
+    certified_safety_factor,
+    safety_factor,
+    safety_factor_mixed,
+    sharded_map,
+    solve_safety_factor,
+)
 from .stability import StabilityResult, configuration_margins, gravity_margins
 from .tasks import Task, default_task, load_task
 
@@ -86,6 +94,7 @@ __all__ = [
     "rotation_matrix",
     "safety_factor",
     "safety_factor_mixed",
+    "certified_safety_factor",
     "sample_grasps",
     "sharded_map",
     "solve_safety_factor",
