@@ -159,3 +159,17 @@ def test_bench_scaling_quick_and_merge(tmp_path):
     assert len(merged["throughput"]) == 2 * len(data["throughput"])
     assert {r["device"] for r in merged["throughput"]} == {data["device"], "GPU test-device"}
     _assert_pngs(merged["figures"])
+
+
+def test_bench_iterations_quick(tmp_path):
+    import bench_iterations as script
+
+    out = tmp_path / "iterations.json"
+    script.main(["--quick", "--out", str(out)])
+    rows = {(r["dtype"], r["n_iter"]): r for r in _load(out)["rows"]}
+    full = rows["float64", max(script.BUDGETS)]
+    assert full["converged"] == 1.0 and full["max_abs_diff_vs_float64_40"] == 0.0
+    # too few iterations leave LPs unconverged and s visibly off; more never converge fewer
+    assert rows["float64", 8]["converged"] < 0.9 and rows["float64", 8]["max_abs_diff_vs_float64_40"] > 1e-4
+    shares = [rows["float64", k]["converged"] for k in script.BUDGETS]
+    assert shares == sorted(shares)
