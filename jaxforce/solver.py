@@ -486,6 +486,9 @@ def _solve_batched(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, e
 # Measured on 2 cores (4096 grasp LPs): 1.05e4 LP/s with 64-LP pieces, 6.3e3 with 256, 4.2e3 with
 # 512. GPUs want the whole batch at once.
 CPU_CHUNK_LPS = 64
+# Iterations every CPU piece gets before the LPs not yet frozen are re-solved with the full budget
+# (see _solve_chunked; 99.4% of grasp LPs freeze within 16).
+CPU_FIRST_SEGMENT = 16
 # Core (per-LP) dimensions of the kernel's array arguments, in order.
 _CORE_NDIM = (2, 2, 1, 1, 1, 1, 2, 1)
 
@@ -493,28 +496,52 @@ _CORE_NDIM = (2, 2, 1, 1, 1, 1, 2, 1)
 def _solve_chunked(*args, edges, soft, n_iter):
     """:func:`_solve_batched` over the flattened batch in padded pieces of ``CPU_CHUNK_LPS`` LPs
     (CPU, concrete arrays only; elsewhere one call). Gathers run in NumPy: eager JAX indexing
-    costs a dispatch, and a compile per new shape, for every piece."""
+    costs a dispatch, and a compile per new shape, for every piece.
+
+    Two segments: every piece first gets ``CPU_FIRST_SEGMENT`` iterations; the LPs not frozen by
+    then are solved again, from the start, with the full budget, in pieces of their own. A
+    frozen LP's state never changes, and an LP's arithmetic does not depend on its piece-mates,
+    so the result is bitwise that of one full-budget pass; but a piece no longer runs all its
+    LPs as long as its slowest one needs.
+    """
     arrays = args[:8]
     batch = tuple(np.broadcast_shapes(*(a.shape[:a.ndim - n] for a, n in zip(arrays, _CORE_NDIM))))
     n_lps = math.prod(batch)
     if jax.default_backend() != "cpu" or n_lps == 0 or not all(_is_concrete(a) for a in arrays):
         return _solve_batched(*args, edges=edges, soft=soft, n_iter=n_iter)
+    shape = batch
     host = [np.asarray(a) for a in arrays]
     if not batch:  # one LP: a batch of one, so it too runs in the piece shape
         batch, host = (1,), [a[None] for a in host]
-    pieces = []
-    for start in range(0, n_lps, CPU_CHUNK_LPS):
-        stop = min(start + CPU_CHUNK_LPS, n_lps)
-        flat = np.minimum(np.arange(start, start + CPU_CHUNK_LPS), n_lps - 1)  # pad with the last LP
+
+    def solve(flat, budget):
+        """Outputs ``(CPU_CHUNK_LPS, ...)`` of the LPs at flat batch indices ``flat``."""
         multi = np.unravel_index(flat, batch)
         sub = []
         for a, n_core in zip(host, _CORE_NDIM):
             lead = a.shape[:a.ndim - n_core]  # as many axes as batch (see _prepare), each full or 1
             sub.append(a[tuple(m if d > 1 else np.zeros_like(m) for m, d in zip(multi, lead))])
-        out = _solve_batched(*sub, args[8], edges=edges, soft=soft, n_iter=n_iter)
-        pieces.append([np.asarray(o)[: stop - start] for o in out])
-    shape = tuple(np.broadcast_shapes(*(a.shape[:a.ndim - n] for a, n in zip(arrays, _CORE_NDIM))))
-    return tuple(jnp.asarray(np.concatenate(parts).reshape(shape + parts[0].shape[1:])) for parts in zip(*pieces))
+        return [np.asarray(o) for o in _solve_batched(*sub, args[8], edges=edges, soft=soft, n_iter=budget)]
+
+    def pieces(indices):
+        for start in range(0, len(indices), CPU_CHUNK_LPS):
+            idx = indices[start:start + CPU_CHUNK_LPS]
+            yield idx, np.concatenate([idx, np.full(CPU_CHUNK_LPS - len(idx), idx[-1])])  # pad: repeat the last
+
+    first = min(n_iter, CPU_FIRST_SEGMENT)
+    outs = None
+    for idx, flat in pieces(np.arange(n_lps)):
+        res = solve(flat, first)
+        if outs is None:
+            outs = [np.empty((n_lps,) + r.shape[1:], r.dtype) for r in res]
+        for o, r in zip(outs, res):
+            o[idx] = r[:len(idx)]
+    if first < n_iter:
+        residual = outs[2]
+        for idx, flat in pieces(np.flatnonzero(~(residual < _FREEZE_TOL[host[0].dtype]))):
+            for o, r in zip(outs, solve(flat, n_iter)):
+                o[idx] = r[:len(idx)]
+    return tuple(jnp.asarray(o.reshape(shape + o.shape[1:])) for o in outs)
 
 
 # --------------------------------------------------------------------------------------------
