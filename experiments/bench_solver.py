@@ -272,9 +272,9 @@ def main(argv=None):
     # float32-certified: float32 solves, float64 re-solves of the uncertain ones (solver's mixed mode)
     mixed = solver.safety_factor_mixed(*args64, **kw64, return_info=True) if hasattr(solver, "safety_factor_mixed") else None
     for b in batches:
-        rows.append(dict(method=f"jaxforce float64 ({solver.N_ITERATIONS} it)", batch=b,
+        rows.append(dict(method=f"jaxforce float64 (<= {solver.N_ITERATIONS} it)", batch=b,
                          lps=bench_jaxforce(P, b, None, repeats), err=err64))
-        rows.append(dict(method=f"jaxforce float32 ({solver.N_ITERATIONS} it)", batch=b,
+        rows.append(dict(method=f"jaxforce float32 (<= {solver.N_ITERATIONS} it)", batch=b,
                          lps=bench_jaxforce(P, b, np.float32, repeats), err=err32))
         if mixed is not None:
             a_b, kw_b = jax_inputs(P, slice(0, b))
@@ -292,6 +292,8 @@ def main(argv=None):
         except Exception as e:  # cost analysis is backend-dependent
             flops[name] = (float("nan"), float("nan"))
             print("cost analysis failed:", e)
+    # GFLOP/s counts the full iteration budget: exact for one GPU call (some LP of a big batch
+    # always needs it), an upper bound on the CPU, whose pieces mostly stop after ~16 iterations.
     for r in rows:
         prec = "float32" if "float32" in r["method"] else "float64"
         if r["method"].startswith("jaxforce") and prec in flops:

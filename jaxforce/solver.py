@@ -474,8 +474,7 @@ def _solve_batched_jit(points, normals, wrench, mu, fmax, torsion, H, h, s_max, 
 
 def _solve_batched(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, n_iter):
     # The iteration budget is a traced argument (it only bounds the while loop): a re-solve with
-    # more iterations reuses the compiled solver (a compile of the 34-row joint-torque LP takes
-    # ~15 s on 2 cores).
+    # more iterations reuses the compiled solver (compiles take seconds on 2 cores).
     return _solve_batched_jit(points, normals, wrench, mu, fmax, torsion, H, h, s_max, jnp.int32(n_iter),
                               edges=edges, soft=soft)
 
