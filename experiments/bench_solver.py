@@ -237,12 +237,58 @@ def bench_jaxforce(P, batch, dtype, repeats):
     return batch / t
 
 
+def fused_solve(P, idx, dtype):
+    """(s, status, iterations) of the fused kernel (jaxforce.fused; Pallas on a GPU)."""
+    from jaxforce import fused
+
+    args, kw = jax_inputs(P, idx)
+    with jax.enable_x64(True):
+        prepared, static, _, _ = solver._prepare(*args, kw["mu"], kw["fmax"], EDGES, kw["torsion"], S_MAX, None, dtype)
+        s, status, _, iterations = fused.solve_fused(*prepared[:6], n_iter=solver.N_ITERATIONS, s_max=S_MAX, **static)
+    return np.asarray(s), np.asarray(status), np.asarray(iterations)
+
+
+def fused_ops_per_iteration(dtype):
+    """Lane operations of one fused iteration (every arithmetic, compare and select of the traced
+    loop body, the two-pass Newton loop counted twice): the kernel's work per LP-iteration,
+    which XLA's cost analysis cannot see inside a Pallas call."""
+    from jaxforce import fused
+
+    with jax.enable_x64(True):
+        rows = [jnp.ones(8, dtype) for _ in range(fused.n_features(N_CONTACTS, True))]
+        jx = jax.make_jaxpr(lambda r: fused.solve_lanes(lambda: r, C=N_CONTACTS, edges=EDGES, soft=True, n_iter=1,
+                                                        s_max=S_MAX, dtype=dtype))(rows)
+
+    def count(jaxpr, trips=1):
+        n = 0
+        for e in jaxpr.eqns:
+            subs = [p for p in e.params.values() if hasattr(p, "jaxpr")]
+            if not subs:
+                n += 1
+            for p in subs:
+                inner = p.jaxpr if hasattr(p.jaxpr, "eqns") else p.jaxpr.jaxpr
+                n += count(inner, 2 if e.primitive.name == "scan" else 1)
+        return n * trips
+
+    loops = [e for e in jx.jaxpr.eqns if e.primitive.name == "while"]
+    return count(loops[0].params["body_jaxpr"].jaxpr)
+
+
+# The issue's arithmetic floor for this LP (50-100 kflop) on one H100: about 3e8 LP/s.
+FLOOR_LPS = 3e8
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small sizes (a smoke run)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--batch", type=int, nargs="*", default=None, help="jaxforce batch sizes")
     ap.add_argument("--n-highs", type=int, default=None, help="LPs solved one at a time by HiGHS")
+    ap.add_argument("--no-fused", action="store_true", help="skip the fused kernel (jaxforce.fused)")
+    ap.add_argument("--fused-batch", type=int, nargs="*", default=None,
+                    help="batch sizes of the fused kernel (default: the jaxforce batches)")
+    ap.add_argument("--fused-dtypes", nargs="*", default=["float64", "float32"], choices=["float64", "float32"],
+                    help="precisions of the fused kernel (float32 includes the fused mixed mode)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "bench_solver.json"))
     args = ap.parse_args(argv)
     batches = args.batch or ([1024] if args.quick else [4096, 32768])
@@ -281,6 +327,29 @@ def main(argv=None):
             t = time_best(lambda: np.asarray(solver.safety_factor_mixed(*a_b, **kw_b)), repeats)
             rows.append(dict(method="jaxforce mixed (f32 + f64 re-check)", batch=b, lps=b / t,
                              err=float(np.max(np.abs(mixed[0] - ref) / np.maximum(ref, 1e-3)))))
+    fused_info = {}
+    if not args.no_fused:
+        for name in args.fused_dtypes:
+            dt = np.dtype(name)
+            s_f, st_f, _ = fused_solve(P, idx, dt)
+            err_f = float(np.max(np.abs(s_f - ref) / np.maximum(ref, 1e-3)))
+            fused_info[name] = dict(decision_mismatches_vs_float64=int(np.sum((s_f >= 1) != (s64 >= 1))),
+                                    converged_share=float(np.mean(st_f == 0)), err=err_f,
+                                    ops_per_iteration=fused_ops_per_iteration(dt))
+            for b in args.fused_batch or batches:
+                t = time_best(lambda: fused_solve(P, slice(0, b), dt), repeats)
+                its = float(np.mean(fused_solve(P, slice(0, b), dt)[2]))
+                rows.append(dict(method=f"fused {name} (<= {solver.N_ITERATIONS} it)", batch=b, lps=b / t, err=err_f,
+                                 mean_iterations=its, ops_per_lp=its * fused_info[name]["ops_per_iteration"]))
+    if not args.no_fused and "float32" in args.fused_dtypes:
+        mixed_f = solver.safety_factor_mixed(*args64, **kw64, return_info=True, method="fused")
+        fused_info["mixed"] = dict(decision_mismatches_vs_float64=int(np.sum((mixed_f[0] >= 1) != (s64 >= 1))),
+                                   rechecked_share=float(mixed_f[1]["rechecked_share"]), band=float(mixed_f[1]["band"]))
+        for b in args.fused_batch or batches:
+            a_b, kw_b = jax_inputs(P, slice(0, b))
+            t = time_best(lambda: np.asarray(solver.safety_factor_mixed(*a_b, **kw_b, method="fused")), repeats)
+            rows.append(dict(method="fused mixed (f32 + f64 re-check)", batch=b, lps=b / t,
+                             err=float(np.max(np.abs(mixed_f[0] - ref) / np.maximum(ref, 1e-3)))))
     nb = batches[0] if jax.devices()[0].platform == "gpu" else min(batches[0], 4096)
     lps_naive, s_naive = bench_naive(P, nb, repeats)
     rows.append(dict(method="naive vmapped IPM (jnp.linalg.cholesky)", batch=nb, lps=lps_naive,
@@ -307,18 +376,23 @@ def main(argv=None):
         decision_mismatch["mixed_band"] = float(mixed[1]["band"])
     decision_mismatch["float64_vs_highs"] = int(np.sum(dec64 != (ref >= 1)))
     print(f"device: {device}; jax {jax.__version__}; reference ({reference}) on {n_highs} LPs")
-    print(f"{'method':42s} {'batch':>7s} {'LP/s':>11s} {'x highspy':>10s} {'max rel err':>12s} {'GFLOP/s':>8s}")
+    print(f"{'method':42s} {'batch':>7s} {'LP/s':>11s} {'x highspy':>10s} {'max rel err':>12s} {'GFLOP/s':>8s} "
+          f"{'of floor':>9s}")
     for r in rows:
         r["ratio_highspy"] = r["lps"] / lps_highspy
+        r["floor_share"] = r["lps"] / FLOOR_LPS if jax.devices()[0].platform == "gpu" else float("nan")
+        extra = f" {r['mean_iterations']:.1f} it/LP" if "mean_iterations" in r else ""
         print(f"{r['method']:42s} {r['batch']:7d} {r['lps']:11.4g} {r['ratio_highspy']:10.3g} {r['err']:12.2e} "
-              f"{r.get('gflops', float('nan')):8.3g}")
+              f"{r.get('gflops', float('nan')):8.3g} {r['floor_share']:9.2%}{extra}")
     print("flops per LP (total, per iteration):", {k: (f"{v[0]:.3g}", f"{v[1]:.3g}") for k, v in flops.items()})
     print("decision mismatches vs float64 (s >= 1):", decision_mismatch)
+    if fused_info:
+        print("fused kernel:", fused_info)
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
     with open(args.out, "w") as f:
         json.dump(dict(device=device, jax=jax.__version__, seed=args.seed, n_highs=n_highs, reference=reference,
                        n_iterations=solver.N_ITERATIONS, rows=rows, flops_per_lp=flops,
-                       decisions=decision_mismatch), f, indent=2)
+                       decisions=decision_mismatch, fused=fused_info, floor_lps=FLOOR_LPS), f, indent=2)
     print(f"wrote {args.out}")
 
 

@@ -37,6 +37,7 @@ from __future__ import annotations
 import functools
 import math
 import numbers
+import os
 from typing import NamedTuple
 
 import jax
@@ -46,6 +47,7 @@ import numpy as np
 from .contacts import contact_generators, generators_per_contact
 
 __all__ = [
+    "METHODS",
     "MIXED_BAND",
     "N_ITERATIONS",
     "SafetyFactorSolution",
@@ -67,8 +69,12 @@ N_ITERATIONS = 40
 _FREEZE_TOL = {np.dtype(np.float64): 1e-12, np.dtype(np.float32): 1e-6}
 # Status CONVERGED needs the final scaled residual below this,
 _CONVERGED_TOL = {np.dtype(np.float64): 1e-9, np.dtype(np.float32): 1e-5}
-# and the uncertainty the balance residual leaves in s, relative to max(s, 1), below this.
-_S_UNCERTAINTY_TOL = {np.dtype(np.float64): 1e-7, np.dtype(np.float32): 1e-2}
+# and the uncertainty the balance residual leaves in s, relative to max(s, 1), below this. float32
+# at 1e-2 let through a load just outside a two-contact grasp's wrench cone (s* = 0, while loads
+# within 7e-4 of it reach s_max): "CONVERGED" at s = s_max with that uncertainty 7e-4
+# (tests/test_fused.py). Where s* jumps like that no residual test is a proof; 1e-4 sends such
+# LPs to float64 in the mixed and certified modes.
+_S_UNCERTAINTY_TOL = {np.dtype(np.float64): 1e-7, np.dtype(np.float32): 1e-4}
 # Fraction of the distance to the boundary an iterate may move (keeps iterates interior).
 _STEP_FRACTION = 0.995
 # Tolerance on |n| - 1 for unit normals (loose enough for float32-normalized input).
@@ -825,19 +831,51 @@ def _resolve_float64(idx, batch, points, normals, wrench, mu, fmax, edges, torsi
     return s
 
 
+# The kernel of the first solve in certified_safety_factor and safety_factor_mixed:
+# "structured" (_lp_kernel, XLA) or "fused" (jaxforce.fused: one Pallas kernel on a GPU; see its
+# docstring and experiments/solver_notes.md for when it pays). JAXFORCE_SOLVER sets the default.
+METHODS = ("structured", "fused")
+
+
+def _default_method():
+    method = os.environ.get("JAXFORCE_SOLVER", "structured")
+    if method not in METHODS:
+        raise ValueError(f"JAXFORCE_SOLVER must be one of {METHODS}; got {method!r}")
+    return method
+
+
+def _first_solve(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, dtype, method):
+    """``(s, status, residual)`` as NumPy, by ``method``. LPs with limits (H rows) always take
+    the structured kernel: the fused one has no H rows."""
+    method = _default_method() if method is None else method
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS} or None; got {method!r}")
+    if method == "fused" and limits is None:
+        from . import fused
+
+        with jax.enable_x64(True):
+            args, static, _, dt = _prepare(points, normals, wrench, mu, fmax, edges, torsion, s_max, None, dtype)
+            out = fused.solve_fused(*args[:6], n_iter=N_ITERATIONS, s_max=s_max, **static)
+        return tuple(np.asarray(o) for o in out[:3])
+    sol = solve_safety_factor(points, normals, wrench, mu=mu, fmax=fmax, edges=edges, torsion=torsion, s_max=s_max,
+                              limits=limits, dtype=dtype)
+    return np.asarray(sol.s), np.asarray(sol.status), np.asarray(sol.residual)
+
+
 def certified_safety_factor(points, normals, wrench, *, mu, fmax, edges=8, torsion=0.0, s_max=10.0, limits=None,
-                            dtype=None):
+                            dtype=None, method=None):
     """Safety factors ``s* (...,)`` whose every value comes from a CONVERGED solve.
 
     Arguments as :func:`safety_factor` (host arrays; not traceable, not differentiable). Every LP
     is solved in ``dtype``; those not CONVERGED (see :class:`Status`) are solved again in float64
     with three times the iterations, and any still not CONVERGED by HiGHS. The stability
-    functions use this, so that no decision rests on an inaccurate solve. Returns float64 NumPy.
+    functions use this, so that no decision rests on an inaccurate solve. ``method`` picks the
+    first solve's kernel (:data:`METHODS`; default ``$JAXFORCE_SOLVER`` or ``"structured"``).
+    Returns float64 NumPy.
     """
-    sol = solve_safety_factor(points, normals, wrench, mu=mu, fmax=fmax, edges=edges, torsion=torsion, s_max=s_max,
-                              limits=limits, dtype=dtype)
-    s = np.array(sol.s, dtype=np.float64)  # a writable copy
-    idx = np.flatnonzero(np.asarray(sol.status).ravel() != Status.CONVERGED)
+    s, status, _ = _first_solve(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, dtype, method)
+    s = np.array(s, dtype=np.float64)  # a writable copy
+    idx = np.flatnonzero(status.ravel() != Status.CONVERGED)
     if idx.size:
         flat = s.reshape(-1)
         flat[idx] = _resolve_float64(idx, s.shape, points, normals, wrench, mu, fmax, edges, torsion, s_max, limits)
@@ -846,7 +884,7 @@ def certified_safety_factor(points, normals, wrench, *, mu, fmax, edges=8, torsi
 
 
 def safety_factor_mixed(points, normals, wrench, *, mu, fmax, edges=8, torsion=0.0, s_max=10.0, limits=None,
-                        band=MIXED_BAND, return_info=False):
+                        band=MIXED_BAND, return_info=False, method=None):
     """Safety factors solved in float32, re-solved in float64 where the decision is uncertain.
 
     Every LP is solved in float32; those that are not CONVERGED, whose residual exceeds
@@ -855,14 +893,15 @@ def safety_factor_mixed(points, normals, wrench, *, mu, fmax, edges=8, torsion=0
     :func:`certified_safety_factor`), so decisions
     ``s >= 1`` follow float64's wherever float32 is unsure. Arguments as :func:`safety_factor`
     (host arrays; not differentiable). Returns ``s (...,)`` as float64 NumPy, and with
-    ``return_info`` also a dict (``rechecked_share``, ``band``, ``n_rechecked``).
+    ``return_info`` also a dict (``rechecked_share``, ``band``, ``n_rechecked``). ``method``: the
+    float32 solve's kernel, as :func:`certified_safety_factor`.
     """
     if not (np.isfinite(band) and band >= 0):
         raise ValueError(f"band must be finite and >= 0; got {band!r}")
-    sol = solve_safety_factor(points, normals, wrench, mu=mu, fmax=fmax, edges=edges, torsion=torsion, s_max=s_max,
-                              limits=limits, dtype=np.float32)
-    s = np.array(sol.s, dtype=np.float64)  # a writable copy
-    uncertain = ~(np.asarray(sol.residual) <= MIXED_RESIDUAL) | (np.asarray(sol.status) != Status.CONVERGED)
+    s, status, residual = _first_solve(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, np.float32,
+                                       method)
+    s = np.array(s, dtype=np.float64)  # a writable copy
+    uncertain = ~(residual <= MIXED_RESIDUAL) | (status != Status.CONVERGED)
     uncertain |= np.abs(s - 1.0) <= band
     idx = np.flatnonzero(uncertain.ravel())
     if idx.size:
