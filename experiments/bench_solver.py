@@ -274,6 +274,10 @@ def fused_ops_per_iteration(dtype):
     return count(loops[0].params["body_jaxpr"].jaxpr)
 
 
+def _percent(x):
+    return "" if not np.isfinite(x) else f"{x:.2%}"
+
+
 # The arithmetic floor for this LP (50-100 kflop) on one H100: about 3e8 LP/s.
 FLOOR_LPS = 3e8
 
@@ -383,7 +387,7 @@ def main(argv=None):
         r["floor_share"] = r["lps"] / FLOOR_LPS if jax.devices()[0].platform == "gpu" else float("nan")
         extra = f" {r['mean_iterations']:.1f} it/LP" if "mean_iterations" in r else ""
         print(f"{r['method']:42s} {r['batch']:7d} {r['lps']:11.4g} {r['ratio_highspy']:10.3g} {r['err']:12.2e} "
-              f"{r.get('gflops', float('nan')):8.3g} {r['floor_share']:9.2%}{extra}")
+              f"{r.get('gflops', float('nan')):8.3g} {_percent(r['floor_share']):>9s}{extra}")
     print("flops per LP (total, per iteration):", {k: (f"{v[0]:.3g}", f"{v[1]:.3g}") for k, v in flops.items()})
     print("decision mismatches vs float64 (s >= 1):", decision_mismatch)
     if fused_info:
