@@ -20,6 +20,7 @@ import math
 import numpy as np
 
 from .contacts import ContactSet, contact_generators, generators_per_contact, tangent_basis
+from .overlap import ConvexPolytope, box_overlaps_polytope, boxes_overlap
 
 __all__ = [
     "Configurations",
@@ -418,7 +419,8 @@ def dual_arm_configurations(obj, gripper: Gripper, grasps: Grasps, reach, *, dis
     """All (pose, left grasp, right grasp) triples that are physically possible.
 
     Valid: both arms reach their grasp at that pose (``reach``), the two grippers' boxes do not
-    intersect (exact fcl box-box tests through a broad-phase AABB tree), and, with ``distinct``,
+    intersect (exact separating-axis box-box tests after a bounding-sphere broad phase, all
+    vectorized: see :func:`_grippers_collide_all`), and, with ``distinct``,
     the two grasps differ. Each gripper is also collision-free with the object by construction of
     the grasps. Arm links are not checked against each other or the object (only the grippers).
 
@@ -433,8 +435,6 @@ def dual_arm_configurations(obj, gripper: Gripper, grasps: Grasps, reach, *, dis
     Returns:
       :class:`Configurations`, sorted by pose, then left, then right.
     """
-    import fcl
-
     if reach.reachable_left.shape[1] != len(grasps):
         raise ValueError(
             f"reach has {reach.reachable_left.shape[1]} grasps but grasps has {len(grasps)}: "
@@ -450,28 +450,7 @@ def dual_arm_configurations(obj, gripper: Gripper, grasps: Grasps, reach, *, dis
         if len(left) == 0 or len(right) == 0:
             continue
         world = reach.object_poses[p] @ grasps.poses
-        man_l, owner_l = _gripper_manager(gripper, world, grasps.widths, left)
-        man_r, owner_r = _gripper_manager(gripper, world, grasps.widths, right)
-        hits = set()
-
-        def callback(o1, o2, data, hits=hits):
-            # fcl hands over fresh wrappers: identify boxes by their exact placement
-            k1, k2 = _placement_key(o1), _placement_key(o2)
-            a, b = owner_l.get(k1), owner_r.get(k2)
-            if a is None or b is None:  # the pair may come in either order
-                a, b = owner_l.get(k2), owner_r.get(k1)
-            if a is None or b is None:
-                raise RuntimeError("fcl reported a box that jaxforce did not register")
-            if (a, b) not in hits and fcl.collide(o1, o2, fcl.CollisionRequest(), fcl.CollisionResult()) > 0:
-                hits.add((a, b))
-            return False
-
-        man_l.collide(man_r, None, callback)
-        ok = np.ones((len(left), len(right)), dtype=bool)
-        col_l = {g: k for k, g in enumerate(left)}
-        col_r = {g: k for k, g in enumerate(right)}
-        for a, b in hits:
-            ok[col_l[a], col_r[b]] = False
+        ok = ~_grippers_collide_all(gripper, world[left], grasps.widths[left], world[right], grasps.widths[right])
         if distinct:
             ok &= left[:, None] != right[None, :]
         ia, ib = np.nonzero(ok)
@@ -515,25 +494,46 @@ def _box_objects(gripper, pose, width):
     return objs
 
 
-def _placement_key(o):
-    return np.asarray(o.getTranslation(), dtype=float).tobytes() + np.asarray(o.getRotation(), dtype=float).tobytes()
+def _grippers_collide_all(gripper, poses_a, widths_a, poses_b, widths_b, *, chunk=200_000):
+    """``(n_a, n_b)`` bool: whether gripper ``i`` of set a intersects gripper ``j`` of set b.
+
+    Bounding spheres (per gripper, then per box) pick the candidate box pairs, and the exact
+    separating-axis test (overlap.boxes_overlap) decides them, in chunks of ``chunk`` pairs: the
+    same answer as fcl's box-box test pair by pair (tests/test_overlap.py), without a Python call
+    per candidate (the fcl broad phase's callbacks took 5 s for 1,000 grasps per arm).
+    """
+    extents, Ta = _box_poses(gripper, poses_a, widths_a)  # (3, 3), (n_a, 3, 4, 4)
+    _, Tb = _box_poses(gripper, poses_b, widths_b)
+    half = extents / 2
+    box_radius = np.linalg.norm(half, axis=1)  # (3,) palm, finger, finger
+    ca, cb = Ta[..., :3, 3], Tb[..., :3, 3]  # (n, 3 boxes, 3)
+
+    def sphere(c):
+        centre = c.mean(axis=1)
+        return centre, np.max(np.linalg.norm(c - centre[:, None], axis=2) + box_radius, axis=1)
+
+    (sa, ra), (sb, rb) = sphere(ca), sphere(cb)
+    collide = np.zeros((len(ca), len(cb)), dtype=bool)
+    gap = np.linalg.norm(sa[:, None] - sb[None], axis=2) - (ra[:, None] + rb[None])
+    ia, ib = np.nonzero(gap <= 0)
+    for s in range(0, len(ia), chunk):
+        i, j = ia[s:s + chunk], ib[s:s + chunk]
+        hit = np.zeros(len(i), dtype=bool)
+        for u in range(3):
+            for v in range(3):
+                near = ~hit & (np.linalg.norm(ca[i, u] - cb[j, v], axis=1) <= box_radius[u] + box_radius[v])
+                k = np.flatnonzero(near)
+                if len(k):
+                    hit[k] |= boxes_overlap(ca[i[k], u], Ta[i[k], u, :3, :3], half[u],
+                                            cb[j[k], v], Tb[j[k], v, :3, :3], half[v])
+        collide[i, j] = hit
+    return collide
 
 
-def _gripper_manager(gripper, world_poses, widths, indices):
-    import fcl
-
-    manager = fcl.DynamicAABBTreeCollisionManager()
-    owner = {}
-    objs = []
-    for g in indices:
-        for o in _box_objects(gripper, world_poses[g], widths[g]):
-            owner[_placement_key(o)] = int(g)
-            objs.append(o)
-    manager.registerObjects(objs)
-    manager.setup()
-    # fcl holds raw pointers: the caller keeps `owner` (and so the objects) alive
-    owner["_objects"] = objs
-    return manager, owner
+# Convex objects whose separating-axis test costs at most this many projections per box (a box
+# or board: 105) are tested in NumPy (overlap.py, ~3x faster than fcl called box by box from
+# Python); others by fcl.
+_VECTORIZED_MAX_COST = 512
 
 
 class _ObjectCollision:
@@ -543,6 +543,11 @@ class _ObjectCollision:
         import fcl
 
         self.mesh = mesh
+        self._polytope = None
+        if mesh.is_convex:
+            polytope = ConvexPolytope(mesh)
+            if polytope.cost <= _VECTORIZED_MAX_COST:
+                self._polytope = polytope
         bvh = fcl.BVHModel()
         bvh.beginModel(len(mesh.vertices), len(mesh.faces))
         bvh.addSubModel(np.asarray(mesh.vertices, dtype=float), np.asarray(mesh.faces, dtype=np.int32))
@@ -566,6 +571,12 @@ class _ObjectCollision:
         if n == 0:
             return np.zeros(0, dtype=bool)
         extents, T = _box_poses(gripper, poses, widths)  # (3, 3), (n, 3, 4, 4)
+        if self._polytope is not None:  # exact for convex solids, boxes inside included
+            hit = np.zeros(n, dtype=bool)
+            for b in range(T.shape[1]):  # palm first: most colliding approaches hit with it
+                k = np.flatnonzero(~hit)
+                hit[k] = box_overlaps_polytope(T[k, b, :3, 3], T[k, b, :3, :3], extents[b] / 2, self._polytope)
+            return hit
         hit = _contains(self.mesh, T[:, :, :3, 3].reshape(-1, 3)).reshape(n, -1).any(axis=1)
         request = fcl.CollisionRequest()
         shapes = [fcl.Box(*e) for e in extents]
@@ -586,7 +597,7 @@ def _box_poses(gripper, poses, widths):
     local[:, 1, 0, 3] -= offset
     local[:, 2, 0, 3] += offset
     extents = np.stack([e for e, _ in gripper.boxes(0.0)])
-    return extents, np.einsum("nij,nbjk->nbik", poses, local)
+    return extents, np.matmul(poses[:, None], local)
 
 
 def _contains(mesh, points, *, max_faces=4000, chunk=2_000_000):
@@ -651,7 +662,10 @@ def _exit_points(mesh, p0, dirs):
     """First surface hit of rays from inside; returns (hit, p1, inward n1, thickness along the ray)."""
     eps = 1e-6 * max(1.0, float(mesh.scale))
     origins = p0 + eps * dirs
-    tri, ray, loc = mesh.ray.intersects_id(origins, dirs, multiple_hits=False, return_locations=True)
+    if mesh.is_convex:
+        tri, ray, loc = _convex_exits(mesh, origins, dirs)
+    else:
+        tri, ray, loc = mesh.ray.intersects_id(origins, dirs, multiple_hits=False, return_locations=True)
     hit = np.zeros(len(p0), dtype=bool)
     p1 = np.zeros_like(p0)
     n1 = np.zeros_like(p0)
@@ -661,6 +675,30 @@ def _exit_points(mesh, p0, dirs):
     thickness = np.full(len(p0), np.inf)
     thickness[ray] = np.linalg.norm(loc - p0[ray], axis=1)
     return hit, p1, n1, thickness
+
+
+def _convex_exits(mesh, origins, dirs, chunk=2_000_000):
+    """Where rays from inside a convex mesh leave it: the nearest face plane ahead of each ray.
+
+    Exact for a convex solid (its inside is the intersection of the faces' half-spaces) and
+    vectorized, where trimesh casts ray by ray through an rtree. Returns ``(face, ray, location)``
+    like ``mesh.ray.intersects_id`` with one hit per ray that hits.
+    """
+    normals = np.asarray(mesh.face_normals, dtype=float)
+    offsets = np.einsum("fi,fi->f", normals, np.asarray(mesh.triangles_center, dtype=float))
+    face = np.full(len(origins), -1)
+    dist = np.full(len(origins), np.inf)
+    step = max(1, chunk // len(normals))
+    for s in range(0, len(origins), step):
+        o, d = origins[s:s + step], dirs[s:s + step]
+        rate = d @ normals.T  # > 0: moving towards the outside of that face's plane
+        gap = offsets[None] - o @ normals.T
+        t = np.where(rate > 1e-12, gap / np.where(rate > 1e-12, rate, 1.0), np.inf)
+        t = np.where(t >= 0, t, np.inf)
+        face[s:s + step] = np.argmin(t, axis=1)
+        dist[s:s + step] = t[np.arange(len(t)), face[s:s + step]]
+    ray = np.flatnonzero(np.isfinite(dist))
+    return face[ray], ray, origins[ray] + dist[ray, None] * dirs[ray]
 
 
 def _thickness(mesh, rng, n=2000):

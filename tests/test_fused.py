@@ -13,7 +13,7 @@ import pytest
 
 from jaxforce import fused, solver
 from jaxforce.solver import Status
-from test_solver import DECISION_BAND, F64_REL_TOL, S_MAX, hard_problems, relative_error
+from test_solver import DECISION_BAND, F64_REL_TOL, S_MAX, hard_problems, relative_error, tiny_loads
 
 # (contacts, soft fingers, problems): the dual-arm shape, one gripper alone (regrasps), and point
 # contacts (no torsion columns). Each shape is one compilation (~25 s on 2 cores).
@@ -77,13 +77,7 @@ def test_certified_and_mixed_with_the_fused_kernel(fused_sets):
 
 def test_fused_tiny_loads_are_never_certified_wrong():
     """As test_solver's: loads 1 N .. 1e-13 N that no grasp resists (s* = 0) or that push (s_max)."""
-    eps = 10.0 ** -np.arange(0, 14)
-    pull = np.zeros((len(eps), 6))
-    pull[:, 0], pull[:, 2] = 0.3 * eps, eps
-    wrench = np.concatenate([pull, -pull])
-    expected = np.concatenate([np.zeros(len(eps)), np.full(len(eps), S_MAX)])
-    points = np.broadcast_to([[0.01, 0, 0], [-0.01, 0, 0]], (len(wrench), 2, 3))
-    normals = np.broadcast_to([[0, 0, 1.0], [0, 0, 1.0]], (len(wrench), 2, 3))
+    points, normals, wrench, expected = tiny_loads()
     P = dict(points=points, normals=normals, wrench=wrench, mu=np.full((len(wrench), 2), 0.5),
              fmax=np.full((len(wrench), 2), 100.0), torsion=np.full((len(wrench), 2), 0.003), edges=8)
     s, status, _, _ = fused_solve(P)

@@ -242,12 +242,9 @@ def test_moved_scene_with_an_unresistable_load():
         np.testing.assert_allclose(s, solve_reference(X, S_MAX), rtol=F64_REL_TOL, atol=F64_REL_TOL * S_FLOOR)
 
 
-@pytest.mark.parametrize("dtype", [np.float64, np.float32])
-def test_tiny_loads_are_never_certified_wrong(dtype):
-    """Loads 1 N .. 1e-13 N on a two-contact grasp, pulling (no grasp resists: s* = 0) and pushing
-    (s* = s_max). Where the load is tiny next to the grasp's capacity, the IPM's scaled balance
-    residual cannot pin s; such solves must not be CONVERGED with a wrong s, and
-    certified_safety_factor and safety_factor_mixed must return the exact s* for every one."""
+def tiny_loads():
+    """A two-finger pinch (mu 0.5, fmax 100 N, gamma 3 mm) under loads 1 N .. 1e-13 N that pull
+    (no grasp resists them: s* = 0) or push (s* = s_max): ``points, normals, wrench, expected``."""
     eps = 10.0 ** -np.arange(0, 14)
     pull = np.zeros((len(eps), 6))
     pull[:, 0], pull[:, 2] = 0.3 * eps, eps
@@ -255,6 +252,16 @@ def test_tiny_loads_are_never_certified_wrong(dtype):
     expected = np.concatenate([np.zeros(len(eps)), np.full(len(eps), S_MAX)])
     points = np.broadcast_to([[0.01, 0, 0], [-0.01, 0, 0]], (len(wrench), 2, 3))
     normals = np.broadcast_to([[0, 0, 1.0], [0, 0, 1.0]], (len(wrench), 2, 3))
+    return points, normals, wrench, expected
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_tiny_loads_are_never_certified_wrong(dtype):
+    """Loads 1 N .. 1e-13 N on a two-contact grasp, pulling (no grasp resists: s* = 0) and pushing
+    (s* = s_max). Where the load is tiny next to the grasp's capacity, the IPM's scaled balance
+    residual cannot pin s; such solves must not be CONVERGED with a wrong s, and
+    certified_safety_factor and safety_factor_mixed must return the exact s* for every one."""
+    points, normals, wrench, expected = tiny_loads()
     kw = dict(mu=0.5, fmax=100.0, torsion=0.003, s_max=S_MAX)
     raw = solve_safety_factor(points, normals, wrench, dtype=dtype, **kw)
     converged = np.asarray(raw.status) == Status.CONVERGED
