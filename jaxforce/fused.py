@@ -7,7 +7,8 @@ the same Mehrotra predictor-corrector is written for *one LP whose every scalar 
 (a ``(lanes,)`` array), so that the whole solve is elementwise arithmetic over lanes:
 
 * on a GPU it runs as one Pallas (Triton) kernel: each program loads a block of LPs, keeps their
-  state in registers for every iteration, and stops as soon as its own block has converged;
+  state on chip (registers, spilling to local memory) for every iteration, and stops as soon as
+  its own block has converged;
 * on a CPU the same function runs under ``jit`` over pieces of lanes (XLA fuses the elementwise
   passes over the SIMD lanes).
 
@@ -39,15 +40,16 @@ from .contacts import contact_generators, tangent_basis
 
 __all__ = ["lane_features", "solve_lanes", "solve_fused"]
 
-# The solver's constants (re-exported there; duplicated names would drift).
-_START_X, _START_T = 0.5, 0.5
-
-
-def _tolerances(dtype):
+def _solver_constants(dtype):
+    """The structured solver's tolerances and starting point, so that both paths mean the same
+    thing by CONVERGED (imported late: solver imports this module on demand)."""
     from . import solver
 
     d = np.dtype(dtype)
-    return (solver._FREEZE_TOL[d], solver._CONVERGED_TOL[d], solver._S_UNCERTAINTY_TOL[d], solver._STEP_FRACTION)
+    if solver._CENTRED:
+        raise NotImplementedError("the fused kernel starts from Z = 1 (solver._CENTRED is False)")
+    return (solver._FREEZE_TOL[d], solver._CONVERGED_TOL[d], solver._S_UNCERTAINTY_TOL[d], solver._STEP_FRACTION,
+            solver._START[:2])
 
 
 # --------------------------------------------------------------------------------------------
@@ -231,7 +233,7 @@ def solve_lanes(load_rows, *, C, edges, soft, n_iter, s_max, dtype):
     Written as straight-line code over Python lists of lanes, so that it traces to elementwise
     operations only: the same source runs inside a Pallas kernel and under ``jit``.
     """
-    freeze, converged_tol, s_unc_tol, fraction = _tolerances(dtype)
+    freeze, converged_tol, s_unc_tol, fraction, (start_x, start_t) = _solver_constants(dtype)
     tiny = float(np.sqrt(np.finfo(dtype).tiny))
     huge = 1e64 if np.dtype(dtype) == np.float64 else 1e18
     phi = _phi(edges, soft)
@@ -240,11 +242,10 @@ def solve_lanes(load_rows, *, C, edges, soft, n_iter, s_max, dtype):
 
     def operators(rows):
         """The LP's operators on the data ``rows``. Called inside the loop body, so that a Pallas
-        kernel re-reads its inputs each iteration (from cache) instead of holding ~90 of them
-        in registers across the whole solve."""
+        kernel may re-read its ~90 inputs each iteration (from cache) rather than keep them live
+        across the whole solve (not A/B-measured)."""
         T, v, bound, rho, v_norm = _unpack(rows, C, soft)
         zeros = rho * 0.0
-
 
         def local(xc):  # Phi x_c: the 4 (or 3) local components of a contact's columns
             return [_dot([(phi[k][j], xc[k]) for k in range(K)]) for j in range(J)]
@@ -408,10 +409,10 @@ def solve_lanes(load_rows, *, C, edges, soft, n_iter, s_max, dtype):
     _, _, bound, rho, _ = _unpack(load_rows(), C, soft)
     zeros = rho * 0.0
     ones = zeros + 1.0
-    t0 = _START_T * bound
-    state0 = ([[ones * (_START_X / K) for _ in range(K)] for _ in range(C)],
+    t0 = start_t * bound
+    state0 = ([[ones * (start_x / K) for _ in range(K)] for _ in range(C)],
               [[ones for _ in range(K)] for _ in range(C)],
-              t0, ones, [ones * (1.0 - _START_X) for _ in range(C)], [ones for _ in range(C)],
+              t0, ones, [ones * (1.0 - start_x) for _ in range(C)], [ones for _ in range(C)],
               bound - t0, ones, [zeros for _ in range(6)])
     inf = zeros + np.inf
     best0 = (t0, inf, inf)

@@ -854,7 +854,7 @@ def _first_solve(points, normals, wrench, mu, fmax, edges, torsion, s_max, limit
         from . import fused
 
         with jax.enable_x64(True):
-            args, static, _, dt = _prepare(points, normals, wrench, mu, fmax, edges, torsion, s_max, None, dtype)
+            args, static, _, _ = _prepare(points, normals, wrench, mu, fmax, edges, torsion, s_max, None, dtype)
             out = fused.solve_fused(*args[:6], n_iter=N_ITERATIONS, s_max=s_max, **static)
         return tuple(np.asarray(o) for o in out[:3])
     sol = solve_safety_factor(points, normals, wrench, mu=mu, fmax=fmax, edges=edges, torsion=torsion, s_max=s_max,
