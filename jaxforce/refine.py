@@ -630,15 +630,21 @@ def optimize_hold_pose(
         omega = jnp.zeros((n, 3))
         opt_state = tx.init(omega)
         omegas, margins = [], []
+        reached_any = np.zeros(n, dtype=bool)
         for _ in range(steps + 1):
             s, g = step_fn(omega, *args)
             omegas.append(np.asarray(omega))
             margins.append(np.asarray(s))
+            # The pick below is each hold's first iterate at the goal: once every hold has one,
+            # later steps cannot change the result.
+            reached_any |= margins[-1] >= goal
+            if reached_any.all():
+                break
             updates, opt_state = tx.update(-g, opt_state)
             omega = optax.apply_updates(omega, updates)
             norm = jnp.linalg.norm(omega, axis=-1, keepdims=True)
             omega = omega * jnp.minimum(1.0, max_angle / jnp.maximum(norm, 1e-12))
-    omegas, margins = np.stack(omegas), np.stack(margins)  # (steps + 1, n, 3), (steps + 1, n)
+    omegas, margins = np.stack(omegas), np.stack(margins)  # (<= steps + 1, n, 3), (<= steps + 1, n)
     angles = np.linalg.norm(omegas, axis=-1)
     # the smallest rotation along the ascent that reaches the goal, else the best iterate
     reached = margins >= goal
