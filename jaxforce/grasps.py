@@ -531,8 +531,8 @@ def _grippers_collide_all(gripper, poses_a, widths_a, poses_b, widths_b, *, chun
 
 
 # Convex objects whose separating-axis test costs at most this many projections per box (a box
-# or board: 105) are tested in NumPy (overlap.py, ~3x faster than fcl called box by box from
-# Python); others by fcl.
+# or board: 105) are tested in NumPy (overlap.py; 4.5x faster than fcl called box by box from
+# Python on a board, measured); others by fcl.
 _VECTORIZED_MAX_COST = 512
 
 
@@ -548,6 +548,7 @@ class _ObjectCollision:
             polytope = ConvexPolytope(mesh)
             if polytope.cost <= _VECTORIZED_MAX_COST:
                 self._polytope = polytope
+                return
         bvh = fcl.BVHModel()
         bvh.beginModel(len(mesh.vertices), len(mesh.faces))
         bvh.addSubModel(np.asarray(mesh.vertices, dtype=float), np.asarray(mesh.faces, dtype=np.int32))
