@@ -36,15 +36,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .contacts import contact_generators, tangent_basis
+from . import solver
+from .contacts import tangent_basis
 
 __all__ = ["lane_features", "solve_lanes", "solve_fused"]
 
 def _solver_constants(dtype):
     """The structured solver's tolerances and starting point, so that both paths mean the same
-    thing by CONVERGED (imported late: solver imports this module on demand)."""
-    from . import solver
-
+    thing by CONVERGED."""
     d = np.dtype(dtype)
     if solver._CENTRED:
         raise NotImplementedError("the fused kernel starts from Z = 1 (solver._CENTRED is False)")
@@ -135,16 +134,8 @@ def lane_features(points, normals, wrench, mu, fmax, torsion, s_max, *, edges, s
                                 torsion.shape[:-1])
     points, normals = (jnp.broadcast_to(a, lead + (C, 3)) for a in (points, normals))
     mu, fmax, torsion = (jnp.broadcast_to(a, lead + (C,)) for a in (mu, fmax, torsion))
-    F = jnp.mean(fmax, axis=-1)
-    length = jnp.max(jnp.linalg.norm(points, axis=-1), axis=-1)
-    if soft:
-        length = jnp.maximum(length, jnp.max(torsion, axis=-1))
-    length = jnp.where(length > 0, length, 1.0)
-    row_scale = jnp.concatenate([jnp.broadcast_to((1.0 / F)[..., None], lead + (3,)),
-                                 jnp.broadcast_to((1.0 / (F * length))[..., None], lead + (3,))], axis=-1)
-    G = contact_generators(points, normals, mu, edges=edges, torsion=torsion if soft else None)
-    A = G * row_scale[..., None, None, :] * fmax[..., :, None, None]
-    cap = jnp.sum(jnp.max(jnp.linalg.norm(A, axis=-1), axis=-1), axis=-1)
+    _, _, F, length, rho, v, bound = solver._scaling(points, normals, wrench, mu, fmax, torsion, s_max, edges=edges,
+                                                     soft=soft)
 
     t1, t2 = tangent_basis(normals)
     share = (fmax / F[..., None])[..., None]  # (.., C, 1)
@@ -159,11 +150,7 @@ def lane_features(points, normals, wrench, mu, fmax, torsion, s_max, *, edges, s
         per_contact.append(share * torsion[..., None] * normals * inv_length)  # torque part only
     contact_rows = jnp.concatenate(per_contact, axis=-1)  # (.., C, 18 [+ 3])
 
-    w_hat = wrench * row_scale
-    batch = jnp.broadcast_shapes(lead, wrench.shape[:-1])
-    rho = jnp.maximum(jnp.linalg.norm(w_hat, axis=-1), cap / s_max)
-    v = w_hat / rho[..., None]
-    bound = jnp.minimum(s_max * rho, 2.0 * cap)
+    batch = rho.shape
     v_norm = jnp.linalg.norm(v, axis=-1)
     contact_rows = jnp.broadcast_to(contact_rows.reshape(lead + (-1,)), batch + (contact_rows.shape[-2] * contact_rows.shape[-1],))
     lp_rows = jnp.concatenate([jnp.broadcast_to(v, batch + (6,))] + [
@@ -538,13 +525,9 @@ def solve_fused(points, normals, wrench, mu, fmax, torsion, *, edges, soft, n_it
     if backend == "xla":  # host memory: NumPy slices, no dispatch per piece
         feats = np.asarray(feats)
         outs = [np.empty(n, dt) for dt in (feats.dtype, np.int32, feats.dtype, np.int32)]
-        for start in range(0, n, piece_lanes):
-            piece = feats[:, start:start + piece_lanes]
-            m = piece.shape[1]
-            if m < piece_lanes:  # pad by repeating the last LP: a padded lane converges like a real one
-                piece = np.concatenate([piece, np.repeat(piece[:, -1:], piece_lanes - m, axis=1)], axis=1)
-            for o, r in zip(outs, _solve_features_jit(jnp.asarray(piece), block=block, **kw)):
-                o[start:start + m] = np.asarray(r)[:m]
+        for idx, lanes in solver._padded_pieces(np.arange(n), piece_lanes):
+            for o, r in zip(outs, _solve_features_jit(jnp.asarray(feats[:, lanes]), block=block, **kw)):
+                o[idx] = np.asarray(r)[:len(idx)]
         return tuple(jnp.asarray(o.reshape(batch)) for o in outs)
     # device memory: pad once, then fixed-size dynamic slices (one compiled shape for all)
     total = -(-n // piece_lanes) * piece_lanes

@@ -217,6 +217,33 @@ def _to_leading(x, n_core):
     return jnp.transpose(x, tuple(range(n_core, x.ndim)) + tuple(range(n_core)))
 
 
+def _scaling(points, normals, wrench, mu, fmax, torsion, s_max, *, edges, soft):
+    """The LP's scaling (module docstring) for configuration arrays of one lead shape.
+
+    Returns ``A (.., C, K, 6)`` (the scaled generators: ``lam = fmax_c x``, rows divided by
+    ``row_scale (.., 6)``), the mean ``F`` and the ``length`` behind ``row_scale``, and per LP
+    ``rho``, ``v = w_hat / rho (.., 6)`` and the bound ``T`` on ``t = s rho``. Shared by this
+    kernel and :func:`jaxforce.fused.lane_features`, so that both solve the same scaled LP.
+    """
+    G = contact_generators(points, normals, mu, edges=edges, torsion=torsion if soft else None)  # (.., C, K, 6)
+    F = jnp.mean(fmax, axis=-1)
+    length = jnp.max(jnp.linalg.norm(points, axis=-1), axis=-1)
+    if soft:
+        length = jnp.maximum(length, jnp.max(torsion, axis=-1))
+    length = jnp.where(length > 0, length, 1.0)
+    ones3 = jnp.ones((3,), points.dtype)
+    row_scale = jnp.concatenate([ones3 / F[..., None], ones3 / (F * length)[..., None]], axis=-1)  # (.., 6)
+    A = G * row_scale[..., None, None, :] * fmax[..., :, None, None]  # (.., C, K, 6)
+    w_hat = wrench * row_scale
+    # |G' x|_2 <= cap for every feasible x, so t* <= cap: an upper bound on t above 2 cap never
+    # binds, and replacing it keeps every variable O(1).
+    cap = jnp.sum(jnp.max(jnp.linalg.norm(A, axis=-1), axis=-1), axis=-1)
+    rho = jnp.maximum(jnp.linalg.norm(w_hat, axis=-1), cap / s_max)
+    v = w_hat / rho[..., None]
+    T = jnp.minimum(s_max * rho, 2.0 * cap)
+    return A, row_scale, F, length, rho, v, T
+
+
 def _lp_kernel(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, n_iter):
     """Solve safety-factor LPs; the algorithm is written for one LP.
 
@@ -247,22 +274,8 @@ def _lp_kernel(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges
     mu = jnp.broadcast_to(mu, lead_cfg + (C,))
     fmax = jnp.broadcast_to(fmax, lead_cfg + (C,))
     torsion = jnp.broadcast_to(torsion, lead_cfg + (C,))
-    G = contact_generators(points, normals, mu, edges=edges, torsion=torsion if soft else None)  # (.., C, K, 6)
-    F = jnp.mean(fmax, axis=-1)
-    length = jnp.max(jnp.linalg.norm(points, axis=-1), axis=-1)
-    if soft:
-        length = jnp.maximum(length, jnp.max(torsion, axis=-1))
-    length = jnp.where(length > 0, length, 1.0)
-    ones3 = jnp.ones((3,), dtype)
-    row_scale = jnp.concatenate([ones3 / F[..., None], ones3 / (F * length)[..., None]], axis=-1)  # (.., 6)
-    A = G * row_scale[..., None, None, :] * fmax[..., :, None, None]  # (.., C, K, 6)
-    w_hat = wrench * row_scale
-    # |G' x|_2 <= cap for every feasible x, so t* <= cap: an upper bound on t above 2 cap never
-    # binds, and replacing it keeps every variable O(1).
-    cap = jnp.sum(jnp.max(jnp.linalg.norm(A, axis=-1), axis=-1), axis=-1)
-    rho = jnp.maximum(jnp.linalg.norm(w_hat, axis=-1), cap / s_max)
-    v = w_hat / rho[..., None]
-    T = jnp.minimum(s_max * rho, 2.0 * cap)
+    A, row_scale, _, _, rho, v, T = _scaling(points, normals, wrench, mu, fmax, torsion, s_max, edges=edges,
+                                             soft=soft)
     A = jnp.moveaxis(A, -1, -3)  # (.., 6, C, K)
     if m:
         Hs = H.reshape(H.shape[:-1] + (C, K)) * fmax[..., None, :, None]
@@ -498,6 +511,15 @@ CPU_FIRST_SEGMENT = 16
 _CORE_NDIM = (2, 2, 1, 1, 1, 1, 2, 1)
 
 
+def _padded_pieces(indices, size):
+    """``(idx, padded)`` for consecutive pieces of ``indices``: ``padded`` has exactly ``size``
+    entries, the piece followed by copies of its last index, so every piece has one shape (one
+    compilation) and a padded slot solves a real LP (no degenerate filler)."""
+    for start in range(0, len(indices), size):
+        idx = indices[start:start + size]
+        yield idx, np.concatenate([idx, np.full(size - len(idx), idx[-1])])
+
+
 def _solve_chunked(*args, edges, soft, n_iter):
     """:func:`_solve_batched` over the flattened batch in padded pieces of ``CPU_CHUNK_LPS`` LPs
     (CPU, concrete arrays only; elsewhere one call). Gathers run in NumPy: eager JAX indexing
@@ -528,14 +550,9 @@ def _solve_chunked(*args, edges, soft, n_iter):
             sub.append(a[tuple(m if d > 1 else np.zeros_like(m) for m, d in zip(multi, lead))])
         return [np.asarray(o) for o in _solve_batched(*sub, args[8], edges=edges, soft=soft, n_iter=budget)]
 
-    def pieces(indices):
-        for start in range(0, len(indices), CPU_CHUNK_LPS):
-            idx = indices[start:start + CPU_CHUNK_LPS]
-            yield idx, np.concatenate([idx, np.full(CPU_CHUNK_LPS - len(idx), idx[-1])])  # pad: repeat the last
-
     first = min(n_iter, CPU_FIRST_SEGMENT)
     outs = None
-    for idx, flat in pieces(np.arange(n_lps)):
+    for idx, flat in _padded_pieces(np.arange(n_lps), CPU_CHUNK_LPS):
         res = solve(flat, first)
         if outs is None:
             outs = [np.empty((n_lps,) + r.shape[1:], r.dtype) for r in res]
@@ -543,7 +560,7 @@ def _solve_chunked(*args, edges, soft, n_iter):
             o[idx] = r[:len(idx)]
     if first < n_iter:
         residual = outs[2]
-        for idx, flat in pieces(np.flatnonzero(~(residual < _FREEZE_TOL[host[0].dtype]))):
+        for idx, flat in _padded_pieces(np.flatnonzero(~(residual < _FREEZE_TOL[host[0].dtype])), CPU_CHUNK_LPS):
             for o, r in zip(outs, solve(flat, n_iter)):
                 o[idx] = r[:len(idx)]
     return tuple(jnp.asarray(o.reshape(shape + o.shape[1:])) for o in outs)
