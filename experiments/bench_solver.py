@@ -217,8 +217,9 @@ def jax_inputs(P, idx=slice(None)):
         mu=P["mu"][idx], fmax=P["fmax"][idx], torsion=P["torsion"][idx], edges=EDGES, s_max=S_MAX)
 
 
-def time_best(fn, repeats):
-    fn()  # compile / warm up
+def time_best(fn, repeats, warm_up=True):
+    if warm_up:
+        fn()  # compile / warm up
     best = np.inf
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -341,8 +342,8 @@ def main(argv=None):
                                     converged_share=float(np.mean(st_f == 0)), err=err_f,
                                     ops_per_iteration=fused_ops_per_iteration(dt))
             for b in args.fused_batch or batches:
-                t = time_best(lambda: fused_solve(P, slice(0, b), dt), repeats)
-                its = float(np.mean(fused_solve(P, slice(0, b), dt)[2]))
+                its = float(np.mean(fused_solve(P, slice(0, b), dt)[2]))  # also the warm-up
+                t = time_best(lambda: fused_solve(P, slice(0, b), dt), repeats, warm_up=False)
                 rows.append(dict(method=f"fused {name} (<= {solver.N_ITERATIONS} it)", batch=b, lps=b / t, err=err_f,
                                  mean_iterations=its, ops_per_lp=its * fused_info[name]["ops_per_iteration"]))
     if not args.no_fused and "float32" in args.fused_dtypes:
