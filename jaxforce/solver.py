@@ -53,6 +53,7 @@ __all__ = [
     "SafetyFactorSolution",
     "Status",
     "certified_safety_factor",
+    "dual_bound",
     "safety_factor",
     "safety_factor_mixed",
     "sharded_map",
@@ -861,9 +862,11 @@ def _default_method():
     return method
 
 
-def _first_solve(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, dtype, method):
-    """``(s, status, residual)`` as NumPy, by ``method``. LPs with limits (H rows) always take
-    the structured kernel: the fused one has no H rows."""
+def _first_solve(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, dtype, method, want_dual=False):
+    """``(s, status, residual, dual)`` as NumPy, by ``method``; ``dual`` is the equality rows'
+    multipliers ``y (..., 6)`` where ``want_dual`` and the kernel provides them (the structured
+    one), else ``None``. LPs with limits (H rows) always take the structured kernel: the fused
+    one has no H rows."""
     method = _default_method() if method is None else method
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS} or None; got {method!r}")
@@ -873,14 +876,15 @@ def _first_solve(points, normals, wrench, mu, fmax, edges, torsion, s_max, limit
         with jax.enable_x64(True):
             args, static, _, _ = _prepare(points, normals, wrench, mu, fmax, edges, torsion, s_max, None, dtype)
             out = fused.solve_fused(*args[:6], n_iter=N_ITERATIONS, s_max=s_max, **static)
-        return tuple(np.asarray(o) for o in out[:3])
+        return tuple(np.asarray(o) for o in out[:3]) + (None,)
     sol = solve_safety_factor(points, normals, wrench, mu=mu, fmax=fmax, edges=edges, torsion=torsion, s_max=s_max,
                               limits=limits, dtype=dtype)
-    return np.asarray(sol.s), np.asarray(sol.status), np.asarray(sol.residual)
+    dual = np.asarray(sol.dual) if want_dual else None
+    return np.asarray(sol.s), np.asarray(sol.status), np.asarray(sol.residual), dual
 
 
 def certified_safety_factor(points, normals, wrench, *, mu, fmax, edges=8, torsion=0.0, s_max=10.0, limits=None,
-                            dtype=None, method=None):
+                            dtype=None, method=None, return_dual=False):
     """Safety factors ``s* (...,)`` whose every value comes from a CONVERGED solve.
 
     Arguments as :func:`safety_factor` (host arrays; not traceable, not differentiable). Every LP
@@ -888,16 +892,52 @@ def certified_safety_factor(points, normals, wrench, *, mu, fmax, edges=8, torsi
     with three times the iterations, and any still not CONVERGED by HiGHS. The stability
     functions use this, so that no decision rests on an inaccurate solve. ``method`` picks the
     first solve's kernel (:data:`METHODS`; default ``$JAXFORCE_SOLVER`` or ``"structured"``).
-    Returns float64 NumPy.
+    Returns float64 NumPy; with ``return_dual`` also ``y (..., 6)``, the first solve's multipliers
+    of the equality rows, for :func:`dual_bound` (NaN where there are none: LPs solved again,
+    and every LP of the fused kernel). Any ``y`` gives a valid bound; this one is near-optimal.
     """
-    s, status, _ = _first_solve(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, dtype, method)
+    s, status, _, dual = _first_solve(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, dtype, method,
+                                      want_dual=return_dual)
     s = np.array(s, dtype=np.float64)  # a writable copy
     idx = np.flatnonzero(status.ravel() != Status.CONVERGED)
     if idx.size:
         flat = s.reshape(-1)
         flat[idx] = _resolve_float64(idx, s.shape, points, normals, wrench, mu, fmax, edges, torsion, s_max, limits)
         s = flat.reshape(s.shape)
-    return s
+    if not return_dual:
+        return s
+    y = np.full(s.shape + (6,), np.nan) if dual is None else np.array(dual, dtype=np.float64)
+    y.reshape(-1, 6)[idx] = np.nan
+    return s, y
+
+
+def dual_bound(points, normals, wrench, y, *, mu, fmax, edges=8, torsion=0.0):
+    """Upper bounds on ``s*`` by weak duality, from any dual vectors ``y (..., 6)``.
+
+    For ``G lam + s w = 0`` with ``lam >= 0`` and per-contact budgets ``sum_k lam_ck <= fmax_c``,
+    ``s (-w . y) = sum lam_ck (g_ck . y) <= sum_c fmax_c max(0, max_k g_ck . y)``, the support of
+    the grasp's wrench set in direction ``y``. So ``s* <= support(y) / (-w . y)`` wherever
+    ``-w . y > 0``, for every ``y``: no optimality or feasibility of ``y`` is needed, and ``H``
+    rows only shrink the feasible set, so the bound holds with limits too. One LP's optimal ``y``
+    is its grasp's weakest direction, and it bounds the grasp's other loads as well (the
+    stability stages use this to skip LPs whose load certainly fails).
+
+    Arguments as :func:`solve_safety_factor` (broadcasting leading axes; ``torsion`` ``0.0`` or
+    ``None``: point contacts). Returns float64 NumPy ``(...,)``, ``inf`` where ``-w . y <= 0`` or
+    ``y`` is not finite. Computed in float64: its rounding (~1e-15 relative) is far below the
+    margins the callers demand.
+    """
+    points, normals, wrench, y = (np.asarray(a, dtype=np.float64) for a in (points, normals, wrench, y))
+    mu = np.asarray(mu, dtype=np.float64)
+    fmax = np.asarray(fmax, dtype=np.float64)
+    gamma = None if _is_point_contact(torsion) else np.asarray(torsion, dtype=np.float64)
+    G = contact_generators(points, normals, mu, edges=edges, torsion=gamma)  # (..., C, K, 6)
+    reach = np.max(np.einsum("...ckj,...j->...ck", G, y), axis=-1)  # (..., C)
+    support = np.sum(np.broadcast_to(fmax, reach.shape) * np.maximum(reach, 0.0), axis=-1)
+    push = -np.einsum("...j,...j->...", wrench, y)
+    finite = np.all(np.isfinite(y), axis=-1) & (push > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(finite, support / np.where(finite, push, 1.0), np.inf)
 
 
 def safety_factor_mixed(points, normals, wrench, *, mu, fmax, edges=8, torsion=0.0, s_max=10.0, limits=None,
@@ -915,8 +955,8 @@ def safety_factor_mixed(points, normals, wrench, *, mu, fmax, edges=8, torsion=0
     """
     if not (np.isfinite(band) and band >= 0):
         raise ValueError(f"band must be finite and >= 0; got {band!r}")
-    s, status, residual = _first_solve(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, np.float32,
-                                       method)
+    s, status, residual, _ = _first_solve(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits,
+                                          np.float32, method)
     s = np.array(s, dtype=np.float64)  # a writable copy
     uncertain = ~(residual <= MIXED_RESIDUAL) | (status != Status.CONVERGED)
     uncertain |= np.abs(s - 1.0) <= band

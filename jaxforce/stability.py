@@ -54,17 +54,24 @@ def _rotations_per_config(rotation_world_object, n_configs):
     return R
 
 
+def _lp_mu(contacts: ContactSet, pyramid, edges):
+    """The friction coefficients of the LP's pyramid (inner: the contacts' own; outer: widened)."""
+    return contacts.mu if pyramid == "inner" else outer_pyramid_mu(contacts.mu, edges)
+
+
 def _solve_chunked(contacts: ContactSet, com, rows, loads_of, *, edges, s_max, pyramid, chunk_lps, progress, dtype,
-                   label):
+                   label, want_dual=False):
     """Safety factors ``(n_rows, n_loads)``: row ``k`` is configuration ``rows[k]`` against the
     loads ``loads_of(ks)[j]`` (``loads_of`` maps row positions ``ks`` to ``(len(ks), n_loads, 6)``
     loads). Rows go through the solver in fixed-size chunks, so memory stays bounded (neither the
     loads nor the rows' contact data exist for all rows at once) and every chunk reuses one
-    compiled solver."""
+    compiled solver. With ``want_dual`` also the LPs' dual vectors ``(n_rows, n_loads, 6)``
+    (float32: any ``y`` is a valid certificate, see :func:`solver.dual_bound`; NaN where the
+    solver kept none)."""
     rows = np.asarray(rows)
     n_rows = len(rows)
     n_loads = loads_of(np.zeros(1, dtype=int)).shape[1]
-    mu = contacts.mu if pyramid == "inner" else outer_pyramid_mu(contacts.mu, edges)
+    mu = _lp_mu(contacts, pyramid, edges)
     per_chunk = max(1, min(n_rows, chunk_lps // max(n_loads, 1)))
     n_chunks = math.ceil(n_rows / per_chunk)
     total = n_rows * n_loads
@@ -76,6 +83,7 @@ def _solve_chunked(contacts: ContactSet, com, rows, loads_of, *, edges, s_max, p
         bar = tqdm(total=total, desc=label, unit="LP", unit_scale=True, leave=False)
     points = contacts.points - np.asarray(com, dtype=float)
     out = np.empty((n_rows, n_loads))
+    duals = np.empty((n_rows, n_loads, 6), dtype=np.float32) if want_dual else None
     for k in range(n_chunks):
         lo, hi = k * per_chunk, min((k + 1) * per_chunk, n_rows)
         # Pad the last chunk by repeating its final row: every call has one shape.
@@ -94,13 +102,42 @@ def _solve_chunked(contacts: ContactSet, com, rows, loads_of, *, edges, s_max, p
             s_max=s_max,
             limits=limits,
             dtype=dtype,
+            return_dual=want_dual,
         )
+        if want_dual:
+            s, y = s
+            duals[lo:hi] = y[: hi - lo]
         out[lo:hi] = np.asarray(s)[: hi - lo]
         if bar is not None:
             bar.update((hi - lo) * n_loads)
     if bar is not None:
         bar.close()
-    return out
+    return (out, duals) if want_dual else out
+
+
+# Rows per dual-bound chunk: a row's generators are C x K x 6 doubles (2 kB for 4 soft contacts).
+BOUND_CHUNK_ROWS = 8192
+# A load whose dual bound lies below this certainly fails (s* < 1) and needs no LP. The gap to 1
+# covers the bound's float64 rounding (~1e-15 relative) many times over.
+CERTAIN_FAILURE = 1.0 - 1e-9
+
+
+def _bound_chunked(contacts: ContactSet, com, rows, duals, loads_of, *, edges, pyramid):
+    """Weak-duality upper bounds ``(n_rows, n_loads)`` on the safety factors of
+    :func:`_solve_chunked`'s LPs (same ``rows`` and ``loads_of``), from one dual vector per row
+    (``duals (n_rows, 6)``, e.g. the optimal dual of another load on the same configuration)."""
+    rows = np.asarray(rows)
+    mu = _lp_mu(contacts, pyramid, edges)
+    points = contacts.points - np.asarray(com, dtype=float)
+    parts = []
+    for lo in range(0, len(rows), BOUND_CHUNK_ROWS):
+        ks = np.arange(lo, min(lo + BOUND_CHUNK_ROWS, len(rows)))
+        idx = rows[ks]
+        torsion = None if contacts.torsion is None else contacts.torsion[idx][:, None]
+        parts.append(solver.dual_bound(points[idx][:, None], contacts.normals[idx][:, None], loads_of(ks),
+                                       duals[ks][:, None], mu=mu[idx][:, None], fmax=contacts.fmax[idx][:, None],
+                                       edges=edges, torsion=torsion))
+    return np.concatenate(parts) if parts else np.zeros((0, 0))
 
 
 def configuration_margins(
@@ -138,9 +175,12 @@ def configuration_margins(
       dtype: solver precision; ``None`` is float64.
       screen: solve in stages (gravity, then each operation's nominal force, then its cone
         primitives) and skip the loads of a configuration-operation pair once one has failed.
-        ``stable`` is unchanged and ``margin`` is exact wherever it is >= 1; below 1 it is the
-        smallest safety factor among the loads solved, so an upper bound of the exact margin
-        that is itself below 1. ``False`` solves every load (exact margins everywhere).
+        Before each stage the previous stage's dual vectors bound the new loads from above
+        (:func:`solver.dual_bound`); a load whose bound is below 1 certainly fails, takes no LP,
+        and its bound stands in for its safety factor. ``stable`` is unchanged and ``margin`` is
+        exact wherever it is >= 1; below 1 it is the smallest safety factor or bound among the
+        loads examined, so an upper bound of the exact margin that is itself below 1. ``False``
+        solves every load (exact margins everywhere).
 
     Returns:
       :class:`StabilityResult` with ``margin`` and ``stable`` of shape ``(n_ops, n_configs)``.
@@ -165,18 +205,39 @@ def configuration_margins(
         return StabilityResult(margin=margin, stable=margin >= 1.0, gravity_margin=gravity)
 
     show = progress if progress is not None else n_configs * (1 + n_ops * n_forces) >= PROGRESS_THRESHOLD_LPS
+    bounds = functools.partial(_bound_chunked, contacts, obj.com, edges=edges, pyramid=pyramid)
     # Stage 1: gravity alone, every configuration. One that cannot hold its own object fails
-    # every operation.
-    gravity = solve(everyone, lambda k: w_g[k, None], progress=show, label="stability: gravity")[:, 0]
+    # every operation. Its dual vector is the grasp's weakest direction under gravity.
+    gravity, y_gravity = solve(everyone, lambda k: w_g[k, None], progress=show, label="stability: gravity",
+                               want_dual=True)
+    gravity, y_gravity = gravity[:, 0], y_gravity[:, 0]
     margin = np.repeat(gravity[:, None], n_ops, axis=1)  # (n_configs, n_ops)
-    # Stage 2: gravity plus each nominal force, for the configurations that hold gravity.
+    # Stage 2: gravity plus each nominal force, for the configurations that hold gravity. The
+    # gravity LP's dual bounds these loads first (weak duality, solver.dual_bound): a pair whose
+    # bound is below 1 certainly fails and takes no LP. On the default task this settles 96% of
+    # the failing pairs (experiments/solver_notes.md).
     alive = np.flatnonzero(gravity >= 1.0)
+    pair_cfg, pair_op, y_nominal = np.zeros(0, int), np.zeros(0, int), np.zeros((0, 6))
     if alive.size:
-        nominal = solve(alive, lambda k: w_g[alive[k], None] + w_ops[None, :, 0], progress=show,
-                        label="stability: nominal forces")
-        margin[alive] = np.minimum(margin[alive], nominal)
-    # Stage 3: the cone primitives, for the (configuration, operation) pairs still stable.
-    cfg, op = np.nonzero(margin >= 1.0)
+        bound = bounds(alive, y_gravity[alive], lambda k: w_g[alive[k], None] + w_ops[None, :, 0])
+        certain = bound < CERTAIN_FAILURE  # (n_alive, n_ops)
+        margin[alive] = np.where(certain, np.minimum(margin[alive], bound), margin[alive])
+        a, pair_op = np.nonzero(~certain)
+        pair_cfg = alive[a]
+    if pair_cfg.size:
+        nominal, y_nominal = solve(pair_cfg, lambda k: w_g[pair_cfg[k], None] + w_ops[pair_op[k], None, 0],
+                                   progress=show, label="stability: nominal forces", want_dual=True)
+        margin[pair_cfg, pair_op] = np.minimum(margin[pair_cfg, pair_op], nominal[:, 0])
+        y_nominal = y_nominal[:, 0]
+    # Stage 3: the cone primitives, for the pairs still stable, screened first by the nominal
+    # LP's dual (the primitives lie around the nominal force).
+    keep = margin[pair_cfg, pair_op] >= 1.0
+    cfg, op = pair_cfg[keep], pair_op[keep]
+    if n_forces > 1 and cfg.size:
+        bound = bounds(cfg, y_nominal[keep], lambda k: w_g[cfg[k], None] + w_ops[op[k], 1:]).min(axis=1)
+        certain = bound < CERTAIN_FAILURE
+        margin[cfg[certain], op[certain]] = bound[certain]  # below 1, so below the pair's margin so far
+        cfg, op = cfg[~certain], op[~certain]
     if n_forces > 1 and cfg.size:
         primitive = solve(cfg, lambda k: w_g[cfg[k], None] + w_ops[op[k], 1:], progress=show,
                           label=f"stability: {n_forces - 1} cone primitives")

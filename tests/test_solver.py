@@ -421,6 +421,35 @@ def test_mixed_precision_decisions_equal_float64(reference_sets):
         solver.safety_factor_mixed(P["points"][:2], P["normals"][:2], P["wrench"][:2], mu=0.5, fmax=1.0, band=-1)
 
 
+def test_dual_bound_bounds_highs_from_any_y_and_is_tight_at_the_optimal_dual(reference_sets):
+    """Weak duality: support(y) / (-w . y) >= s* for every y (random ones, and the solver's own
+    duals), equal to s* at the optimal dual where s* < s_max; with H rows too (they only shrink
+    the feasible set)."""
+    rng = np.random.default_rng(5)
+    n_tight = 0
+    for P, ref in reference_sets:
+        kw = dict(mu=P["mu"], fmax=P["fmax"], edges=P["edges"], torsion=P["torsion"])
+        for y in rng.normal(size=(3,) + P["wrench"].shape):
+            bound = solver.dual_bound(P["points"], P["normals"], P["wrench"], y, **kw)
+            assert np.all(bound >= ref * (1 - 1e-9) - 1e-12)
+        s, y_opt = solver.certified_safety_factor(P["points"], P["normals"], P["wrench"], s_max=S_MAX,
+                                                  limits=P["limits"], return_dual=True, **kw)
+        bound = solver.dual_bound(P["points"], P["normals"], P["wrench"], y_opt, **kw)
+        assert np.all(bound >= ref * (1 - 1e-9) - 1e-12)
+        if P["limits"] is None:
+            inner = (ref > 1e-3) & (ref < 0.99 * S_MAX) & np.all(np.isfinite(y_opt), axis=-1)
+            assert np.all(np.abs(bound[inner] - ref[inner]) <= 1e-6 * ref[inner])
+            n_tight += inner.sum()
+    assert n_tight > 100  # 161 of the 700 LPs without H rows have 1e-3 < s* < 0.99 s_max
+    # no certificate from a y the load does not push against, nor from a non-finite one
+    P, _ = reference_sets[0]
+    one = {k: P[k][:1] for k in ("points", "normals", "mu", "fmax", "torsion")}
+    w = P["wrench"][:1]
+    for y in (w, np.zeros_like(w), np.full_like(w, np.nan)):
+        assert solver.dual_bound(one["points"], one["normals"], w, y, mu=one["mu"], fmax=one["fmax"],
+                                 torsion=one["torsion"])[0] == np.inf
+
+
 # Central finite differences against the envelope-theorem gradient (float64).
 GRAD_REL_TOL = 1e-4
 

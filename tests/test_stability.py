@@ -75,6 +75,36 @@ def test_screened_margins_decide_like_highs(scene, model):
     assert np.any(result.margin[~stable] > expected[~stable] + 1e-3)  # some loads were skipped
 
 
+def test_dual_certificates_skip_lps_and_change_no_decision(scene, monkeypatch):
+    """The screen's dual bounds settle failing loads without an LP: fewer LPs than screening by
+    solving alone, the same stable mask and the same margins >= 1 as solving every load."""
+    from jaxforce import stability
+
+    board, contacts, ops, R = scene
+    full = configuration_margins(contacts, ops, board, R, model="conic", edges=EDGES, screen=False)
+    solved = []
+    real = stability.solver.certified_safety_factor
+
+    def counting(points, normals, wrench, **kw):
+        solved.append(np.broadcast_shapes(np.shape(points)[:-2], np.shape(wrench)[:-1]))
+        return real(points, normals, wrench, **kw)
+
+    monkeypatch.setattr(stability.solver, "certified_safety_factor", counting)
+    monkeypatch.setattr(stability, "CERTAIN_FAILURE", -np.inf)  # no bound certifies anything
+    without = configuration_margins(contacts, ops, board, R, model="conic", edges=EDGES)
+    n_without = sum(int(np.prod(s)) for s in solved)
+    monkeypatch.setattr(stability, "CERTAIN_FAILURE", 1.0 - 1e-9)
+    solved.clear()
+    screened = configuration_margins(contacts, ops, board, R, model="conic", edges=EDGES)
+    n_with = sum(int(np.prod(s)) for s in solved)
+    assert n_with < n_without
+    for result in (without, screened):
+        assert np.array_equal(result.stable, full.stable)
+        np.testing.assert_array_equal(result.margin[full.stable], full.margin[full.stable])
+        assert np.all(result.margin[~full.stable] >= full.margin[~full.stable] - 1e-9)
+        assert np.all(result.margin[~full.stable] < 1.0)
+
+
 def test_conic_stable_implies_ideal_stable_and_chunking_is_invisible(scene):
     board, contacts, ops, R = scene
     ideal = configuration_margins(contacts, ops, board, R, model="ideal")
