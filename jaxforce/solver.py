@@ -44,7 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .contacts import contact_generators, generators_per_contact
+from .contacts import contact_generators, generators_per_contact, tangent_basis
 
 __all__ = [
     "METHODS",
@@ -928,11 +928,20 @@ def dual_bound(points, normals, wrench, y, *, mu, fmax, edges=8, torsion=0.0):
     margins the callers demand.
     """
     points, normals, wrench, y = (np.asarray(a, dtype=np.float64) for a in (points, normals, wrench, y))
-    mu = np.asarray(mu, dtype=np.float64)
-    fmax = np.asarray(fmax, dtype=np.float64)
-    gamma = None if _is_point_contact(torsion) else np.asarray(torsion, dtype=np.float64)
-    G = contact_generators(points, normals, mu, edges=edges, torsion=gamma)  # (..., C, K, 6)
-    reach = np.max(np.einsum("...ckj,...j->...ck", G, y), axis=-1)  # (..., C)
+    mu, fmax = np.asarray(mu, dtype=np.float64), np.asarray(fmax, dtype=np.float64)
+    # Without forming the generators: [d; p x d] . y = d . z with z = y_f + y_tau x p, and
+    # d_l = n + mu (cos_l t1 + sin_l t2), so max_l d_l . z = n . z + mu max_l (cos_l t1.z + sin_l t2.z);
+    # the torsion columns [n; p x n +- gamma n] reach n . z + gamma |n . y_tau|.
+    t1, t2 = tangent_basis(normals)
+    y_f, y_tau = y[..., None, :3], y[..., None, 3:]
+    z = y_f + np.cross(y_tau, points)  # (..., C, 3)
+    along, a, b = (np.sum(e * z, axis=-1) for e in (normals, t1, t2))
+    angles = 2.0 * np.pi * np.arange(edges) / edges
+    sideways = np.max(np.cos(angles) * a[..., None] + np.sin(angles) * b[..., None], axis=-1)
+    reach = along + mu * sideways  # (..., C)
+    if not _is_point_contact(torsion):
+        twist = np.abs(np.sum(normals * y_tau, axis=-1))
+        reach = np.maximum(reach, along + np.asarray(torsion, dtype=np.float64) * twist)
     support = np.sum(np.broadcast_to(fmax, reach.shape) * np.maximum(reach, 0.0), axis=-1)
     push = -np.einsum("...j,...j->...", wrench, y)
     finite = np.all(np.isfinite(y), axis=-1) & (push > 0)
