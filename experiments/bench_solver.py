@@ -245,7 +245,7 @@ def fused_solve(P, idx, dtype):
     args, kw = jax_inputs(P, idx)
     with jax.enable_x64(True):
         prepared, static, _, _ = solver._prepare(*args, kw["mu"], kw["fmax"], EDGES, kw["torsion"], S_MAX, None, dtype)
-        s, status, _, iterations = fused.solve_fused(*prepared[:6], n_iter=solver.N_ITERATIONS, s_max=S_MAX, **static)
+        s, status, _, iterations, _ = fused.solve_fused(*prepared[:6], n_iter=solver.N_ITERATIONS, s_max=S_MAX, **static)
     return np.asarray(s), np.asarray(status), np.asarray(iterations)
 
 

@@ -214,8 +214,10 @@ def _cholesky_solve(L, inv_diag, b):
 def solve_lanes(load_rows, *, C, edges, soft, n_iter, s_max, dtype):
     """Solve one LP per lane. ``load_rows()`` returns the :func:`lane_features` rows as a list of
     ``(lanes,)`` arrays (JAX arrays, or values loaded from a Pallas block). Returns lanes
-    ``(s, status, residual, iterations)``; all lanes of one call iterate together (until every
-    one is frozen, or ``n_iter``), so ``iterations`` is the call's count on every lane.
+    ``(s, status, residual, iterations, y)`` (``y``: the 6 lanes of the scaled LP's last equality
+    multipliers, a dual direction for :func:`jaxforce.solver.dual_bound` once unscaled); all
+    lanes of one call iterate together (until every one is frozen, or ``n_iter``), so
+    ``iterations`` is the call's count on every lane.
 
     Written as straight-line code over Python lists of lanes, so that it traces to elementwise
     operations only: the same source runs inside a Pallas kernel and under ``jit``.
@@ -429,7 +431,7 @@ def solve_lanes(load_rows, *, C, edges, soft, n_iter, s_max, dtype):
     s = jnp.clip(t / rho, 0.0, s_max)
     residual = jnp.where(err < np.inf, err, np.inf)
     iterations = (zeros + n_done).astype(jnp.int32)  # of the lanes' block (they stop together)
-    return s, status, residual, iterations
+    return s, status, residual, iterations, list(state[8])
 
 
 # --------------------------------------------------------------------------------------------
@@ -454,11 +456,13 @@ def _pallas_solve(feats, *, C, edges, soft, n_iter, s_max, block, num_warps, int
     F, n = feats.shape
     dtype = feats.dtype
 
-    def kernel(f_ref, s_ref, status_ref, res_ref, it_ref):
-        out = solve_lanes(lambda: [f_ref[j, :] for j in range(F)], C=C, edges=edges, soft=soft, n_iter=n_iter,
-                          s_max=s_max, dtype=dtype)
+    def kernel(f_ref, s_ref, status_ref, res_ref, it_ref, y_ref):
+        *out, y = solve_lanes(lambda: [f_ref[j, :] for j in range(F)], C=C, edges=edges, soft=soft, n_iter=n_iter,
+                              s_max=s_max, dtype=dtype)
         for ref, value in zip((s_ref, status_ref, res_ref, it_ref), out):
             ref[...] = value
+        for j in range(6):
+            y_ref[j, :] = y[j]
 
     params = {}
     if not interpret:
@@ -469,10 +473,11 @@ def _pallas_solve(feats, *, C, edges, soft, n_iter, s_max, block, num_warps, int
     return pl.pallas_call(
         kernel,
         out_shape=(jax.ShapeDtypeStruct((n,), dtype), jax.ShapeDtypeStruct((n,), jnp.int32),
-                   jax.ShapeDtypeStruct((n,), dtype), jax.ShapeDtypeStruct((n,), jnp.int32)),
+                   jax.ShapeDtypeStruct((n,), dtype), jax.ShapeDtypeStruct((n,), jnp.int32),
+                   jax.ShapeDtypeStruct((6, n), dtype)),
         grid=(n // block,),
         in_specs=[pl.BlockSpec((F, block), lambda i: (0, i))],
-        out_specs=(lane,) * 4,
+        out_specs=(lane,) * 4 + (pl.BlockSpec((6, block), lambda i: (0, i)),),
         interpret=interpret,
         **params,
     )(feats)
@@ -488,7 +493,9 @@ def _features_jit(points, normals, wrench, mu, fmax, torsion, *, edges, soft, s_
 def _solve_features_jit(feats, *, C, edges, soft, n_iter, s_max, backend, block, num_warps):
     if backend == "xla":
         rows = list(feats)
-        out = solve_lanes(lambda: rows, C=C, edges=edges, soft=soft, n_iter=n_iter, s_max=s_max, dtype=feats.dtype)
+        *out, y = solve_lanes(lambda: rows, C=C, edges=edges, soft=soft, n_iter=n_iter, s_max=s_max,
+                              dtype=feats.dtype)
+        out = (*out, jnp.stack(y))
     else:
         out = _pallas_solve(feats, C=C, edges=edges, soft=soft, n_iter=n_iter, s_max=s_max, block=block,
                             num_warps=num_warps, interpret=backend == "interpret")
@@ -497,7 +504,9 @@ def _solve_features_jit(feats, *, C, edges, soft, n_iter, s_max, backend, block,
 
 def solve_fused(points, normals, wrench, mu, fmax, torsion, *, edges, soft, n_iter, s_max, backend=None,
                 block=BLOCK_LANES, num_warps=NUM_WARPS, piece_lanes=None):
-    """``(s, status, residual, iterations)`` of the LPs, each with the broadcast batch shape.
+    """``(s, status, residual, iterations, y)`` of the LPs: ``y`` with shape ``batch + (6,)`` (the
+    equality multipliers in the scaled LP's rows, see :func:`dual_in_original_rows`), the others
+    with the broadcast batch shape.
 
     Arguments as the solver's kernel (prepared by :func:`jaxforce.solver._prepare`; no ``H``
     rows). ``backend``: ``"pallas"`` (the Triton kernel; GPUs), ``"xla"`` (``jit`` over lanes),
@@ -524,18 +533,29 @@ def solve_fused(points, normals, wrench, mu, fmax, torsion, *, edges, soft, n_it
     n = feats.shape[1]
     if backend == "xla":  # host memory: NumPy slices, no dispatch per piece
         feats = np.asarray(feats)
-        outs = [np.empty(n, dt) for dt in (feats.dtype, np.int32, feats.dtype, np.int32)]
+        outs = [np.empty(n, dt) for dt in (feats.dtype, np.int32, feats.dtype, np.int32)] + [
+            np.empty((6, n), feats.dtype)]
         for idx, lanes in solver._padded_pieces(np.arange(n), piece_lanes):
             for o, r in zip(outs, _solve_features_jit(jnp.asarray(feats[:, lanes]), block=block, **kw)):
-                o[idx] = np.asarray(r)[:len(idx)]
-        return tuple(jnp.asarray(o.reshape(batch)) for o in outs)
+                o[..., idx] = np.asarray(r)[..., :len(idx)]
+        *outs, y = outs
+        return tuple(jnp.asarray(o.reshape(batch)) for o in outs) + (jnp.asarray(y.T.reshape(batch + (6,))),)
     # device memory: pad once, then fixed-size dynamic slices (one compiled shape for all)
     total = -(-n // piece_lanes) * piece_lanes
     if total != n:
         feats = jnp.concatenate([feats, jnp.broadcast_to(feats[:, -1:], (feats.shape[0], total - n))], axis=1)
     pieces = [_solve_features_jit(_lane_slice(feats, jnp.int32(start), piece_lanes), block=block, **kw)
               for start in range(0, total, piece_lanes)]
-    return tuple(jnp.concatenate(parts)[:n].reshape(batch) for parts in zip(*pieces))
+    *outs, y = (jnp.concatenate(parts, axis=-1)[..., :n] for parts in zip(*pieces))
+    return tuple(o.reshape(batch) for o in outs) + (y.T.reshape(batch + (6,)),)
+
+
+def dual_in_original_rows(y, points, normals, wrench, mu, fmax, torsion, s_max, *, edges, soft):
+    """The fused kernel's ``y`` (scaled rows) in the original rows' units, as the structured
+    solver reports its dual: ``y * row_scale / rho`` (:func:`jaxforce.solver._scaling`)."""
+    _, row_scale, _, _, rho, _, _ = solver._scaling(points, normals, wrench, mu, fmax, torsion, s_max, edges=edges,
+                                                    soft=soft)
+    return y * row_scale / rho[..., None]
 
 
 @functools.partial(jax.jit, static_argnames=("size",))

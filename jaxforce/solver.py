@@ -864,8 +864,7 @@ def _default_method():
 
 def _first_solve(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, dtype, method, want_dual=False):
     """``(s, status, residual, dual)`` as NumPy, by ``method``; ``dual`` is the equality rows'
-    multipliers ``y (..., 6)`` where ``want_dual`` and the kernel provides them (the structured
-    one), else ``None``. LPs with limits (H rows) always take the structured kernel: the fused
+    multipliers ``y (..., 6)`` where ``want_dual``, else ``None``. LPs with limits (H rows) always take the structured kernel: the fused
     one has no H rows."""
     method = _default_method() if method is None else method
     if method not in METHODS:
@@ -876,7 +875,8 @@ def _first_solve(points, normals, wrench, mu, fmax, edges, torsion, s_max, limit
         with jax.enable_x64(True):
             args, static, _, _ = _prepare(points, normals, wrench, mu, fmax, edges, torsion, s_max, None, dtype)
             out = fused.solve_fused(*args[:6], n_iter=N_ITERATIONS, s_max=s_max, **static)
-        return tuple(np.asarray(o) for o in out[:3]) + (None,)
+            dual = fused.dual_in_original_rows(out[4], *args[:6], s_max, **static) if want_dual else None
+        return tuple(np.asarray(o) for o in out[:3]) + (None if dual is None else np.asarray(dual),)
     sol = solve_safety_factor(points, normals, wrench, mu=mu, fmax=fmax, edges=edges, torsion=torsion, s_max=s_max,
                               limits=limits, dtype=dtype)
     dual = np.asarray(sol.dual) if want_dual else None
@@ -893,8 +893,8 @@ def certified_safety_factor(points, normals, wrench, *, mu, fmax, edges=8, torsi
     functions use this, so that no decision rests on an inaccurate solve. ``method`` picks the
     first solve's kernel (:data:`METHODS`; default ``$JAXFORCE_SOLVER`` or ``"structured"``).
     Returns float64 NumPy; with ``return_dual`` also ``y (..., 6)``, the first solve's multipliers
-    of the equality rows, for :func:`dual_bound` (NaN where there are none: LPs solved again,
-    and every LP of the fused kernel). Any ``y`` gives a valid bound; this one is near-optimal.
+    of the equality rows, for :func:`dual_bound` (NaN for the LPs solved again). Any ``y`` gives
+    a valid bound; this one is near-optimal.
     """
     s, status, _, dual = _first_solve(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, dtype, method,
                                       want_dual=return_dual)

@@ -44,7 +44,7 @@ def fused_sets():
 
 
 def test_fused_float64_matches_highs(fused_sets):
-    for P, ref, (s, status, residual, iterations) in fused_sets:
+    for P, ref, (s, status, residual, iterations, _) in fused_sets:
         converged = status == Status.CONVERGED
         assert converged.mean() >= 0.95, f"only {converged.mean():.1%} CONVERGED"
         err = relative_error(s, ref)[converged]
@@ -56,7 +56,7 @@ def test_fused_float64_matches_highs(fused_sets):
 
 def test_fused_agrees_with_structured_solver(fused_sets):
     """Same algorithm, other operation order: where both converge, s agrees to round-off."""
-    for P, _, (s, status, _, _) in fused_sets:
+    for P, _, (s, status, _, _, _) in fused_sets:
         sol = solver.solve_safety_factor(P["points"], P["normals"], P["wrench"], mu=P["mu"], fmax=P["fmax"],
                                          edges=P["edges"], torsion=0.0 if P["torsion"] is None else P["torsion"],
                                          s_max=S_MAX)
@@ -75,12 +75,28 @@ def test_certified_and_mixed_with_the_fused_kernel(fused_sets):
         assert np.array_equal((mixed >= 1)[clear], (ref >= 1)[clear])
 
 
+def test_fused_duals_bound_and_certify_like_the_structured_ones(fused_sets):
+    """The fused kernel's multipliers, in the original rows, are a valid weak-duality certificate
+    (>= s* always) and a tight one where s* lies strictly inside (0, s_max)."""
+    n_tight = 0
+    for P, ref, _ in fused_sets:
+        kw = dict(mu=P["mu"], fmax=P["fmax"], edges=P["edges"], torsion=0.0 if P["torsion"] is None else P["torsion"])
+        s, y = solver.certified_safety_factor(P["points"], P["normals"], P["wrench"], s_max=S_MAX, method="fused",
+                                              return_dual=True, **kw)
+        bound = solver.dual_bound(P["points"], P["normals"], P["wrench"], y, **kw)
+        assert np.all(bound >= ref * (1 - 1e-9) - 1e-12)
+        inner = (ref > 1e-3) & (ref < 0.99 * S_MAX) & np.all(np.isfinite(y), axis=-1)
+        assert np.all(np.abs(bound[inner] - ref[inner]) <= 1e-6 * ref[inner])
+        n_tight += inner.sum()
+    assert n_tight > 50
+
+
 def test_fused_tiny_loads_are_never_certified_wrong():
     """As test_solver's: loads 1 N .. 1e-13 N that no grasp resists (s* = 0) or that push (s_max)."""
     points, normals, wrench, expected = tiny_loads()
     P = dict(points=points, normals=normals, wrench=wrench, mu=np.full((len(wrench), 2), 0.5),
              fmax=np.full((len(wrench), 2), 100.0), torsion=np.full((len(wrench), 2), 0.003), edges=8)
-    s, status, _, _ = fused_solve(P)
+    s, status, _, _, _ = fused_solve(P)
     converged = status == Status.CONVERGED
     np.testing.assert_allclose(s[converged], expected[converged], atol=1e-6 * S_MAX)
     certified = solver.certified_safety_factor(points, normals, wrench, mu=0.5, fmax=100.0, torsion=0.003,
@@ -90,9 +106,10 @@ def test_fused_tiny_loads_are_never_certified_wrong():
 
 def test_interpreted_pallas_kernel_equals_xla_lanes(fused_sets):
     """The Pallas wrapper (blocks, loads, stores, padding of the last piece) on the CPU."""
-    P, _, (s, status, _, _) = fused_sets[1]
-    si, sti, _, iti = fused_solve(P, backend="interpret", block=64, piece_lanes=128)
+    P, _, (s, status, _, _, y) = fused_sets[1]
+    si, sti, _, iti, yi = fused_solve(P, backend="interpret", block=64, piece_lanes=128)
     np.testing.assert_allclose(si, s, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(yi, y, rtol=1e-8, atol=1e-10 * np.abs(y).max())
     assert np.array_equal(sti, status)
     assert np.all(iti <= solver.N_ITERATIONS)
 
