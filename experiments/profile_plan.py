@@ -1,0 +1,59 @@
+"""Profile the default plan: a fresh process (compiles included), then the same plan again in
+that process (everything compiled), the second under cProfile.
+
+    python experiments/profile_plan.py [N_GRASPS] [OUT.json]
+
+Prints the stage timings of both runs as JSON lines and the profile's top entries, and writes
+``{"cold": ..., "warm": ...}`` to OUT.json (default ``experiments/results/profile_plan.json``).
+The IK cache is a fresh temporary folder, so the first run solves IK too.
+"""
+
+from __future__ import annotations
+
+import cProfile
+import io
+import json
+import pstats
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import common  # noqa: E402
+
+from jaxforce import planner  # noqa: E402
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
+    n_grasps = int(argv[0]) if argv else 1000
+    out = Path(argv[1]) if len(argv) > 1 else Path(__file__).parent / "results" / "profile_plan.json"
+    task = common.load_builtin_task("circular_cut").replace(n_grasps=n_grasps)
+    ik_cache = tempfile.mkdtemp(prefix="jaxforce-ik-")
+    result = {"device": common.device_string(), "n_grasps": n_grasps}
+    for run in ("cold", "warm"):
+        profile = cProfile.Profile() if run == "warm" else None
+        start = time.perf_counter()
+        if profile:
+            profile.enable()
+        plan = planner.plan_task(task, progress=False, cache_dir=ik_cache)
+        if profile:
+            profile.disable()
+        result[run] = dict(total_s=time.perf_counter() - start,
+                           timings={k: round(float(v), 3) for k, v in plan.timings.items()},
+                           moves=int(plan.gripper_moves), n_configurations=int(plan.n_configurations))
+        print(run, json.dumps(result[run]), flush=True)
+        if profile:
+            for key, n in (("cumulative", 45), ("tottime", 25)):
+                text = io.StringIO()
+                pstats.Stats(profile, stream=text).sort_stats(key).print_stats(n)
+                print(text.getvalue())
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()
