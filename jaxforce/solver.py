@@ -864,8 +864,8 @@ def _default_method():
 
 def _first_solve(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, dtype, method, want_dual=False):
     """``(s, status, residual, dual)`` as NumPy, by ``method``; ``dual`` is the equality rows'
-    multipliers ``y (..., 6)`` where ``want_dual``, else ``None``. LPs with limits (H rows) always take the structured kernel: the fused
-    one has no H rows."""
+    multipliers ``y (..., 6)`` where ``want_dual``, else ``None``. LPs with limits (H rows)
+    always take the structured kernel: the fused one has no H rows."""
     method = _default_method() if method is None else method
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS} or None; got {method!r}")

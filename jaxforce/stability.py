@@ -115,7 +115,7 @@ def _solve_chunked(contacts: ContactSet, com, rows, loads_of, *, edges, s_max, p
     return (out, duals) if want_dual else out
 
 
-# Rows per dual-bound chunk: a row's generators are C x K x 6 doubles (2 kB for 4 soft contacts).
+# Rows per dual-bound chunk: bounds the host temporaries (a few dozen doubles per contact and load).
 BOUND_CHUNK_ROWS = 8192
 # A load whose dual bound lies below this certainly fails (s* < 1) and needs no LP. The gap to 1
 # covers the bound's float64 rounding (~1e-15 relative) many times over.
