@@ -542,7 +542,16 @@ class HoldPoses:
     found: np.ndarray
 
 
-def _make_pose_step(edges, soft, s_max, mass, use_limits):
+def _make_pose_ascent(edges, soft, s_max, mass, use_limits, goal, steps, learning_rate, max_angle):
+    """The whole Adam ascent of :func:`optimize_hold_pose` as one compiled ``while_loop``.
+
+    A Python loop over the steps paid a host round trip and a dozen small dispatches per step,
+    which on a GPU cost more than the LP itself. Returns ``ascent(R0, points, normals, mu, fmax,
+    torsion, H, h) -> (omega_pick (n, 3), margin_pick (n,), margin_start (n,))``, where each
+    hold's pick is its first iterate at ``goal``, else its best iterate (the first of equal ones).
+    """
+    tx = optax.adam(learning_rate)
+
     def margin(omega, R0, points, normals, mu, fmax, torsion, H, h):
         R = jax.vmap(_rodrigues)(omega) @ R0  # (n, 3, 3)
         force = mass * jnp.einsum("nji,j->ni", R, jnp.asarray(GRAVITY))
@@ -555,14 +564,39 @@ def _make_pose_step(edges, soft, s_max, mass, use_limits):
     grad = jax.value_and_grad(margin, has_aux=True)
 
     @jax.jit
-    def step(*args):
-        (_, s), g = grad(*args)
-        return s, g
+    def ascent(R0, *lp):
+        n = R0.shape[0]
+        omega = jnp.zeros((n, 3), R0.dtype)
+        never = jnp.full((n,), -jnp.inf, R0.dtype)
+        carry = dict(k=0, omega=omega, opt=tx.init(omega), reached=jnp.zeros(n, bool), pick=omega,
+                     pick_margin=never, best=omega, best_margin=never, start=never)
 
-    return step
+        def running(c):
+            return (c["k"] <= steps) & ~jnp.all(c["reached"])
+
+        def step(c):
+            (_, s), g = grad(c["omega"], R0, *lp)
+            first = ~c["reached"] & (s >= goal)
+            better = s > c["best_margin"]
+            updates, opt = tx.update(-g, c["opt"])
+            omega = optax.apply_updates(c["omega"], updates)
+            norm = jnp.linalg.norm(omega, axis=-1, keepdims=True)
+            return dict(k=c["k"] + 1, omega=omega * jnp.minimum(1.0, max_angle / jnp.maximum(norm, 1e-12)), opt=opt,
+                        reached=c["reached"] | first,
+                        pick=jnp.where(first[:, None], c["omega"], c["pick"]),
+                        pick_margin=jnp.where(first, s, c["pick_margin"]),
+                        best=jnp.where(better[:, None], c["omega"], c["best"]),
+                        best_margin=jnp.where(better, s, c["best_margin"]),
+                        start=jnp.where(c["k"] == 0, s, c["start"]))
+
+        c = jax.lax.while_loop(running, step, carry)
+        return (jnp.where(c["reached"][:, None], c["pick"], c["best"]),
+                jnp.where(c["reached"], c["pick_margin"], c["best_margin"]), c["start"])
+
+    return ascent
 
 
-_POSE_STEPS = {}
+_POSE_ASCENTS = {}
 
 
 def optimize_hold_pose(
@@ -617,39 +651,17 @@ def optimize_hold_pose(
         raise ValueError("use_limits needs contacts with limits")
     soft = contacts.torsion is not None
     R0 = T0[:, :3, :3]
-    key = (int(edges), soft, float(s_max), float(obj.mass), bool(use_limits))
-    if key not in _POSE_STEPS:
-        _POSE_STEPS[key] = _make_pose_step(*key)
-    step_fn = _POSE_STEPS[key]
+    key = (int(edges), soft, float(s_max), float(obj.mass), bool(use_limits), float(goal), int(steps),
+           float(learning_rate), float(max_angle))
+    if key not in _POSE_ASCENTS:
+        _POSE_ASCENTS[key] = _make_pose_ascent(*key)
     K = edges + (2 if soft else 0)
     H, h = contacts.limits if use_limits else (np.zeros((n, 0, 2 * K)), np.zeros((n, 0)))
-    tx = optax.adam(learning_rate)
     with jax.enable_x64(True):
         args = [jnp.asarray(a) for a in (R0, contacts.points - obj.com, contacts.normals, contacts.mu, contacts.fmax,
                                          contacts.torsion if soft else np.zeros_like(contacts.mu), H, h)]
-        omega = jnp.zeros((n, 3))
-        opt_state = tx.init(omega)
-        omegas, margins = [], []
-        reached_any = np.zeros(n, dtype=bool)
-        for _ in range(steps + 1):
-            s, g = step_fn(omega, *args)
-            omegas.append(np.asarray(omega))
-            margins.append(np.asarray(s))
-            # The pick below is each hold's first iterate at the goal: once every hold has one,
-            # later steps cannot change the result.
-            reached_any |= margins[-1] >= goal
-            if reached_any.all():
-                break
-            updates, opt_state = tx.update(-g, opt_state)
-            omega = optax.apply_updates(omega, updates)
-            norm = jnp.linalg.norm(omega, axis=-1, keepdims=True)
-            omega = omega * jnp.minimum(1.0, max_angle / jnp.maximum(norm, 1e-12))
-    omegas, margins = np.stack(omegas), np.stack(margins)  # (<= steps + 1, n, 3), (<= steps + 1, n)
-    angles = np.linalg.norm(omegas, axis=-1)
-    # the smallest rotation along the ascent that reaches the goal, else the best iterate
-    reached = margins >= goal
-    pick = np.where(reached.any(0), np.argmax(reached, axis=0), np.argmax(margins, axis=0))
-    omega_best = omegas[pick, np.arange(n)]
+        omega_best, margin_pick, margin_start = (np.asarray(x) for x in _POSE_ASCENTS[key](*args))
+    angle = np.linalg.norm(omega_best, axis=-1)
     with jax.enable_x64(True):
         rot = np.asarray(jax.vmap(_rodrigues)(jnp.asarray(omega_best))) @ R0
     centre = np.einsum("nij,j->ni", R0, obj.com) + T0[:, :3, 3]
@@ -666,8 +678,8 @@ def optimize_hold_pose(
     s_new = np.asarray(solver.safety_factor(
         contacts.points - obj.com, contacts.normals, gravity_wrench(obj.mass, rot), mu=contacts.mu,
         fmax=contacts.fmax, edges=edges, torsion=contacts.torsion, s_max=s_max, limits=limits))
-    found = (s_new >= 1.0) & reachable & (margins[pick, np.arange(n)] >= goal)
-    return HoldPoses(rotations=rot, poses=poses, margin_start=margins[0], margin=s_new, angle=angles[pick, np.arange(n)],
+    found = (s_new >= 1.0) & reachable & (margin_pick >= goal)
+    return HoldPoses(rotations=rot, poses=poses, margin_start=margin_start, margin=s_new, angle=angle,
                      found=found)
 
 

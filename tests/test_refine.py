@@ -139,5 +139,5 @@ def test_refinement_and_hold_steps_compile_once(refined):
     """Every step of a run reuses one compilation (geometry changes values, not shapes)."""
     from jaxforce import refine
 
-    steps = list(refine._STEPS.values()) + [a for a, _ in refine._ADAMS.values()]
+    steps = list(refine._STEPS.values()) + [a for a, _ in refine._ADAMS.values()] + list(refine._POSE_ASCENTS.values())
     assert steps and all(f._cache_size() == 1 for f in steps)
