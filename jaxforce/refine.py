@@ -657,7 +657,8 @@ def optimize_hold_pose(
         _POSE_ASCENTS[key] = _make_pose_ascent(*key)
     K = edges + (2 if soft else 0)
     H, h = contacts.limits if use_limits else (np.zeros((n, 0, 2 * K)), np.zeros((n, 0)))
-    with jax.enable_x64(True):
+    # a few holds: one LP each per step, latency-bound on an accelerator (see host_device_for)
+    with jax.enable_x64(True), jax.default_device(solver.host_device_for(n)):
         args = [jnp.asarray(a) for a in (R0, contacts.points - obj.com, contacts.normals, contacts.mu, contacts.fmax,
                                          contacts.torsion if soft else np.zeros_like(contacts.mu), H, h)]
         omega_best, margin_pick, margin_start = (np.asarray(x) for x in _POSE_ASCENTS[key](*args))

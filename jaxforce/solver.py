@@ -55,6 +55,7 @@ __all__ = [
     "certified_safety_factor",
     "dual_bound",
     "safety_factor",
+    "host_device_for",
     "safety_factor_mixed",
     "sharded_map",
     "solve_safety_factor",
@@ -510,6 +511,23 @@ CPU_CHUNK_LPS = 64
 CPU_FIRST_SEGMENT = 16
 # Core (per-LP) dimensions of the kernel's array arguments, in order.
 _CORE_NDIM = (2, 2, 1, 1, 1, 1, 2, 1)
+# On an accelerator, batches of at most this many LPs are solved on the host CPU instead. A GPU
+# solve is bound by kernel launches (each IPM iteration is dozens of tiny kernels), so a handful
+# of LPs costs milliseconds there, however few; the regrasp search and the pose ascent make
+# hundreds of such calls, one after another. 0 turns this off.
+HOST_MAX_LPS = 256
+
+
+def host_device_for(n_lps: int):
+    """The host CPU device for a batch of ``n_lps`` LPs when the default backend is an
+    accelerator and the batch is small (``HOST_MAX_LPS``), else ``None`` (stay on the default
+    device). Use as ``with jax.default_device(host_device_for(n)):``."""
+    if n_lps > HOST_MAX_LPS or jax.default_backend() == "cpu":
+        return None
+    try:
+        return jax.devices("cpu")[0]
+    except RuntimeError:  # pragma: no cover - a JAX build without the CPU platform
+        return None
 
 
 def _padded_pieces(indices, size):
@@ -522,9 +540,27 @@ def _padded_pieces(indices, size):
 
 
 def _solve_chunked(*args, edges, soft, n_iter):
-    """:func:`_solve_batched` over the flattened batch in padded pieces of ``CPU_CHUNK_LPS`` LPs
-    (CPU, concrete arrays only; elsewhere one call). Gathers run in NumPy: eager JAX indexing
-    costs a dispatch, and a compile per new shape, for every piece.
+    """:func:`_solve_batched` where it is fastest: on the CPU (the default one, or the host's for
+    a small batch on an accelerator, see :func:`host_device_for`) in :func:`_solve_pieces`; a
+    large batch on an accelerator, or traced arrays, in one call."""
+    arrays = args[:8]
+    batch = tuple(np.broadcast_shapes(*(a.shape[:a.ndim - n] for a, n in zip(arrays, _CORE_NDIM))))
+    n_lps = math.prod(batch)
+    if n_lps == 0 or not all(_is_concrete(a) for a in arrays):
+        return _solve_batched(*args, edges=edges, soft=soft, n_iter=n_iter)
+    if jax.default_backend() != "cpu":
+        host = host_device_for(n_lps)
+        if host is None:
+            return _solve_batched(*args, edges=edges, soft=soft, n_iter=n_iter)
+        with jax.default_device(host):
+            return _solve_pieces(batch, *args, edges=edges, soft=soft, n_iter=n_iter)
+    return _solve_pieces(batch, *args, edges=edges, soft=soft, n_iter=n_iter)
+
+
+def _solve_pieces(batch, *args, edges, soft, n_iter):
+    """:func:`_solve_batched` over the flattened ``batch`` in padded pieces of ``CPU_CHUNK_LPS``
+    LPs on the default device (a CPU). Gathers run in NumPy: eager JAX indexing costs a
+    dispatch, and a compile per new shape, for every piece.
 
     Two segments: every piece first gets ``CPU_FIRST_SEGMENT`` iterations; the LPs not frozen by
     then are solved again, from the start, with the full budget, in pieces of their own. A
@@ -533,10 +569,7 @@ def _solve_chunked(*args, edges, soft, n_iter):
     LPs as long as its slowest one needs.
     """
     arrays = args[:8]
-    batch = tuple(np.broadcast_shapes(*(a.shape[:a.ndim - n] for a, n in zip(arrays, _CORE_NDIM))))
     n_lps = math.prod(batch)
-    if jax.default_backend() != "cpu" or n_lps == 0 or not all(_is_concrete(a) for a in arrays):
-        return _solve_batched(*args, edges=edges, soft=soft, n_iter=n_iter)
     shape = batch
     host = [np.asarray(a) for a in arrays]
     if not batch:  # one LP: a batch of one, so it too runs in the piece shape
@@ -549,7 +582,7 @@ def _solve_chunked(*args, edges, soft, n_iter):
         for a, n_core in zip(host, _CORE_NDIM):
             lead = a.shape[:a.ndim - n_core]  # as many axes as batch (see _prepare), each full or 1
             sub.append(a[tuple(m if d > 1 else np.zeros_like(m) for m, d in zip(multi, lead))])
-        return [np.asarray(o) for o in _solve_batched(*sub, args[8], edges=edges, soft=soft, n_iter=budget)]
+        return [np.asarray(o) for o in _solve_batched(*sub, np.asarray(args[8]), edges=edges, soft=soft, n_iter=budget)]
 
     first = min(n_iter, CPU_FIRST_SEGMENT)
     outs = None
@@ -873,10 +906,11 @@ def _first_solve(points, normals, wrench, mu, fmax, edges, torsion, s_max, limit
         from . import fused
 
         with jax.enable_x64(True):
-            args, static, _, _ = _prepare(points, normals, wrench, mu, fmax, edges, torsion, s_max, None, dtype)
-            out = fused.solve_fused(*args[:6], n_iter=N_ITERATIONS, s_max=s_max, **static)
-            dual = fused.dual_in_original_rows(out[4], *args[:6], s_max, **static) if want_dual else None
-        return tuple(np.asarray(o) for o in out[:3]) + (None if dual is None else np.asarray(dual),)
+            args, static, batch, _ = _prepare(points, normals, wrench, mu, fmax, edges, torsion, s_max, None, dtype)
+            if host_device_for(math.prod(batch)) is None:  # a small batch goes to the host, structured
+                out = fused.solve_fused(*args[:6], n_iter=N_ITERATIONS, s_max=s_max, **static)
+                dual = fused.dual_in_original_rows(out[4], *args[:6], s_max, **static) if want_dual else None
+                return tuple(np.asarray(o) for o in out[:3]) + (None if dual is None else np.asarray(dual),)
     sol = solve_safety_factor(points, normals, wrench, mu=mu, fmax=fmax, edges=edges, torsion=torsion, s_max=s_max,
                               limits=limits, dtype=dtype)
     dual = np.asarray(sol.dual) if want_dual else None

@@ -298,6 +298,29 @@ def test_batched_equals_loop_of_singles(seed):
         assert int(single.status) == int(batched.status[i])
 
 
+def test_small_batches_on_an_accelerator_go_to_the_host_cpu(monkeypatch):
+    """With an accelerator as default backend, a batch of at most HOST_MAX_LPS LPs is solved in
+    CPU pieces on the host and a larger one in a single call; both give the CPU answer."""
+    rng = np.random.default_rng(3)
+    P = random_problems(rng, 300, 4, soft=True, m=0)
+    expected = solve_jax(P, S_MAX)
+    paths = []
+    pieces, batched = solver._solve_pieces, solver._solve_batched
+    monkeypatch.setattr(solver, "_solve_pieces", lambda *a, **k: paths.append("host") or pieces(*a, **k))
+    monkeypatch.setattr(solver, "_solve_batched", lambda *a, **k: paths.append("one call") or batched(*a, **k))
+    monkeypatch.setattr(solver.jax, "default_backend", lambda: "gpu")
+    assert solver.host_device_for(solver.HOST_MAX_LPS) == jax.devices("cpu")[0]
+    assert solver.host_device_for(solver.HOST_MAX_LPS + 1) is None
+    small = solve_jax(take(P, np.arange(20)), S_MAX)
+    assert paths[0] == "host"
+    paths.clear()
+    large = solve_jax(P, S_MAX)
+    assert paths == ["one call"]
+    np.testing.assert_allclose(small.s, expected.s[:20], rtol=1e-12, atol=0)
+    np.testing.assert_allclose(large.s, expected.s, rtol=1e-9, atol=F64_REL_TOL * S_FLOOR)
+    np.testing.assert_array_equal(large.status, expected.status)
+
+
 def test_broadcast_shares_configurations_across_wrenches():
     rng = np.random.default_rng(3)
     P = random_problems(rng, 12, 2, soft=True)
