@@ -1,15 +1,17 @@
 """Profile the default plan: a fresh process (compiles included), then the same plan again in
 that process (everything compiled), the second under cProfile.
 
-    python experiments/profile_plan.py [N_GRASPS] [OUT.json]
+    python experiments/profile_plan.py [N_GRASPS] [OUT.json] [--host-max-lps N]
 
 Prints the stage timings of both runs as JSON lines and the profile's top entries, and writes
 ``{"cold": ..., "warm": ...}`` to OUT.json (default ``experiments/results/profile_plan.json``).
-The IK cache is a fresh temporary folder, so the first run solves IK too.
+The IK cache is a fresh temporary folder, so the first run solves IK too. ``--host-max-lps``
+sets ``solver.HOST_MAX_LPS`` (0: every batch stays on the accelerator).
 """
 
 from __future__ import annotations
 
+import argparse
 import cProfile
 import io
 import json
@@ -24,16 +26,20 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import common  # noqa: E402
 
-from jaxforce import planner  # noqa: E402
+from jaxforce import planner, solver  # noqa: E402
 
 
 def main(argv=None):
-    argv = sys.argv[1:] if argv is None else argv
-    n_grasps = int(argv[0]) if argv else 1000
-    out = Path(argv[1]) if len(argv) > 1 else Path(__file__).parent / "results" / "profile_plan.json"
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("n_grasps", nargs="?", type=int, default=1000)
+    parser.add_argument("out", nargs="?", type=Path, default=Path(__file__).parent / "results" / "profile_plan.json")
+    parser.add_argument("--host-max-lps", type=int, default=solver.HOST_MAX_LPS)
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    n_grasps, out = args.n_grasps, args.out
+    solver.HOST_MAX_LPS = args.host_max_lps
     task = common.load_builtin_task("circular_cut").replace(n_grasps=n_grasps)
     ik_cache = tempfile.mkdtemp(prefix="jaxforce-ik-")
-    result = {"device": common.device_string(), "n_grasps": n_grasps}
+    result = {"device": common.device_string(), "n_grasps": n_grasps, "host_max_lps": args.host_max_lps}
     for run in ("cold", "warm"):
         profile = cProfile.Profile() if run == "warm" else None
         start = time.perf_counter()

@@ -961,26 +961,34 @@ def dual_bound(points, normals, wrench, y, *, mu, fmax, edges=8, torsion=0.0):
     ``y`` is not finite. Computed in float64: its rounding (~1e-15 relative) is far below the
     margins the callers demand.
     """
-    points, normals, wrench, y = (np.asarray(a, dtype=np.float64) for a in (points, normals, wrench, y))
-    mu, fmax = np.asarray(mu, dtype=np.float64), np.asarray(fmax, dtype=np.float64)
+    soft = not _is_point_contact(torsion)
+    arrays = [np.asarray(a, dtype=np.float64) for a in (points, normals, wrench, y, mu, fmax,
+                                                         torsion if soft else 0.0)]
+    # One jitted XLA pass on the default device: the stability stages bound millions of loads,
+    # and NumPy's temporaries made that a host-bound share of a GPU plan.
+    with jax.enable_x64(True):
+        return np.asarray(_dual_bound_jit(*arrays, edges=int(edges), soft=soft))
+
+
+@functools.partial(jax.jit, static_argnames=("edges", "soft"))
+def _dual_bound_jit(points, normals, wrench, y, mu, fmax, torsion, *, edges, soft):
     # Without forming the generators: [d; p x d] . y = d . z with z = y_f + y_tau x p, and
     # d_l = n + mu (cos_l t1 + sin_l t2), so max_l d_l . z = n . z + mu max_l (cos_l t1.z + sin_l t2.z);
     # the torsion columns [n; p x n +- gamma n] reach n . z + gamma |n . y_tau|.
     t1, t2 = tangent_basis(normals)
     y_f, y_tau = y[..., None, :3], y[..., None, 3:]
-    z = y_f + np.cross(y_tau, points)  # (..., C, 3)
-    along, a, b = (np.sum(e * z, axis=-1) for e in (normals, t1, t2))
+    z = y_f + jnp.cross(y_tau, points)  # (..., C, 3)
+    along, a, b = (jnp.sum(e * z, axis=-1) for e in (normals, t1, t2))
     angles = 2.0 * np.pi * np.arange(edges) / edges
-    sideways = np.max(np.cos(angles) * a[..., None] + np.sin(angles) * b[..., None], axis=-1)
+    sideways = jnp.max(np.cos(angles) * a[..., None] + np.sin(angles) * b[..., None], axis=-1)
     reach = along + mu * sideways  # (..., C)
-    if not _is_point_contact(torsion):
-        twist = np.abs(np.sum(normals * y_tau, axis=-1))
-        reach = np.maximum(reach, along + np.asarray(torsion, dtype=np.float64) * twist)
-    support = np.sum(np.broadcast_to(fmax, reach.shape) * np.maximum(reach, 0.0), axis=-1)
-    push = -np.einsum("...j,...j->...", wrench, y)
-    finite = np.all(np.isfinite(y), axis=-1) & (push > 0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(finite, support / np.where(finite, push, 1.0), np.inf)
+    if soft:
+        twist = jnp.abs(jnp.sum(normals * y_tau, axis=-1))
+        reach = jnp.maximum(reach, along + torsion * twist)
+    support = jnp.sum(jnp.broadcast_to(fmax, reach.shape) * jnp.maximum(reach, 0.0), axis=-1)
+    push = -jnp.sum(wrench * y, axis=-1)
+    finite = jnp.all(jnp.isfinite(y), axis=-1) & (push > 0)
+    return jnp.where(finite, support / jnp.where(finite, push, 1.0), jnp.inf)
 
 
 def safety_factor_mixed(points, normals, wrench, *, mu, fmax, edges=8, torsion=0.0, s_max=10.0, limits=None,

@@ -115,8 +115,10 @@ def _solve_chunked(contacts: ContactSet, com, rows, loads_of, *, edges, s_max, p
     return (out, duals) if want_dual else out
 
 
-# Rows per dual-bound chunk: bounds the host temporaries (a few dozen doubles per contact and load).
-BOUND_CHUNK_ROWS = 8192
+# Rows per dual-bound call: bounds the memory per call (a few dozen doubles per contact and
+# load); calls are padded to this size or the next power of two, so a few compilations serve
+# every stage of every plan.
+BOUND_CHUNK_ROWS = 16384
 # A load whose dual bound lies below this certainly fails (s* < 1) and needs no LP. The gap to 1
 # covers the bound's float64 rounding (~1e-15 relative) many times over.
 CERTAIN_FAILURE = 1.0 - 1e-9
@@ -130,13 +132,15 @@ def _bound_chunked(contacts: ContactSet, com, rows, duals, loads_of, *, edges, p
     mu = _lp_mu(contacts, pyramid, edges)
     points = contacts.points - np.asarray(com, dtype=float)
     parts = []
-    for lo in range(0, len(rows), BOUND_CHUNK_ROWS):
-        ks = np.arange(lo, min(lo + BOUND_CHUNK_ROWS, len(rows)))
+    size = min(BOUND_CHUNK_ROWS, 1 << max(0, len(rows) - 1).bit_length())  # few distinct shapes
+    for lo in range(0, len(rows), size):
+        hi = min(lo + size, len(rows))
+        ks = np.minimum(np.arange(lo, lo + size), hi - 1)  # padded by repeating the last row
         idx = rows[ks]
         torsion = None if contacts.torsion is None else contacts.torsion[idx][:, None]
         parts.append(solver.dual_bound(points[idx][:, None], contacts.normals[idx][:, None], loads_of(ks),
                                        duals[ks][:, None], mu=mu[idx][:, None], fmax=contacts.fmax[idx][:, None],
-                                       edges=edges, torsion=torsion))
+                                       edges=edges, torsion=torsion)[: hi - lo])
     return np.concatenate(parts) if parts else np.zeros((0, 0))
 
 
