@@ -1,12 +1,14 @@
 """Profile the default plan: a fresh process (compiles included), then the same plan again in
 that process (everything compiled), the second under cProfile.
 
-    python experiments/profile_plan.py [N_GRASPS] [OUT.json] [--host-max-lps N]
+    python experiments/profile_plan.py [N_GRASPS] [OUT.json] [--host-max-lps N] [--cache DIR]
 
 Prints the stage timings of both runs as JSON lines and the profile's top entries, and writes
 ``{"cold": ..., "warm": ...}`` to OUT.json (default ``experiments/results/profile_plan.json``).
-The IK cache is a fresh temporary folder, so the first run solves IK too. ``--host-max-lps``
-sets ``solver.HOST_MAX_LPS`` (0: every batch stays on the accelerator).
+The IK cache is a fresh temporary folder, so the first run solves IK too, unless ``--cache DIR``
+keeps IK solutions and XLA compilations in ``DIR`` as ``jaxforce plan`` does in its cache: run
+twice, the second process shows a user's repeated ``jaxforce plan``. ``--host-max-lps`` sets
+``solver.HOST_MAX_LPS`` (0: every batch stays on the accelerator).
 """
 
 from __future__ import annotations
@@ -34,12 +36,21 @@ def main(argv=None):
     parser.add_argument("n_grasps", nargs="?", type=int, default=1000)
     parser.add_argument("out", nargs="?", type=Path, default=Path(__file__).parent / "results" / "profile_plan.json")
     parser.add_argument("--host-max-lps", type=int, default=solver.HOST_MAX_LPS)
+    parser.add_argument("--cache", type=Path, help="IK and XLA compilation caches (default: none kept)")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     n_grasps, out = args.n_grasps, args.out
     solver.HOST_MAX_LPS = args.host_max_lps
     task = common.load_builtin_task("circular_cut").replace(n_grasps=n_grasps)
-    ik_cache = tempfile.mkdtemp(prefix="jaxforce-ik-")
-    result = {"device": common.device_string(), "n_grasps": n_grasps, "host_max_lps": args.host_max_lps}
+    if args.cache:
+        import jax
+
+        jax.config.update("jax_compilation_cache_dir", str(args.cache / "xla"))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)  # as jaxforce.cli
+        ik_cache = args.cache / "ik"
+    else:
+        ik_cache = tempfile.mkdtemp(prefix="jaxforce-ik-")
+    result = {"device": common.device_string(), "n_grasps": n_grasps, "host_max_lps": args.host_max_lps,
+              "disk_caches": bool(args.cache)}
     for run in ("cold", "warm"):
         profile = cProfile.Profile() if run == "warm" else None
         start = time.perf_counter()

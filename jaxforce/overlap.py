@@ -15,6 +15,8 @@ columns, half extents (..., 3))``.
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["ConvexPolytope", "boxes_overlap", "box_overlaps_polytope"]
@@ -99,50 +101,59 @@ def _distinct_directions(vectors, tol=1e-9):
     return np.asarray(out).reshape(-1, 3)
 
 
-def box_overlaps_polytope(c, R, h, poly: ConvexPolytope, *, tol=0.0, chunk=20000):
+def box_overlaps_polytope(c, R, h, poly: ConvexPolytope, *, tol=0.0, chunk=1 << 16):
     """``(n,)`` bool: whether each box ``(c (n, 3), R (n, 3, 3), h (n, 3) or (3,))`` overlaps the
     convex polytope (in the same frame).
 
     Boxes whose centre lies inside the polytope overlap it, and boxes whose bounding sphere lies
-    beyond one of its face planes do not; only the rest need the separating-axis test.
+    beyond one of its face planes do not; the separating-axis test decides the rest. One jitted
+    float64 XLA pass per chunk of ``chunk`` boxes (padded to a power of two, so a few
+    compilations serve every call) on the default device: the grasp sampler tests ~1e5 boxes
+    per round, and NumPy's temporaries made that most of its time.
     """
     c, R = np.asarray(c, dtype=float).reshape(-1, 3), np.asarray(R, dtype=float).reshape(-1, 3, 3)
-    h = np.broadcast_to(np.asarray(h, dtype=float), c.shape)
-    # The polytope is the intersection of its face slabs [lo, hi] (each outward face's plane is
-    # its slab's far side), so the largest slab excess bounds the centre's distance from below.
-    proj = c @ poly.normals.T
-    excess = np.max(np.maximum(proj - poly.normal_hi, poly.normal_lo - proj), axis=1)
-    out = excess < 0.0  # centre inside
-    todo = np.flatnonzero(~out & (excess <= np.linalg.norm(h, axis=1) + tol))
-    for s in range(0, len(todo), chunk):
-        k = todo[s:s + chunk]
-        out[k] = _box_polytope_chunk(c[k], R[k], h[k], poly, tol)
+    h = np.ascontiguousarray(np.broadcast_to(np.asarray(h, dtype=float), c.shape))
+    n = len(c)
+    out = np.zeros(n, dtype=bool)
+    if n == 0:
+        return out
+    size = min(int(chunk), 1 << max(0, n - 1).bit_length())
+    polytope = (poly.normals, poly.normal_lo, poly.normal_hi, poly.vertices, poly.edges, poly._edge_cross_vertex)
+    with jax.enable_x64(True):
+        for lo in range(0, n, size):
+            hi = min(lo + size, n)
+            k = np.minimum(np.arange(lo, lo + size), hi - 1)  # padded by repeating the last box
+            out[lo:hi] = np.asarray(_box_polytope_jit(c[k], R[k], h[k], *polytope, float(tol)))[: hi - lo]
     return out
 
 
-def _box_polytope_chunk(c, R, h, poly, tol):
-    n = len(c)
-    b = np.swapaxes(R, 1, 2)  # (n, 3, 3): row j is box axis b_j
+@jax.jit
+def _box_polytope_jit(c, R, h, normals, normal_lo, normal_hi, vertices, edges, edge_cross_vertex, tol):
+    # The polytope is the intersection of its face slabs [lo, hi] (each outward face's plane is
+    # its slab's far side), so the largest slab excess bounds the centre's distance from below.
+    centre = c @ normals.T  # (n, F)
+    excess = jnp.max(jnp.maximum(centre - normal_hi, normal_lo - centre), axis=1)
+    inside = excess < 0.0
+    near = excess <= jnp.linalg.norm(h, axis=1) + tol
+    b = jnp.swapaxes(R, 1, 2)  # (n, 3, 3): row j is box axis b_j
     # the polytope's face normals: fixed intervals, the box's radius varies
-    radius = np.abs(b @ poly.normals.T)  # (n, 3, F): |b_j . f|
-    radius = np.einsum("njf,nj->nf", radius, h)
-    centre = c @ poly.normals.T
-    separated = np.any((centre - radius > poly.normal_hi + tol) | (centre + radius < poly.normal_lo - tol), axis=1)
+    radius = jnp.einsum("njf,nj->nf", jnp.abs(b @ normals.T), h)  # sum_j h_j |b_j . f|
+    separated = jnp.any((centre - radius > normal_hi + tol) | (centre + radius < normal_lo - tol), axis=1)
     # the box's face normals b_j: project the vertices
-    proj = b @ poly.vertices.T  # (n, 3, V)
-    centre = np.einsum("nji,ni->nj", b, c)
-    separated |= np.any((centre - h > proj.max(axis=2) + tol) | (centre + h < proj.min(axis=2) - tol), axis=1)
-    E = len(poly.edges)
-    if E:
+    proj = b @ vertices.T  # (n, 3, V)
+    centre_b = jnp.einsum("nji,ni->nj", b, c)
+    separated |= jnp.any((centre_b - h > proj.max(axis=2) + tol) | (centre_b + h < proj.min(axis=2) - tol), axis=1)
+    if edges.shape[0]:
         # axes b_j x e_k, unnormalized (|b_j x e_k| = sin of their angle; 0 when parallel, and
         # then every projection below is 0 and the axis separates nothing)
-        V = len(poly.vertices)
-        proj = (b.reshape(-1, 3) @ poly._edge_cross_vertex.reshape(-1, 3).T).reshape(n, 3, E, V)
+        proj = jnp.einsum("nji,kvi->njkv", b, edge_cross_vertex)  # b_j . (e_k x v)
         lo, hi = proj.min(axis=3), proj.max(axis=3)  # (n, 3, E)
-        centre = np.einsum("nji,nki->njk", b, np.cross(poly.edges[None, :, :], c[:, None, :]))  # c . (b_j x e_k)
-        dots = np.abs(b @ poly.edges.T)  # (n, 3, E): |b_m . e_k|
-        radius = np.stack([h[:, (j + 1) % 3, None] * dots[:, (j + 2) % 3] + h[:, (j + 2) % 3, None] * dots[:, (j + 1) % 3]
-                           for j in range(3)], axis=1)
-        length = np.sqrt(np.maximum(0.0, 1.0 - (b @ poly.edges.T) ** 2))
-        separated |= np.any((centre - radius > hi + tol * length) | (centre + radius < lo - tol * length), axis=(1, 2))
-    return ~separated
+        centre_e = jnp.einsum("nji,nki->njk", b, jnp.cross(edges[None, :, :], c[:, None, :]))  # c . (b_j x e_k)
+        cos = b @ edges.T  # (n, 3, E): b_m . e_k
+        dots = jnp.abs(cos)
+        radius = jnp.stack([h[:, (j + 1) % 3, None] * dots[:, (j + 2) % 3] + h[:, (j + 2) % 3, None] * dots[:, (j + 1) % 3]
+                            for j in range(3)], axis=1)
+        length = jnp.sqrt(jnp.maximum(0.0, 1.0 - cos ** 2))
+        separated |= jnp.any((centre_e - radius > hi + tol * length) | (centre_e + radius < lo - tol * length),
+                             axis=(1, 2))
+    return inside | (near & ~separated)
