@@ -495,8 +495,9 @@ def _solve_batched_jit(points, normals, wrench, mu, fmax, torsion, H, h, s_max, 
 
 def _solve_batched(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, n_iter):
     # The iteration budget is a traced argument (it only bounds the while loop): a re-solve with
-    # more iterations reuses the compiled solver (compiles take seconds on 2 cores).
-    return _solve_batched_jit(points, normals, wrench, mu, fmax, torsion, H, h, s_max, jnp.int32(n_iter),
+    # more iterations reuses the compiled solver (compiles take seconds on 2 cores). A NumPy
+    # scalar, not jnp.int32: that is an eager JAX op, 0.2 ms a call, 12 s of a 1,000-grasp CPU plan.
+    return _solve_batched_jit(points, normals, wrench, mu, fmax, torsion, H, h, s_max, np.int32(n_iter),
                               edges=edges, soft=soft)
 
 
