@@ -502,11 +502,10 @@ def _grippers_collide_all(gripper, poses_a, widths_a, poses_b, widths_b, *, chun
     same answer as fcl's box-box test pair by pair (tests/test_overlap.py), without a Python call
     per candidate (the fcl broad phase's callbacks took 5 s for 1,000 grasps per arm).
     """
-    extents, Ta = _box_poses(gripper, poses_a, widths_a)  # (3, 3), (n_a, 3, 4, 4)
-    _, Tb = _box_poses(gripper, poses_b, widths_b)
+    extents, ca, Ra = _box_poses(gripper, poses_a, widths_a)  # (3, 3), (n_a, 3 boxes, 3), (n_a, 3, 3)
+    _, cb, Rb = _box_poses(gripper, poses_b, widths_b)
     half = extents / 2
     box_radius = np.linalg.norm(half, axis=1)  # (3,) palm, finger, finger
-    ca, cb = Ta[..., :3, 3], Tb[..., :3, 3]  # (n, 3 boxes, 3)
 
     def sphere(c):
         centre = c.mean(axis=1)
@@ -524,8 +523,7 @@ def _grippers_collide_all(gripper, poses_a, widths_a, poses_b, widths_b, *, chun
                 near = ~hit & (np.linalg.norm(ca[i, u] - cb[j, v], axis=1) <= box_radius[u] + box_radius[v])
                 k = np.flatnonzero(near)
                 if len(k):
-                    hit[k] |= boxes_overlap(ca[i[k], u], Ta[i[k], u, :3, :3], half[u],
-                                            cb[j[k], v], Tb[j[k], v, :3, :3], half[v])
+                    hit[k] |= boxes_overlap(ca[i[k], u], Ra[i[k]], half[u], cb[j[k], v], Rb[j[k]], half[v])
         collide[i, j] = hit
     return collide
 
@@ -571,19 +569,19 @@ class _ObjectCollision:
         n = len(poses)
         if n == 0:
             return np.zeros(0, dtype=bool)
-        extents, T = _box_poses(gripper, poses, widths)  # (3, 3), (n, 3, 4, 4)
+        extents, centres, R = _box_poses(gripper, poses, widths)  # (3, 3), (n, 3, 3), (n, 3, 3)
         if self._polytope is not None:  # exact for convex solids, boxes inside included
             hit = np.zeros(n, dtype=bool)
-            for b in range(T.shape[1]):  # palm first: most colliding approaches hit with it
+            for b in range(len(extents)):  # palm first: most colliding approaches hit with it
                 k = np.flatnonzero(~hit)
-                hit[k] = box_overlaps_polytope(T[k, b, :3, 3], T[k, b, :3, :3], extents[b] / 2, self._polytope)
+                hit[k] = box_overlaps_polytope(centres[k, b], R[k], extents[b] / 2, self._polytope)
             return hit
-        hit = _contains(self.mesh, T[:, :, :3, 3].reshape(-1, 3)).reshape(n, -1).any(axis=1)
+        hit = _contains(self.mesh, centres.reshape(-1, 3)).reshape(n, -1).any(axis=1)
         request = fcl.CollisionRequest()
         shapes = [fcl.Box(*e) for e in extents]
         for i in np.nonzero(~hit)[0]:
             for b, shape in enumerate(shapes):
-                box = fcl.CollisionObject(shape, fcl.Transform(T[i, b, :3, :3], T[i, b, :3, 3]))
+                box = fcl.CollisionObject(shape, fcl.Transform(R[i], centres[i, b]))
                 if fcl.collide(box, self._obj, request, fcl.CollisionResult()) > 0:
                     hit[i] = True
                     break
@@ -591,14 +589,16 @@ class _ObjectCollision:
 
 
 def _box_poses(gripper, poses, widths):
-    """Box extents ``(3, 3)`` (palm, finger 0, finger 1) and poses ``(n, 3, 4, 4)`` for gripper frames."""
-    local = np.stack([np.stack([m for _, m in gripper.boxes(w)]) for w in (0.0,)])[0]  # (3, 4, 4)
-    local = np.broadcast_to(local, (len(poses), 3, 4, 4)).copy()
-    offset = widths / 2
-    local[:, 1, 0, 3] -= offset
-    local[:, 2, 0, 3] += offset
-    extents = np.stack([e for e, _ in gripper.boxes(0.0)])
-    return extents, np.matmul(poses[:, None], local)
+    """Box extents ``(3, 3)`` (palm, finger 0, finger 1), centres ``(n, 3, 3)`` and rotations
+    ``(n, 3, 3)`` for gripper frames ``poses (n, 4, 4)``. The boxes are translations in the gripper
+    frame (``Gripper.boxes``), so all three share the frame's rotation."""
+    local = [(e, m[:3, 3]) for e, m in gripper.boxes(0.0)]
+    extents = np.stack([e for e, _ in local])
+    offsets = np.broadcast_to(np.stack([t for _, t in local]), (len(poses), 3, 3)).copy()  # (n, box, xyz)
+    offsets[:, 1, 0] -= widths / 2  # the fingers stand off the contacts by half the width
+    offsets[:, 2, 0] += widths / 2
+    R = poses[:, :3, :3]
+    return extents, np.einsum("nij,nbj->nbi", R, offsets) + poses[:, None, :3, 3], R
 
 
 def _contains(mesh, points, *, max_faces=4000, chunk=2_000_000):
