@@ -12,6 +12,7 @@ import functools
 import math
 from typing import Literal, NamedTuple
 
+import jax
 import numpy as np
 
 from . import solver
@@ -72,7 +73,11 @@ def _solve_chunked(contacts: ContactSet, com, rows, loads_of, *, edges, s_max, p
     n_rows = len(rows)
     n_loads = loads_of(np.zeros(1, dtype=int)).shape[1]
     mu = _lp_mu(contacts, pyramid, edges)
-    per_chunk = max(1, min(n_rows, chunk_lps // max(n_loads, 1)))
+    # On an accelerator, chunks of a power-of-two row count (the last padded): it compiles the
+    # solver per batch shape, and stage sizes vary from plan to plan. The CPU solves fixed-size
+    # pieces whatever the chunk (solver.CPU_CHUNK_LPS), so padding there would only add LPs.
+    rows_wanted = n_rows if jax.default_backend() == "cpu" else 1 << max(0, n_rows - 1).bit_length()
+    per_chunk = max(1, min(rows_wanted, chunk_lps // max(n_loads, 1)))
     n_chunks = math.ceil(n_rows / per_chunk)
     total = n_rows * n_loads
     show = progress if progress is not None else total >= PROGRESS_THRESHOLD_LPS
