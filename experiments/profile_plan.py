@@ -8,7 +8,8 @@ Prints the stage timings of both runs as JSON lines and the profile's top entrie
 The IK cache is a fresh temporary folder, so the first run solves IK too, unless ``--cache DIR``
 keeps IK solutions and XLA compilations in ``DIR`` as ``jaxforce plan`` does in its cache: run
 twice, the second process shows a user's repeated ``jaxforce plan``. ``--host-max-lps`` sets
-``solver.HOST_MAX_LPS`` (0: every batch stays on the accelerator).
+``solver.HOST_MAX_LPS`` (0: every batch stays on the accelerator); ``--then-host-max-lps N`` adds
+two runs with ``N`` after the warm one, to compare in one process.
 """
 
 from __future__ import annotations
@@ -37,6 +38,8 @@ def main(argv=None):
     parser.add_argument("out", nargs="?", type=Path, default=Path(__file__).parent / "results" / "profile_plan.json")
     parser.add_argument("--host-max-lps", type=int, default=solver.HOST_MAX_LPS)
     parser.add_argument("--cache", type=Path, help="IK and XLA compilation caches (default: none kept)")
+    parser.add_argument("--then-host-max-lps", type=int,
+                        help="after the warm run, two more with this HOST_MAX_LPS (the first compiles what it needs)")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     n_grasps, out = args.n_grasps, args.out
     solver.HOST_MAX_LPS = args.host_max_lps
@@ -51,7 +54,11 @@ def main(argv=None):
         ik_cache = tempfile.mkdtemp(prefix="jaxforce-ik-")
     result = {"device": common.device_string(), "n_grasps": n_grasps, "host_max_lps": args.host_max_lps,
               "disk_caches": bool(args.cache)}
-    for run in ("cold", "warm"):
+    runs = [("cold", args.host_max_lps), ("warm", args.host_max_lps)]
+    if args.then_host_max_lps is not None:
+        runs += [(f"host_max_lps={args.then_host_max_lps} {r}", args.then_host_max_lps) for r in ("first", "again")]
+    for run, host_max_lps in runs:
+        solver.HOST_MAX_LPS = host_max_lps
         profile = cProfile.Profile() if run == "warm" else None
         start = time.perf_counter()
         if profile:
