@@ -676,7 +676,7 @@ def optimize_hold_pose(
     reachable = np.ones(n, dtype=bool)
     if robot is not None:
         limits, reachable = _limits_at(robot, poses, np.asarray(grasp_poses, dtype=float), contacts, arm, edges, soft)
-    s_new = np.asarray(solver.safety_factor(
+    s_new = np.asarray(solver.certified_safety_factor(
         contacts.points - obj.com, contacts.normals, gravity_wrench(obj.mass, rot), mu=contacts.mu,
         fmax=contacts.fmax, edges=edges, torsion=contacts.torsion, s_max=s_max, limits=limits))
     found = (s_new >= 1.0) & reachable & (margin_pick >= goal)

@@ -93,7 +93,8 @@ def hold_margins(contacts, obj, rotations, *, edges: int = 8, s_max: float = 10.
     at its own object orientation ``rotations (n, 3, 3)``.
 
     The batch is padded to a power of two (repeating the last entry) so that repeated calls
-    reuse a few compiled solver shapes.
+    reuse a few compiled solver shapes. Certified (``solver.certified_safety_factor``): a regrasp
+    is planned on these decisions, and no gradient is needed.
     """
     R = np.asarray(rotations, dtype=float).reshape(-1, 3, 3)
     n = contacts.n_configs
@@ -104,7 +105,7 @@ def hold_margins(contacts, obj, rotations, *, edges: int = 8, s_max: float = 10.
         size *= 2
     idx = np.minimum(np.arange(size), n - 1)
     limits = None if contacts.limits is None else tuple(a[idx] for a in contacts.limits)
-    s = solver.safety_factor(
+    s = solver.certified_safety_factor(
         contacts.points[idx] - obj.com,
         contacts.normals[idx],
         gravity_wrench(obj.mass, R[idx]),
