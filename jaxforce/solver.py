@@ -585,20 +585,48 @@ def _solve_pieces(batch, *args, edges, soft, n_iter):
             sub.append(a[tuple(m if d > 1 else np.zeros_like(m) for m, d in zip(multi, lead))])
         return [np.asarray(o) for o in _solve_batched(*sub, np.asarray(args[8]), edges=edges, soft=soft, n_iter=budget)]
 
+    # JAX's precision and device settings are thread-local: the workers take the caller's.
+    x64, device = jax.config.jax_enable_x64, jax.config.jax_default_device
+
+    def solve_in_worker(piece, budget):
+        with jax.enable_x64(x64), jax.default_device(device):
+            return piece[0], solve(piece[1], budget)
+
+    def run(indices, budget):
+        """Yields ``(idx, outputs)`` for the pieces of ``indices``, solved by the worker threads."""
+        pieces = list(_padded_pieces(indices, CPU_CHUNK_LPS))
+        if len(pieces) < 2 or CPU_WORKERS < 2:
+            return (solve_in_worker(piece, budget) for piece in pieces)
+        return _cpu_pool().map(solve_in_worker, pieces, [budget] * len(pieces))
+
     first = min(n_iter, CPU_FIRST_SEGMENT)
     outs = None
-    for idx, flat in _padded_pieces(np.arange(n_lps), CPU_CHUNK_LPS):
-        res = solve(flat, first)
+    for idx, res in run(np.arange(n_lps), first):
         if outs is None:
             outs = [np.empty((n_lps,) + r.shape[1:], r.dtype) for r in res]
         for o, r in zip(outs, res):
             o[idx] = r[:len(idx)]
     if first < n_iter:
         residual = outs[2]
-        for idx, flat in _padded_pieces(np.flatnonzero(~(residual < _FREEZE_TOL[host[0].dtype])), CPU_CHUNK_LPS):
-            for o, r in zip(outs, solve(flat, n_iter)):
+        for idx, res in run(np.flatnonzero(~(residual < _FREEZE_TOL[host[0].dtype])), n_iter):
+            for o, r in zip(outs, res):
                 o[idx] = r[:len(idx)]
     return tuple(jnp.asarray(o.reshape(shape + o.shape[1:])) for o in outs)
+
+
+# Threads that solve CPU pieces at once. One 64-LP piece keeps about 1.2 of 2 cores busy (XLA's
+# intra-op parallelism has little to split in it), so pieces run side by side, one per core.
+CPU_WORKERS = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+_POOL = None
+
+
+def _cpu_pool():
+    global _POOL
+    if _POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL = ThreadPoolExecutor(max_workers=CPU_WORKERS, thread_name_prefix="jaxforce-cpu-pieces")
+    return _POOL
 
 
 # --------------------------------------------------------------------------------------------

@@ -298,6 +298,22 @@ def test_batched_equals_loop_of_singles(seed):
         assert int(single.status) == int(batched.status[i])
 
 
+def test_cpu_worker_threads_change_no_bit(monkeypatch):
+    """CPU pieces solved side by side by worker threads give bitwise the one-thread result, in
+    the caller's precision (JAX's x64 setting is thread-local)."""
+    rng = np.random.default_rng(5)
+    P = random_problems(rng, 700, 4, soft=True, m=2)
+    results = {}
+    for workers in (1, 2):
+        monkeypatch.setattr(solver, "CPU_WORKERS", workers)
+        results[workers] = [solve_jax(P, S_MAX), solve_jax(P, S_MAX, dtype=np.float32)]
+    for one, two in zip(results[1], results[2]):
+        for a, b in zip(one, two):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert np.asarray(results[2][0].s).dtype == np.float64
+    assert np.asarray(results[2][1].s).dtype == np.float32
+
+
 def test_small_batches_on_an_accelerator_go_to_the_host_cpu(monkeypatch):
     """With an accelerator as default backend, a batch of at most HOST_MAX_LPS LPs is solved in
     CPU pieces on the host and a larger one in a single call; both give the CPU answer."""
