@@ -586,7 +586,7 @@ def _solve_pieces(batch, *args, edges, soft, n_iter):
         return [np.asarray(o) for o in _solve_batched(*sub, np.asarray(args[8]), edges=edges, soft=soft, n_iter=budget)]
 
     # JAX's precision and device settings are thread-local: the workers take the caller's.
-    x64, device = jax.config.jax_enable_x64, jax.config.jax_default_device
+    x64, device = jax.config.jax_enable_x64, getattr(jax.config, "jax_default_device", None)
 
     def solve_in_worker(piece, budget):
         with jax.enable_x64(x64), jax.default_device(device):
