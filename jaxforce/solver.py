@@ -585,19 +585,10 @@ def _solve_pieces(batch, *args, edges, soft, n_iter):
             sub.append(a[tuple(m if d > 1 else np.zeros_like(m) for m, d in zip(multi, lead))])
         return [np.asarray(o) for o in _solve_batched(*sub, np.asarray(args[8]), edges=edges, soft=soft, n_iter=budget)]
 
-    # JAX's precision and device settings are thread-local: the workers take the caller's.
-    x64, device = jax.config.jax_enable_x64, getattr(jax.config, "jax_default_device", None)
-
-    def solve_in_worker(piece, budget):
-        with jax.enable_x64(x64), jax.default_device(device):
-            return piece[0], solve(piece[1], budget)
-
     def run(indices, budget):
         """Yields ``(idx, outputs)`` for the pieces of ``indices``, solved by the worker threads."""
-        pieces = list(_padded_pieces(indices, CPU_CHUNK_LPS))
-        if len(pieces) < 2 or CPU_WORKERS < 2:
-            return (solve_in_worker(piece, budget) for piece in pieces)
-        return _cpu_pool().map(solve_in_worker, pieces, [budget] * len(pieces))
+        return map_on_cpu_workers(lambda piece: (piece[0], solve(piece[1], budget)),
+                                  list(_padded_pieces(indices, CPU_CHUNK_LPS)))
 
     first = min(n_iter, CPU_FIRST_SEGMENT)
     outs = None
@@ -620,13 +611,24 @@ CPU_WORKERS = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") e
 _POOL = None
 
 
-def _cpu_pool():
+def map_on_cpu_workers(fn, items):
+    """``fn`` over ``items`` (a list), in order, on ``CPU_WORKERS`` threads: for independent
+    jitted CPU calls, which release the GIL. Each worker takes the caller's x64 and default-device
+    settings, which JAX keeps per thread."""
     global _POOL
+    x64, device = jax.config.jax_enable_x64, getattr(jax.config, "jax_default_device", None)
+
+    def in_worker(item):
+        with jax.enable_x64(x64), jax.default_device(device):
+            return fn(item)
+
+    if len(items) < 2 or CPU_WORKERS < 2:
+        return map(in_worker, items)
     if _POOL is None:
         from concurrent.futures import ThreadPoolExecutor
 
-        _POOL = ThreadPoolExecutor(max_workers=CPU_WORKERS, thread_name_prefix="jaxforce-cpu-pieces")
-    return _POOL
+        _POOL = ThreadPoolExecutor(max_workers=CPU_WORKERS, thread_name_prefix="jaxforce-cpu")
+    return _POOL.map(in_worker, items)
 
 
 # --------------------------------------------------------------------------------------------
