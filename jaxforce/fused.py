@@ -535,13 +535,9 @@ def solve_fused(points, normals, wrench, mu, fmax, torsion, *, edges, soft, n_it
         feats = np.asarray(feats)
         outs = [np.empty(n, dt) for dt in (feats.dtype, np.int32, feats.dtype, np.int32)] + [
             np.empty((6, n), feats.dtype)]
-        def solve(piece):
-            idx, lanes = piece
-            return idx, [np.asarray(r) for r in _solve_features_jit(jnp.asarray(feats[:, lanes]), block=block, **kw)]
-
-        for idx, res in solver.map_on_cpu_workers(solve, list(solver._padded_pieces(np.arange(n), piece_lanes))):
-            for o, r in zip(outs, res):
-                o[..., idx] = r[..., :len(idx)]
+        for idx, lanes in solver._padded_pieces(np.arange(n), piece_lanes):
+            for o, r in zip(outs, _solve_features_jit(jnp.asarray(feats[:, lanes]), block=block, **kw)):
+                o[..., idx] = np.asarray(r)[..., :len(idx)]
         *outs, y = outs
         return tuple(jnp.asarray(o.reshape(batch)) for o in outs) + (jnp.asarray(y.T.reshape(batch + (6,))),)
     # device memory: pad once, then fixed-size dynamic slices (one compiled shape for all)

@@ -614,7 +614,8 @@ _POOL = None
 def map_on_cpu_workers(fn, items):
     """``fn`` over ``items`` (a list), in order, on ``CPU_WORKERS`` threads: for independent
     jitted CPU calls, which release the GIL. Each worker takes the caller's x64 and default-device
-    settings, which JAX keeps per thread."""
+    settings, which JAX keeps per thread. (The fused kernel's XLA lanes gained nothing from it:
+    6.0e3 LP/s with two workers, 6.9e3 with one, 8,192 LPs on 2 cores.)"""
     global _POOL
     x64, device = jax.config.jax_enable_x64, getattr(jax.config, "jax_default_device", None)
 
