@@ -606,8 +606,10 @@ def _solve_pieces(batch, *args, edges, soft, n_iter):
 
 
 # Threads that solve CPU pieces at once. One 64-LP piece keeps about 1.2 of 2 cores busy (XLA's
-# intra-op parallelism has little to split in it), so pieces run side by side, one per core.
-CPU_WORKERS = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+# intra-op parallelism has little to split in it), so pieces run side by side, one per core, plus
+# one whose Python side (gathers, dispatch) overlaps the others' arithmetic. Measured on 2 cores,
+# 8,192 LPs: 1.0-1.2e4 LP/s with 1 thread, 2.0-2.3e4 with 2, 2.3-2.5e4 with 3, 2.2-2.3e4 with 4.
+CPU_WORKERS = (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)) + 1
 _POOL = None
 
 
