@@ -619,7 +619,9 @@ def map_on_cpu_workers(fn, items):
     settings, which JAX keeps per thread. (The fused kernel's XLA lanes gained nothing from it:
     6.0e3 LP/s with two workers, 6.9e3 with one, 8,192 LPs on 2 cores.)"""
     global _POOL
-    x64, device = jax.config.jax_enable_x64, getattr(jax.config, "jax_default_device", None)
+    # the public probe of the x64 setting in force (context managers included)
+    x64 = jax.dtypes.canonicalize_dtype(np.float64) == np.float64
+    device = getattr(jax.config, "jax_default_device", None)
 
     def in_worker(item):
         with jax.enable_x64(x64), jax.default_device(device):
