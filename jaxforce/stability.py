@@ -138,14 +138,12 @@ def _bound_chunked(contacts: ContactSet, com, rows, duals, loads_of, *, edges, p
     points = contacts.points - np.asarray(com, dtype=float)
     parts = []
     size = min(BOUND_CHUNK_ROWS, 1 << max(0, len(rows) - 1).bit_length())  # few distinct shapes
-    for lo in range(0, len(rows), size):
-        hi = min(lo + size, len(rows))
-        ks = np.minimum(np.arange(lo, lo + size), hi - 1)  # padded by repeating the last row
+    for real, ks in solver._padded_pieces(np.arange(len(rows)), size):  # padded with the last row
         idx = rows[ks]
         torsion = None if contacts.torsion is None else contacts.torsion[idx][:, None]
         parts.append(solver.dual_bound(points[idx][:, None], contacts.normals[idx][:, None], loads_of(ks),
                                        duals[ks][:, None], mu=mu[idx][:, None], fmax=contacts.fmax[idx][:, None],
-                                       edges=edges, torsion=torsion)[: hi - lo])
+                                       edges=edges, torsion=torsion)[: len(real)])
     return np.concatenate(parts) if parts else np.zeros((0, 0))
 
 
