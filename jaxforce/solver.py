@@ -246,6 +246,19 @@ def _scaling(points, normals, wrench, mu, fmax, torsion, s_max, *, edges, soft):
     return A, row_scale, F, length, rho, v, T
 
 
+def _scaled_limits(H, h, fmax, C, K):
+    """The ``H`` rows in the scaled variables ``x = lam / fmax_c``, each row normalized:
+    ``(Hs (.., m, C, K), hs (.., m), hnorm (.., m))``, so that ``H lam <= h`` reads
+    ``Hs x <= hs``. Shared by the interior-point and simplex kernels."""
+    Hs = H.reshape(H.shape[:-1] + (C, K)) * fmax[..., None, :, None]
+    hnorm = jnp.sqrt(jnp.sum(Hs * Hs, axis=(-1, -2)))
+    hnorm = jnp.where(hnorm > 0, hnorm, 1.0)
+    Hs = Hs / hnorm[..., None, None]
+    # |H' x| <= |x|_2 <= sqrt(C) on the feasible set: larger h never binds.
+    hs = jnp.minimum(h / hnorm, 2.0 * math.sqrt(C))
+    return Hs, hs, hnorm
+
+
 def _lp_kernel(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, n_iter):
     """Solve safety-factor LPs; the algorithm is written for one LP.
 
@@ -280,12 +293,7 @@ def _lp_kernel(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges
                                              soft=soft)
     A = jnp.moveaxis(A, -1, -3)  # (.., 6, C, K)
     if m:
-        Hs = H.reshape(H.shape[:-1] + (C, K)) * fmax[..., None, :, None]
-        hnorm = jnp.sqrt(jnp.sum(Hs * Hs, axis=(-1, -2)))
-        hnorm = jnp.where(hnorm > 0, hnorm, 1.0)
-        Hs = Hs / hnorm[..., None, None]
-        # |H' x| <= |x|_2 <= sqrt(C) on the feasible set: larger h never binds.
-        hs = jnp.minimum(h / hnorm, 2.0 * math.sqrt(C))
+        Hs, hs, hnorm = _scaled_limits(H, h, fmax, C, K)
         A = jnp.concatenate([A, jnp.broadcast_to(Hs, lead_cfg + Hs.shape[-3:])], axis=-3)  # (.., 6 + m, C, K)
     else:
         hs = jnp.zeros(lead_cfg + (0,), dtype)
@@ -507,6 +515,13 @@ def _solve_batched(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, e
 # Measured on 2 cores (4096 grasp LPs): 1.05e4 LP/s with 64-LP pieces, 6.3e3 with 256, 4.2e3 with
 # 512. GPUs want the whole batch at once.
 CPU_CHUNK_LPS = 64
+# The simplex's pieces, pivoted in groups: a group's pivot loop runs as long as its slowest LP
+# (11 pivots on average, ~20 for the slowest of 16), and its pivots are small (an 11 x 54 tableau
+# per LP), so small groups waste less; a call carries several groups, since each call costs tens
+# of microseconds of dispatch. Measured on one core, 8,192 bench LPs in 256-LP calls: 12-13 us
+# per LP with groups of 16 or 32, 22 with 64 or more.
+SIMPLEX_PIECE_LPS = 256
+SIMPLEX_GROUP_LPS = 16
 # Iterations every CPU piece gets before the LPs not yet frozen are re-solved with the full budget
 # (see _solve_chunked; 99.4% of grasp LPs freeze within 16).
 CPU_FIRST_SEGMENT = 16
@@ -531,44 +546,66 @@ def host_device_for(n_lps: int):
         return None
 
 
-def _padded_pieces(indices, size):
+def _padded_pieces(indices, size, smallest=None):
     """``(idx, padded)`` for consecutive pieces of ``indices``: ``padded`` has exactly ``size``
     entries, the piece followed by copies of its last index, so every piece has one shape (one
-    compilation) and a padded slot solves a real LP (no degenerate filler)."""
+    compilation) and a padded slot solves a real LP (no degenerate filler). With ``smallest``, a
+    short last piece is padded only to the next power of two times ``smallest`` (a few more
+    shapes, much less padding for small batches)."""
     for start in range(0, len(indices), size):
         idx = indices[start:start + size]
-        yield idx, np.concatenate([idx, np.full(size - len(idx), idx[-1])])
+        n = size
+        if smallest is not None:
+            n = min(size, smallest << max(0, math.ceil(math.log2(len(idx) / smallest))))
+        yield idx, np.concatenate([idx, np.full(n - len(idx), idx[-1])])
 
 
-def _solve_chunked(*args, edges, soft, n_iter):
-    """:func:`_solve_batched` where it is fastest: on the CPU (the default one, or the host's for
-    a small batch on an accelerator, see :func:`host_device_for`) in :func:`_solve_pieces`; a
-    large batch on an accelerator, or traced arrays, in one call."""
+def _batched_solver(method, group=None):
+    """The batched kernel of ``method`` ("structured": :func:`_solve_batched`, the interior-point
+    method; "simplex": :func:`jaxforce.simplex.solve_batched`, in groups of ``group`` LPs), one
+    calling convention."""
+    if method == "simplex":
+        from . import simplex
+
+        return functools.partial(simplex.solve_batched, group=group)
+    return _solve_batched
+
+
+def _solve_chunked(*args, edges, soft, n_iter, method="structured"):
+    """The batched kernel of ``method`` where it is fastest: on the CPU (the default one, or the
+    host's for a small batch on an accelerator, see :func:`host_device_for`) in
+    :func:`_solve_pieces`; a large batch on an accelerator, or traced arrays, in one call.
+    ``n_iter`` is the interior-point iteration budget, or the simplex's pivot budget."""
     arrays = args[:8]
     batch = tuple(np.broadcast_shapes(*(a.shape[:a.ndim - n] for a, n in zip(arrays, _CORE_NDIM))))
     n_lps = math.prod(batch)
+    whole = functools.partial(_batched_solver(method), *args, edges=edges, soft=soft, n_iter=n_iter)
+    pieces = functools.partial(_solve_pieces, batch, *args, edges=edges, soft=soft, n_iter=n_iter, method=method)
     if n_lps == 0 or not all(_is_concrete(a) for a in arrays):
-        return _solve_batched(*args, edges=edges, soft=soft, n_iter=n_iter)
+        return whole()
     if jax.default_backend() != "cpu":
         host = host_device_for(n_lps)
         if host is None:
-            return _solve_batched(*args, edges=edges, soft=soft, n_iter=n_iter)
+            return whole()
         with jax.default_device(host):
-            return _solve_pieces(batch, *args, edges=edges, soft=soft, n_iter=n_iter)
-    return _solve_pieces(batch, *args, edges=edges, soft=soft, n_iter=n_iter)
+            return pieces()
+    return pieces()
 
 
-def _solve_pieces(batch, *args, edges, soft, n_iter):
-    """:func:`_solve_batched` over the flattened ``batch`` in padded pieces of ``CPU_CHUNK_LPS``
-    LPs on the default device (a CPU). Gathers run in NumPy: eager JAX indexing costs a
-    dispatch, and a compile per new shape, for every piece.
+def _solve_pieces(batch, *args, edges, soft, n_iter, method="structured"):
+    """The batched kernel of ``method`` over the flattened ``batch`` in padded pieces of
+    ``CPU_CHUNK_LPS`` LPs (``SIMPLEX_PIECE_LPS`` for the simplex) on the default device (a CPU).
+    Gathers run in NumPy: eager JAX indexing costs a dispatch, and a compile per new shape, for
+    every piece.
 
-    Two segments: every piece first gets ``CPU_FIRST_SEGMENT`` iterations; the LPs not frozen by
-    then are solved again, from the start, with the full budget, in pieces of their own. A
-    frozen LP's state never changes, and an LP's arithmetic does not depend on its piece-mates,
-    so the result is bitwise that of one full-budget pass; but a piece no longer runs all its
-    LPs as long as its slowest one needs.
+    Two segments for the interior-point method: every piece first gets ``CPU_FIRST_SEGMENT``
+    iterations; the LPs not frozen by then are solved again, from the start, with the full
+    budget, in pieces of their own. A frozen LP's state never changes, and an LP's arithmetic
+    does not depend on its piece-mates, so the result is bitwise that of one full-budget pass;
+    but a piece no longer runs all its LPs as long as its slowest one needs.
     """
+    kernel = _batched_solver(method, group=SIMPLEX_GROUP_LPS)
+    piece_lps, smallest = (SIMPLEX_PIECE_LPS, SIMPLEX_GROUP_LPS) if method == "simplex" else (CPU_CHUNK_LPS, None)
     arrays = args[:8]
     n_lps = math.prod(batch)
     shape = batch
@@ -583,14 +620,14 @@ def _solve_pieces(batch, *args, edges, soft, n_iter):
         for a, n_core in zip(host, _CORE_NDIM):
             lead = a.shape[:a.ndim - n_core]  # as many axes as batch (see _prepare), each full or 1
             sub.append(a[tuple(m if d > 1 else np.zeros_like(m) for m, d in zip(multi, lead))])
-        return [np.asarray(o) for o in _solve_batched(*sub, np.asarray(args[8]), edges=edges, soft=soft, n_iter=budget)]
+        return [np.asarray(o) for o in kernel(*sub, np.asarray(args[8]), edges=edges, soft=soft, n_iter=budget)]
 
     def run(indices, budget):
         """Yields ``(idx, outputs)`` for the pieces of ``indices``, solved by the worker threads."""
         return map_on_cpu_workers(lambda piece: (piece[0], solve(piece[1], budget)),
-                                  list(_padded_pieces(indices, CPU_CHUNK_LPS)))
+                                  list(_padded_pieces(indices, piece_lps, smallest)))
 
-    first = min(n_iter, CPU_FIRST_SEGMENT)
+    first = n_iter if method == "simplex" else min(n_iter, CPU_FIRST_SEGMENT)
     outs = None
     for idx, res in run(np.arange(n_lps), first):
         if outs is None:
@@ -765,7 +802,7 @@ def _prepare(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, d
 
 
 def solve_safety_factor(points, normals, wrench, *, mu, fmax, edges=8, torsion=0.0, s_max=10.0,
-                        limits=None, dtype=None, n_iter=N_ITERATIONS) -> SafetyFactorSolution:
+                        limits=None, dtype=None, n_iter=None, method="structured") -> SafetyFactorSolution:
     """Solve safety-factor LPs, with diagnostics.
 
     Args:
@@ -780,8 +817,12 @@ def solve_safety_factor(points, normals, wrench, *, mu, fmax, edges=8, torsion=0
       s_max: cap on ``s`` (> 0); a load the grasp resists ``s_max`` times or more returns it.
       limits: ``None`` or ``(H (..., m, C*K), h (..., m))``, extra ``H lam <= h`` with ``h >= 0``.
       dtype: ``None`` (float64, the library default) or float32.
-      n_iter: most interior-point iterations (a batch stops once all its LPs are frozen; the
-        default is measured to suffice).
+      n_iter: most interior-point iterations (a batch stops once all its LPs are frozen), or
+        simplex pivots per LP; ``None``: :data:`N_ITERATIONS` or ``simplex.MAX_PIVOTS``, measured
+        to suffice.
+      method: ``"structured"`` (the interior-point method: multipliers near the analytic centre
+        of the optimal face) or ``"simplex"`` (:mod:`jaxforce.simplex`: an exact vertex and its
+        multipliers, several times faster on a CPU). Both certify ``status`` from the data.
 
     Leading axes ``...`` of every argument broadcast against each other; axes of size 1 are
     shared, not copied (e.g. points ``(n_cfg, 1, C, 3)`` with wrench ``(n_cfg, n_w, 6)``).
@@ -789,11 +830,17 @@ def solve_safety_factor(points, normals, wrench, *, mu, fmax, edges=8, torsion=0
     Returns:
       :class:`SafetyFactorSolution` with leading axes the broadcast batch shape.
     """
+    if method not in ("structured", "simplex"):
+        raise ValueError(f"method must be 'structured' or 'simplex'; got {method!r}")
+    if n_iter is None:
+        from . import simplex
+
+        n_iter = simplex.MAX_PIVOTS if method == "simplex" else N_ITERATIONS
     with jax.enable_x64(True):
         args, static, batch, dtype = _prepare(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits,
                                               dtype)
         s, status, residual, lam, dual, _, _ = _solve_chunked(
-            *args, jnp.asarray(s_max, dtype), n_iter=int(n_iter), **static
+            *args, jnp.asarray(s_max, dtype), n_iter=int(n_iter), method=method, **static
         )
     return SafetyFactorSolution(s, status, residual, lam, dual)
 
@@ -919,13 +966,17 @@ def _resolve_float64(idx, batch, points, normals, wrench, mu, fmax, edges, torsi
 
 
 # The kernel of the first solve in certified_safety_factor and safety_factor_mixed:
-# "structured" (_lp_kernel, XLA) or "fused" (jaxforce.fused: one Pallas kernel on a GPU; see its
-# docstring and experiments/solver_notes.md for when it pays). JAXFORCE_SOLVER sets the default.
-METHODS = ("structured", "fused")
+# "structured" (_lp_kernel, XLA), "fused" (jaxforce.fused: one Pallas kernel on a GPU; see its
+# docstring and experiments/solver_notes.md for when it pays) or "simplex" (jaxforce.simplex).
+# JAXFORCE_SOLVER sets the default.
+METHODS = ("structured", "fused", "simplex")
 
 
 def _default_method():
-    method = os.environ.get("JAXFORCE_SOLVER", "structured")
+    # The simplex is 3-4x faster than the interior-point method on a CPU (experiments/
+    # solver_notes.md); on accelerators the interior-point kernels stay the default until the
+    # simplex's one-loop-per-batch form is measured there.
+    method = os.environ.get("JAXFORCE_SOLVER", "simplex" if jax.default_backend() == "cpu" else "structured")
     if method not in METHODS:
         raise ValueError(f"JAXFORCE_SOLVER must be one of {METHODS}; got {method!r}")
     return method
@@ -948,7 +999,7 @@ def _first_solve(points, normals, wrench, mu, fmax, edges, torsion, s_max, limit
                 dual = fused.dual_in_original_rows(out[4], *args[:6], s_max, **static) if want_dual else None
                 return tuple(np.asarray(o) for o in out[:3]) + (None if dual is None else np.asarray(dual),)
     sol = solve_safety_factor(points, normals, wrench, mu=mu, fmax=fmax, edges=edges, torsion=torsion, s_max=s_max,
-                              limits=limits, dtype=dtype)
+                              limits=limits, dtype=dtype, method="simplex" if method == "simplex" else "structured")
     dual = np.asarray(sol.dual) if want_dual else None
     return np.asarray(sol.s), np.asarray(sol.status), np.asarray(sol.residual), dual
 
@@ -961,7 +1012,8 @@ def certified_safety_factor(points, normals, wrench, *, mu, fmax, edges=8, torsi
     is solved in ``dtype``; those not CONVERGED (see :class:`Status`) are solved again in float64
     with three times the iterations, and any still not CONVERGED by HiGHS. The stability
     functions use this, so that no decision rests on an inaccurate solve. ``method`` picks the
-    first solve's kernel (:data:`METHODS`; default ``$JAXFORCE_SOLVER`` or ``"structured"``).
+    first solve's kernel (:data:`METHODS`; default ``$JAXFORCE_SOLVER``, else ``"simplex"`` on a
+    CPU and ``"structured"`` on an accelerator).
     Returns float64 NumPy; with ``return_dual`` also ``y (..., 6)``, the first solve's multipliers
     of the equality rows, for :func:`dual_bound` (NaN for the LPs solved again). Any ``y`` gives
     a valid bound; this one is near-optimal.

@@ -1,0 +1,292 @@
+"""Safety-factor LPs by a dense-tableau primal simplex, certified from the data.
+
+The LP and its scaling are :mod:`jaxforce.solver`'s (``solver._scaling``): variables
+``x = lam / fmax_c`` with budgets ``sum_k x_ck <= 1``, ``t = s rho <= T``, the equality rows
+``A x + v t = 0`` and the normalized ``H`` rows ``Hs x <= hs``. It is small (``R = 6 + C + m + 1``
+rows, ``C K + 1`` structural columns; 11 x 41 for two soft grippers) and its optimum is a vertex,
+so a primal simplex reaches it exactly in a few pivots: on the benchmark's grasp LPs 11 on
+average, at most ~30 (``experiments/solver_notes.md``), where the interior-point method needs
+16-40 iterations of a 6 x 6 factorization each. On a CPU that makes it several times faster.
+
+The method, written for one LP (vmapped at the edge):
+
+* Tableau ``[x, t, u, r, q, a | rhs]`` with slacks ``u`` (budgets), ``r`` (H rows), ``q``
+  (``t <= T``) and one artificial ``a`` per equality row. The start ``x = 0, t = 0`` is feasible,
+  so there is no phase 1: the artificials start basic at zero and are *fixed* at zero, so any
+  pivot column with a nonzero entry in an artificial's row is blocked there at ratio 0 (they
+  leave the basis first; an artificial that never leaves marks a rank-deficient grasp, and its
+  row stays satisfied). An artificial never re-enters.
+* Dantzig pricing (most negative reduced cost); ratio test with ties (degenerate vertices, which
+  this homogeneous LP has many of) broken toward artificials, then the largest pivot.
+* A lane stops when no reduced cost is below ``-tol``, or after ``max_pivots``.
+
+Nothing of the tableau is trusted. The primal ``x, t`` (basic values) and the duals (``y``, and
+the budget, limit and bound multipliers, read from the objective row) are checked against the
+scaled data itself: primal infeasibility, dual infeasibility and the duality gap, the same
+``residual`` and ``s`` uncertainty the interior-point method reports, with the same CONVERGED
+tolerances. A lane that cycles, stalls or drifts ends INACCURATE, and the certified paths
+(:func:`jaxforce.solver.certified_safety_factor`) re-solve it with the interior-point method,
+then HiGHS. So a decision never rests on an unverified pivot sequence.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import solver
+from .contacts import generators_per_contact
+
+__all__ = ["MAX_PIVOTS"]
+
+# Pivots per LP before a lane gives up (INACCURATE, re-solved by the interior-point method).
+# Measured on the benchmark's grasp LPs: 11 on average, at most ~30; the hard test sets (1-6
+# contacts, H rows) in tests/test_simplex.py stay far below.
+MAX_PIVOTS = 120
+
+# A reduced cost above -_OPTIMAL_TOL counts as nonnegative; a pivot entry below _PIVOT_TOL as zero.
+# The scaled tableau's entries are O(1) (solver._scaling), so these are absolute.
+_OPTIMAL_TOL = {np.dtype(np.float64): 1e-11, np.dtype(np.float32): 1e-6}
+_PIVOT_TOL = {np.dtype(np.float64): 1e-9, np.dtype(np.float32): 1e-5}
+# After this many degenerate pivots in a row (no progress in t), Bland's rule (smallest indices)
+# replaces Dantzig's until a pivot makes progress: it cannot cycle.
+_STALL_PIVOTS = 12
+# Ratios within this (relative) of the smallest tie: degenerate ties are common in this LP.
+_RATIO_TIE = {np.dtype(np.float64): 1e-12, np.dtype(np.float32): 1e-6}
+
+
+class _Layout(NamedTuple):
+    """Column offsets of the tableau ``[x (C K), t, u (C), r (m), q, a (6) | rhs]``; its rows are
+    ``[equality (6), budget (C), limits (m), t bound, objective]``."""
+
+    C: int
+    K: int
+    m: int
+
+    @property
+    def t(self):
+        return self.C * self.K
+
+    @property
+    def u(self):
+        return self.t + 1
+
+    @property
+    def r(self):
+        return self.u + self.C
+
+    @property
+    def q(self):
+        return self.r + self.m
+
+    @property
+    def a(self):
+        return self.q + 1
+
+    @property
+    def n_cols(self):
+        return self.a + 6
+
+    @property
+    def rows(self):
+        return 6 + self.C + self.m + 1
+
+    def identity_columns(self):
+        """The columns that start as the identity, in row order: they hold ``B^-1`` later."""
+        return np.r_[np.arange(self.a, self.a + 6), np.arange(self.u, self.u + self.C),
+                     np.arange(self.r, self.r + self.m), [self.q]]
+
+
+class _Data(NamedTuple):
+    """One LP's scaled data, kept for the certificate and for the outputs in original units."""
+
+    A_eq: jax.Array  # (6, C K)
+    v: jax.Array  # (6,)
+    T: jax.Array  # ()
+    rho: jax.Array  # ()
+    row_scale: jax.Array  # (6,)
+    fmax: jax.Array  # (C,)
+    Hs: jax.Array  # (m, C K)
+    hs: jax.Array  # (m,)
+    hnorm: jax.Array  # (m,)
+
+
+def _start(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft):
+    """One LP's starting tableau ``(rows + 1, n_cols + 1)`` (artificials and slacks basic) and its
+    scaled data."""
+    dtype = points.dtype
+    C = points.shape[0]
+    K = generators_per_contact(edges, soft)
+    m = H.shape[0]
+    L = _Layout(C, K, m)
+    A, row_scale, _, _, rho, v, T = solver._scaling(points, normals, wrench, mu, fmax, torsion, s_max, edges=edges,
+                                                    soft=soft)
+    A_eq = A.reshape(C * K, 6).T  # contact-major columns
+    if m:
+        Hs, hs, hnorm = solver._scaled_limits(H, h, fmax, C, K)
+        Hs = Hs.reshape(m, C * K)
+    else:
+        Hs, hs, hnorm = jnp.zeros((0, C * K), dtype), jnp.zeros((0,), dtype), jnp.ones((0,), dtype)
+    zeros = functools.partial(jnp.zeros, dtype=dtype)
+    eye = functools.partial(jnp.eye, dtype=dtype)
+    budget = jnp.kron(eye(C), jnp.ones((1, K), dtype))
+    tableau = jnp.concatenate([
+        jnp.concatenate([A_eq, v[:, None], zeros((6, C + m + 1)), eye(6), zeros((6, 1))], axis=1),
+        jnp.concatenate([budget, zeros((C, 1)), eye(C), zeros((C, m + 1 + 6)), jnp.ones((C, 1), dtype)], axis=1),
+        jnp.concatenate([Hs, zeros((m, 1 + C)), eye(m), zeros((m, 1 + 6)), hs[:, None]], axis=1),
+        zeros((1, L.n_cols + 1)).at[0, L.t].set(1.0).at[0, L.q].set(1.0).at[0, -1].set(T),
+        zeros((1, L.n_cols + 1)).at[0, L.t].set(-1.0),  # reduced costs of min -t
+    ], axis=0)
+    return tableau, _Data(A_eq, v, T, rho, row_scale, fmax, Hs, hs, hnorm)
+
+
+def _entering(tableau, bland, L, optimal_tol):
+    """``(j, improvable)``: the entering column, by Dantzig's rule (most negative reduced cost)
+    or Bland's (the first negative one), and whether any reduced cost is negative."""
+    reduced = jnp.where(jnp.arange(L.n_cols) < L.a, tableau[L.rows, :L.n_cols], jnp.inf)
+    improving = reduced < -optimal_tol
+    j = jnp.where(bland, jnp.argmax(improving), jnp.argmin(reduced)).astype(jnp.int32)
+    return j, jnp.any(improving)
+
+
+def _pivot(state, max_pivots, L, tols):
+    """One LP's next pivot, or nothing where it is finished: the update is masked, so a group's
+    loop carries no select over its whole state. ``state = (tableau, basis, j, improvable,
+    blocked, stalled, pivots)``."""
+    tableau, basis, j, improvable, blocked, stalled, k = state
+    optimal_tol, pivot_tol, tie = tols
+    R = L.rows
+    active = improvable & ~blocked & (k < max_pivots)
+    bland = stalled >= _STALL_PIVOTS
+    column_full = tableau[:, j]
+    column = column_full[:R]
+    rhs = jnp.maximum(tableau[:R, -1], 0.0)
+    artificial = basis >= L.a
+    blocks = jnp.where(artificial, jnp.abs(column) > pivot_tol, column > pivot_tol)
+    ratio = jnp.where(blocks, jnp.where(artificial, 0.0, rhs) / jnp.where(blocks, column, 1.0), jnp.inf)
+    best = jnp.min(ratio)
+    tied = ratio <= best + tie * (1.0 + best)
+    # Among tied rows: artificials first, then the largest pivot (stable), or under Bland's rule
+    # the smallest basic index (artificials count as smallest: they never re-enter).
+    largest = jnp.abs(column) + 2.0 * artificial * (1.0 + jnp.max(jnp.abs(column)))
+    smallest = -jnp.where(artificial, -1, basis).astype(column.dtype)
+    i = jnp.argmax(jnp.where(tied, jnp.where(bland, smallest, largest), -jnp.inf))
+    # No blocking row cannot happen in this bounded LP but by round-off: the LP stops there.
+    blocked = blocked | (active & ~jnp.isfinite(best))
+    go = active & ~blocked
+    row = tableau[i] / jnp.where(go, column[i], 1.0)
+    # Row i becomes row / pivot and every other row loses its multiple of it, in one update with
+    # the factors column - e_i (row i: tableau_i - (pivot - 1) tableau_i / pivot).
+    factor = jnp.where(go, column_full - (jnp.arange(R + 1) == i), 0.0)
+    tableau = tableau - factor[:, None] * row[None, :]
+    basis = jnp.where(go & (jnp.arange(R) == i), j, basis)
+    stalled = jnp.where(go, jnp.where(best * jnp.abs(column[i]) <= tie, stalled + 1, 0), stalled)
+    j_next, improvable_next = _entering(tableau, stalled >= _STALL_PIVOTS, L, optimal_tol)
+    return (tableau, basis, jnp.where(go, j_next, j), jnp.where(go, improvable_next, improvable), blocked, stalled,
+            k + active)
+
+
+def _certificate(start, tableau, basis, improvable, blocked, data, s_max, L):
+    """One LP's outputs in ``solver._lp_kernel``'s form, ``(s, status, residual, lam (C K,),
+    dual (6,), budget_dual (C,), limit_dual (m,))``, after one step of iterative refinement, with
+    the residual measured against the scaled data (nothing of the tableau is trusted)."""
+    dtype = tableau.dtype
+    d = np.dtype(dtype)
+    R, CK = L.rows, L.C * L.K
+    # The columns that started as the identity now hold B^-1, row for row: one refinement step
+    # with it corrects the pivots' round-off (~1e-9 after 30 pivots on ill-conditioned LPs).
+    constraints, rhs, cost = start[:R, :L.n_cols], start[:R, -1], start[R, :L.n_cols]
+    identity = L.identity_columns()
+    B_inv = tableau[:R, identity]
+    B = constraints[:, basis]
+    values = tableau[:R, -1]
+    values = values + B_inv @ (rhs - B @ values)
+    prices = -tableau[R, identity]  # simplex multipliers: reduced costs = cost - constraints^T prices
+    prices = prices + B_inv.T @ (cost[basis] - B.T @ prices)
+    primal = jnp.zeros((L.n_cols,), dtype).at[basis].set(values)
+    x, t = primal[:CK], primal[L.t]
+    # In the interior-point method's sign convention (solver._lp_kernel's residuals).
+    y = prices[:6]
+    pu, pr, pq = -prices[6:6 + L.C], -prices[6 + L.C:6 + L.C + L.m], -prices[R - 1]
+    budget = start[6:6 + L.C, :CK]
+    A_eq, v, T, rho = data.A_eq, data.v, data.T, data.rho
+    r_E = A_eq @ x + v * t
+    primal_infeasibility = jnp.max(jnp.concatenate([
+        jnp.abs(r_E), jnp.maximum(budget @ x - 1.0, 0.0), jnp.maximum(data.Hs @ x - data.hs, 0.0),
+        jnp.maximum(-x, 0.0), jnp.stack([jnp.maximum(t - T, 0.0), jnp.maximum(-t, 0.0)])]))
+    zx = pu @ budget + pr @ data.Hs - y @ A_eq
+    zt = -1.0 - v @ y + pq
+    dual_infeasibility = jnp.max(jnp.maximum(-jnp.concatenate([zx, zt[None], pu, pr, pq[None]]), 0.0))
+    gap = jnp.abs(jnp.sum(pu) + data.hs @ pr + T * pq - t) / (1.0 + jnp.abs(t))
+    residual = jnp.maximum(jnp.maximum(primal_infeasibility, dual_infeasibility), gap)
+    tiny = jnp.asarray(np.sqrt(np.finfo(d).tiny), dtype)
+    s_uncertainty = jnp.max(jnp.abs(r_E)) / jnp.maximum(jnp.linalg.norm(v) * jnp.maximum(t, rho), tiny)
+    ok = ~improvable & ~blocked & jnp.isfinite(residual) & (residual < solver._CONVERGED_TOL[d])
+    ok = ok & (s_uncertainty < solver._S_UNCERTAINTY_TOL[d])
+    status = jnp.where(ok, solver.Status.CONVERGED, solver.Status.INACCURATE).astype(jnp.int32)
+    residual = jnp.where(jnp.isfinite(residual), residual, jnp.inf)
+    s = jnp.clip(t / rho, 0.0, s_max)
+    lam = jnp.maximum(x, 0.0) * jnp.repeat(data.fmax, L.K)
+    return (s, status, residual, lam, y * data.row_scale / rho, pu / (rho * data.fmax), pr / (rho * data.hnorm))
+
+
+def _solve_group(points, normals, wrench, mu, fmax, torsion, H, h, s_max, max_pivots, *, edges, soft):
+    """A group of LPs (one leading axis): set-up and certificate vmapped per LP, the pivots in one
+    loop over the group that stops with its slowest LP. Returns the certificate's outputs and
+    the pivots each LP took."""
+    n = points.shape[0]
+    dtype = points.dtype
+    L = _Layout(points.shape[1], generators_per_contact(edges, soft), H.shape[1])
+    d = np.dtype(dtype)
+    tols = (_OPTIMAL_TOL[d], _PIVOT_TOL[d], _RATIO_TIE[d])
+    start, data = jax.vmap(functools.partial(_start, edges=edges, soft=soft), in_axes=(0,) * 8 + (None,))(
+        points, normals, wrench, mu, fmax, torsion, H, h, s_max)
+    basis = jnp.broadcast_to(jnp.asarray(L.identity_columns(), jnp.int32), (n, L.rows))
+    j, improvable = jax.vmap(lambda tab: _entering(tab, False, L, tols[0]))(start)
+    zero = jnp.zeros((n,), jnp.int32)
+    state = (start, basis, j, improvable, jnp.zeros((n,), bool), zero, zero)
+    step = jax.vmap(lambda st: _pivot(st, max_pivots, L, tols))
+
+    def running(state):
+        _, _, _, improvable, blocked, _, k = state
+        return jnp.any(improvable & ~blocked & (k < max_pivots))
+
+    tableau, basis, _, improvable, blocked, _, pivots = jax.lax.while_loop(running, step, state)
+    out = jax.vmap(lambda *a: _certificate(*a, s_max, L))(start, tableau, basis, improvable, blocked, data)
+    return out + (pivots,)
+
+
+@functools.partial(jax.jit, static_argnames=("edges", "soft", "group"))
+def _solve_batched_jit(points, normals, wrench, mu, fmax, torsion, H, h, s_max, max_pivots, *, edges, soft,
+                       group=None):
+    """:func:`_solve_group` over broadcasting leading axes (``solver._lp_kernel``'s arguments).
+
+    ``group``: solve the flattened batch in consecutive groups of this many LPs, one after
+    another (``lax.map``); each group's pivot loop stops with its own slowest LP. On a CPU that
+    wastes fewer pivots than one loop over the whole batch, while one call still carries many
+    LPs (a call costs tens of microseconds of dispatch). ``None``: one loop over the batch (a GPU).
+    """
+    arrays = (points, normals, wrench, mu, fmax, torsion, H, h)
+    lead = jnp.broadcast_shapes(*(a.shape[:a.ndim - n] for a, n in zip(arrays, solver._CORE_NDIM)))
+    n_lps = math.prod(lead)
+    if group is None or n_lps % group or n_lps <= group:
+        group = n_lps
+
+    def grouped(a, n_core):
+        a = jnp.broadcast_to(a, lead + a.shape[a.ndim - n_core:])
+        return a.reshape((n_lps // group, group) + a.shape[len(lead):])
+
+    solve = functools.partial(_solve_group, s_max=s_max, max_pivots=max_pivots, edges=edges, soft=soft)
+    out = jax.lax.map(lambda a: solve(*a), [grouped(a, n) for a, n in zip(arrays, solver._CORE_NDIM)])
+    return tuple(o.reshape(lead + o.shape[2:]) for o in out)
+
+
+def solve_batched(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, n_iter, group=None):
+    """``solver._solve_batched``'s contract (``n_iter`` is the pivot budget), by the simplex."""
+    return _solve_batched_jit(points, normals, wrench, mu, fmax, torsion, H, h, s_max, np.int32(n_iter), edges=edges,
+                              soft=soft, group=group)[:7]

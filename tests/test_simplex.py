@@ -1,0 +1,175 @@
+"""The simplex kernel (jaxforce.simplex) against HiGHS, the interior-point method and its own certificate.
+
+The reference sets are tests/test_solver.py's: 1,000 random LPs with 1-6 contacts, soft and point
+contacts, with and without H rows (28 of them in the last group), about half rescaled to lie within
+1e-5..1e-2 of the decision boundary, loads no grasp resists and saturated ones.
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+from jaxforce import simplex, solver
+from jaxforce.solver import Status, solve_safety_factor
+from reference import reference_generators
+from test_solver import (DECISION_BAND, F64_REL_TOL, GROUPS, S_MAX, hard_problems, random_problems, relative_error,
+                         solve_jax, take, tiny_loads)
+
+
+@pytest.fixture(scope="module")
+def simplex_sets():
+    sets = []
+    for i, group in enumerate(GROUPS):
+        P, ref = hard_problems(10 + i, *group)
+        sets.append((P, ref, solve_jax(P, S_MAX, method="simplex")))
+    return sets
+
+
+def pivots_taken(P):
+    with jax.enable_x64(True):
+        args, static, _, dtype = solver._prepare(P["points"], P["normals"], P["wrench"], P["mu"], P["fmax"], P["edges"],
+                                                 0.0 if P["torsion"] is None else P["torsion"], S_MAX, P["limits"], None)
+        out = simplex._solve_batched_jit(*args, np.asarray(S_MAX, dtype), np.int32(simplex.MAX_PIVOTS), **static,
+                                         group=16)
+    return np.asarray(out[-1])
+
+
+def test_simplex_matches_highs_and_certifies_every_hard_lp(simplex_sets):
+    for P, ref, sol in simplex_sets:
+        s, status = np.asarray(sol.s), np.asarray(sol.status)
+        assert np.all(status == Status.CONVERGED), (P["points"].shape, np.mean(status == Status.CONVERGED))
+        err = relative_error(s, ref)
+        assert err.max() <= F64_REL_TOL, (P["points"].shape, P["limits"] is not None, err.max())
+        outside = np.abs(ref - 1) > DECISION_BAND
+        np.testing.assert_array_equal(s[outside] >= 1, ref[outside] >= 1)
+        assert np.all(np.asarray(sol.residual) < 1e-9)
+        for field in sol:
+            assert np.all(np.isfinite(np.asarray(field)))
+
+
+def test_no_hard_lp_needs_the_whole_pivot_budget(simplex_sets):
+    """Dantzig's rule alone cycled on two of these LPs (120 pivots, then INACCURATE); after
+    _STALL_PIVOTS degenerate pivots Bland's rule takes over, which cannot cycle."""
+    for P, _, _ in simplex_sets:
+        pivots = pivots_taken(P)
+        # measured: at most 50-65 per group (the 6-contact group with H rows), 2.5-18 on average
+        assert pivots.max() < 0.75 * simplex.MAX_PIVOTS, (P["points"].shape, pivots.max())
+        assert 1 <= pivots.mean() <= 25
+
+
+def test_simplex_primal_solution_is_feasible(simplex_sets):
+    P, ref, sol = simplex_sets[3]  # with H rows
+    lam, s = np.asarray(sol.lam), np.asarray(sol.s)
+    for i in range(0, len(ref), 7):
+        G = reference_generators(P["points"][i], P["normals"][i], P["mu"][i], P["edges"], None)
+        scale = P["fmax"][i].mean()
+        assert np.abs(G @ lam[i] + s[i] * P["wrench"][i]).max() <= 1e-9 * scale * (1 + np.abs(G).max())
+        assert lam[i].min() >= 0
+        assert np.all(lam[i].reshape(6, -1).sum(-1) <= P["fmax"][i] * (1 + 1e-9))
+        H, h = P["limits"][0][i], P["limits"][1][i]
+        assert np.all(H @ lam[i] <= h + 1e-9 * scale)
+
+
+def test_simplex_duals_are_optimal_certificates(simplex_sets):
+    """The vertex duals give dual_bound(y) = s* where 0 < s* < s_max (strong duality), and bound
+    s* from above everywhere (weak duality)."""
+    n_tight = 0
+    for P, ref, sol in simplex_sets:
+        kw = dict(mu=P["mu"], fmax=P["fmax"], edges=P["edges"], torsion=P["torsion"])
+        bound = solver.dual_bound(P["points"], P["normals"], P["wrench"], np.asarray(sol.dual), **kw)
+        assert np.all(bound >= ref * (1 - 1e-9) - 1e-12)
+        if P["limits"] is None:
+            inner = (ref > 1e-3) & (ref < 0.99 * S_MAX)
+            np.testing.assert_allclose(bound[inner], ref[inner], rtol=1e-8)
+            n_tight += inner.sum()
+    assert n_tight > 100
+
+
+def test_simplex_agrees_with_the_interior_point_method(simplex_sets):
+    for P, _, sol in simplex_sets:
+        ipm = solve_jax(P, S_MAX)
+        np.testing.assert_allclose(np.asarray(sol.s), np.asarray(ipm.s), rtol=1e-7, atol=1e-9)
+
+
+def test_groups_and_piece_mates_change_only_round_off():
+    """An LP's result does not depend on its piece-mates: bitwise, for one compiled shape (the
+    batch reversed); other group sizes compile other vectorized code, equal to round-off."""
+    P = random_problems(np.random.default_rng(3), 48, 3, soft=True, m=2)
+    with jax.enable_x64(True):
+        args, static, _, dtype = solver._prepare(P["points"], P["normals"], P["wrench"], P["mu"], P["fmax"], P["edges"],
+                                                 P["torsion"], S_MAX, P["limits"], None)
+
+        def solve(arrays, group):
+            out = simplex.solve_batched(*arrays, np.asarray(S_MAX, dtype), n_iter=simplex.MAX_PIVOTS, group=group,
+                                        **static)
+            return [np.asarray(o) for o in out]
+
+        base = solve(args, 16)
+        flipped = [o[::-1] for o in solve([a[::-1] for a in args], 16)]
+        others = [solve(args, g) for g in (None, 8)]
+    for a, b in zip(base, flipped):
+        np.testing.assert_array_equal(a, b)
+    for other in others:
+        np.testing.assert_allclose(other[0], base[0], rtol=1e-12, atol=1e-14)
+        np.testing.assert_array_equal(other[1], base[1])
+
+
+def test_batched_equals_loop_of_singles():
+    P = random_problems(np.random.default_rng(4), 6, 2, soft=True, m=1)
+    batched = solve_jax(P, S_MAX, method="simplex")
+    for i in range(6):
+        single = solve_jax(take(P, i), S_MAX, method="simplex")
+        assert single.s.shape == ()
+        np.testing.assert_allclose(single.s, batched.s[i], rtol=1e-12)
+        assert int(single.status) == int(batched.status[i])
+
+
+def test_a_pivot_budget_too_small_is_reported_not_trusted(simplex_sets):
+    P, ref, _ = simplex_sets[0]
+    short = solve_jax(P, S_MAX, method="simplex", n_iter=3)
+    status = np.asarray(short.status)
+    assert np.mean(status != Status.CONVERGED) > 0.5
+    converged = status == Status.CONVERGED
+    assert relative_error(np.asarray(short.s), ref)[converged].max() <= F64_REL_TOL
+    certified = solver.certified_safety_factor(P["points"][:64], P["normals"][:64], P["wrench"][:64], mu=P["mu"][:64],
+                                               fmax=P["fmax"][:64], torsion=P["torsion"][:64], s_max=S_MAX,
+                                               method="simplex")
+    assert relative_error(certified, ref[:64]).max() <= F64_REL_TOL
+
+
+def test_tiny_loads_are_never_certified_wrong():
+    points, normals, wrench, expected = tiny_loads()
+    kw = dict(mu=0.5, fmax=100.0, torsion=0.003, s_max=S_MAX)
+    raw = solve_safety_factor(points, normals, wrench, method="simplex", **kw)
+    converged = np.asarray(raw.status) == Status.CONVERGED
+    np.testing.assert_allclose(np.asarray(raw.s)[converged], expected[converged], atol=1e-6 * S_MAX)
+    certified = solver.certified_safety_factor(points, normals, wrench, method="simplex", **kw)
+    np.testing.assert_allclose(certified, expected, atol=1e-9)
+
+
+def test_extreme_inputs_return_status_not_nan():
+    pts = np.array([[0.0, 0.05, 0.0], [0.0, -0.05, 0.0]])
+    nrm = np.array([[0.0, -1.0, 0.0], [0.0, 1.0, 0.0]])
+    w = np.array([[0, 0, -1e12, 0, 0, 0], [0, 0, 0, 0, 0, 0], [1e-12, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, 1e9]], float)
+    sol = solve_safety_factor(pts, nrm, w, mu=0.5, fmax=1e4, torsion=0.01, method="simplex")
+    for field in sol:
+        assert np.all(np.isfinite(np.asarray(field)))
+    s = np.asarray(sol.s)
+    np.testing.assert_allclose(s[1:3], S_MAX, rtol=1e-9)
+    assert s[0] < 1e-6 and s[3] < 1e-6
+
+
+def test_second_call_with_same_shapes_compiles_nothing():
+    rng = np.random.default_rng(5)
+    P1, P2 = random_problems(rng, 7, 2, soft=True), random_problems(rng, 7, 2, soft=True)
+    solve_jax(P1, S_MAX, method="simplex")
+    before = simplex._solve_batched_jit._cache_size()
+    solve_jax(P2, 3.0, method="simplex")
+    assert simplex._solve_batched_jit._cache_size() == before
+
+
+def test_unknown_method_is_named():
+    with pytest.raises(ValueError, match="method"):
+        solve_safety_factor(np.zeros((1, 3)), np.array([[0, 0, 1.0]]), np.zeros(6), mu=0.5, fmax=1.0, method="dual")
