@@ -1,4 +1,4 @@
-"""Benchmark: safety-factor LPs per second, jaxforce's batched IPM against HiGHS, in one run.
+"""Benchmark: safety-factor LPs per second, jaxforce's batched IPM and simplex against HiGHS, in one run.
 
 The work unit is MEASUREMENTS.md's: 4 soft-finger contacts, 8-edge pyramids, 40 generator
 columns. HiGHS solves the LPs one at a time, through ``scipy.optimize.linprog(method="highs")``
@@ -238,6 +238,27 @@ def bench_jaxforce(P, batch, dtype, repeats):
     return batch / t
 
 
+def bench_simplex(P, batch, repeats):
+    args, kw = jax_inputs(P, slice(0, batch))
+
+    def run():
+        return np.asarray(solver.solve_safety_factor(*args, **kw, method="simplex").s)
+
+    return batch / time_best(run, repeats)
+
+
+def simplex_pivots(P, idx):
+    """Pivots per LP of the simplex (jaxforce.simplex), in its CPU groups."""
+    from jaxforce import simplex
+
+    args, kw = jax_inputs(P, idx)
+    with jax.enable_x64(True):
+        prepared, static, _, _ = solver._prepare(*args, kw["mu"], kw["fmax"], EDGES, kw["torsion"], S_MAX, None, None)
+        out = simplex._solve_batched_jit(*prepared, jnp.asarray(S_MAX, jnp.float64), np.int32(simplex.MAX_PIVOTS),
+                                         group=solver.SIMPLEX_GROUP_LPS, **static)
+    return np.asarray(out[-1])
+
+
 def fused_solve(P, idx, dtype):
     """(s, status, iterations) of the fused kernel (jaxforce.fused; Pallas on a GPU)."""
     from jaxforce import fused
@@ -315,6 +336,9 @@ def main(argv=None):
         ref, ref_hs, lps_linprog, lps_highspy = s64, s64, float("nan"), float("nan")
         reference = "jaxforce float64"
     s32 = np.asarray(solver.safety_factor(*args64, **kw64, dtype=np.float32))
+    simplex_sol = solver.solve_safety_factor(*args64, **kw64, method="simplex")
+    s_simplex = np.asarray(simplex_sol.s)
+    pivots = simplex_pivots(P, idx)
     err64 = float(np.max(np.abs(s64 - ref) / np.maximum(ref, 1e-3)))
     err32 = float(np.max(np.abs(s32 - ref) / np.maximum(ref, 1e-3)))
     rows = [dict(method="linprog(highs), one at a time", batch=1, lps=lps_linprog, err=0.0),
@@ -325,6 +349,9 @@ def main(argv=None):
     for b in batches:
         rows.append(dict(method=f"jaxforce float64 (<= {solver.N_ITERATIONS} it)", batch=b,
                          lps=bench_jaxforce(P, b, None, repeats), err=err64))
+        rows.append(dict(method="jaxforce simplex float64", batch=b, lps=bench_simplex(P, b, repeats),
+                         err=float(np.max(np.abs(s_simplex - ref) / np.maximum(ref, 1e-3))),
+                         mean_pivots=float(pivots.mean())))
         rows.append(dict(method=f"jaxforce float32 (<= {solver.N_ITERATIONS} it)", batch=b,
                          lps=bench_jaxforce(P, b, np.float32, repeats), err=err32))
         if mixed is not None:
@@ -370,7 +397,13 @@ def main(argv=None):
     # always needs it), an upper bound on the CPU, whose pieces mostly stop after ~16 iterations.
     for r in rows:
         prec = "float32" if "float32" in r["method"] else "float64"
-        if r["method"].startswith("jaxforce") and prec in flops:
+        if "simplex" in r["method"]:
+            # analytic: each pivot updates the whole (rows + 1) x (columns + 1) tableau with one
+            # multiply-add per entry (11 x 54 for 4 soft contacts; pricing and ratio test are ~5%)
+            C, K = N_CONTACTS, EDGES + 2
+            r["flops_per_lp"] = r["mean_pivots"] * 2 * (6 + C + 2) * (C * K + C + 9)
+            r["gflops"] = r["flops_per_lp"] * r["lps"] / 1e9
+        elif r["method"].startswith("jaxforce") and prec in flops:
             r["flops_per_lp"] = flops[prec][0]
             r["gflops"] = flops[prec][0] * r["lps"] / 1e9
     dec64 = s64 >= 1
@@ -380,6 +413,10 @@ def main(argv=None):
         decision_mismatch["mixed_rechecked_share"] = float(mixed[1]["rechecked_share"])
         decision_mismatch["mixed_band"] = float(mixed[1]["band"])
     decision_mismatch["float64_vs_highs"] = int(np.sum(dec64 != (ref >= 1)))
+    decision_mismatch["simplex"] = int(np.sum((s_simplex >= 1) != dec64))
+    decision_mismatch["simplex_vs_highs"] = int(np.sum((s_simplex >= 1) != (ref >= 1)))
+    decision_mismatch["simplex_not_converged"] = int(np.sum(np.asarray(simplex_sol.status) != 0))
+    decision_mismatch["simplex_pivots_mean_max"] = (float(pivots.mean()), int(pivots.max()))
     print(f"device: {device}; jax {jax.__version__}; reference ({reference}) on {n_highs} LPs")
     print(f"{'method':42s} {'batch':>7s} {'LP/s':>11s} {'x highspy':>10s} {'max rel err':>12s} {'GFLOP/s':>8s} "
           f"{'of floor':>9s}")
@@ -387,6 +424,7 @@ def main(argv=None):
         r["ratio_highspy"] = r["lps"] / lps_highspy
         r["floor_share"] = r["lps"] / FLOOR_LPS if jax.devices()[0].platform == "gpu" else float("nan")
         extra = f" {r['mean_iterations']:.1f} it/LP" if "mean_iterations" in r else ""
+        extra += f" {r['mean_pivots']:.1f} pivots/LP" if "mean_pivots" in r else ""
         print(f"{r['method']:42s} {r['batch']:7d} {r['lps']:11.4g} {r['ratio_highspy']:10.3g} {r['err']:12.2e} "
               f"{r.get('gflops', float('nan')):8.3g} {_percent(r['floor_share']):>9s}{extra}")
     print("flops per LP (total, per iteration):", {k: (f"{v[0]:.3g}", f"{v[1]:.3g}") for k, v in flops.items()})

@@ -972,11 +972,13 @@ def _resolve_float64(idx, batch, points, normals, wrench, mu, fmax, edges, torsi
 METHODS = ("structured", "fused", "simplex")
 
 
-def _default_method():
-    # The simplex is 3-4x faster than the interior-point method on a CPU (experiments/
-    # solver_notes.md); on accelerators the interior-point kernels stay the default until the
-    # simplex's one-loop-per-batch form is measured there.
-    method = os.environ.get("JAXFORCE_SOLVER", "simplex" if jax.default_backend() == "cpu" else "structured")
+def _default_method(n_lps=None):
+    """``$JAXFORCE_SOLVER``, else the simplex wherever the solve runs on a CPU (3-4x faster there
+    than the interior-point method, experiments/solver_notes.md: the default backend, or a batch
+    of ``n_lps`` small enough for the host, see :func:`host_device_for`), else "structured" (the
+    simplex's one loop per batch is not yet measured on accelerators)."""
+    on_cpu = jax.default_backend() == "cpu" or (n_lps is not None and host_device_for(n_lps) is not None)
+    method = os.environ.get("JAXFORCE_SOLVER", "simplex" if on_cpu else "structured")
     if method not in METHODS:
         raise ValueError(f"JAXFORCE_SOLVER must be one of {METHODS}; got {method!r}")
     return method
@@ -986,7 +988,12 @@ def _first_solve(points, normals, wrench, mu, fmax, edges, torsion, s_max, limit
     """``(s, status, residual, dual)`` as NumPy, by ``method``; ``dual`` is the equality rows'
     multipliers ``y (..., 6)`` where ``want_dual``, else ``None``. LPs with limits (H rows)
     always take the structured kernel: the fused one has no H rows."""
-    method = _default_method() if method is None else method
+    if method is None:
+        try:
+            n_lps = math.prod(np.broadcast_shapes(np.shape(points)[:-2], np.shape(normals)[:-2], np.shape(wrench)[:-1]))
+        except ValueError:  # bad shapes: _prepare names the culprit below
+            n_lps = None
+        method = _default_method(n_lps)
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS} or None; got {method!r}")
     if method == "fused" and limits is None:

@@ -134,6 +134,6 @@ def test_bad_method_is_named():
     P, _ = hard_problems(0, 2, True, 0, 4)
     with pytest.raises(ValueError, match="method"):
         solver.certified_safety_factor(P["points"], P["normals"], P["wrench"], mu=P["mu"], fmax=P["fmax"],
-                                       torsion=P["torsion"], method="simplex")
+                                       torsion=P["torsion"], method="newton")
     with pytest.raises(ValueError, match="backend"):
         fused.solve_fused(*prepared(P)[0], edges=8, soft=True, n_iter=5, s_max=S_MAX, backend="cuda")
