@@ -132,26 +132,44 @@ def _start(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, so
         Hs = Hs.reshape(m, C * K)
     else:
         Hs, hs, hnorm = jnp.zeros((0, C * K), dtype), jnp.zeros((0,), dtype), jnp.ones((0,), dtype)
-    zeros = functools.partial(jnp.zeros, dtype=dtype)
-    eye = functools.partial(jnp.eye, dtype=dtype)
-    budget = jnp.kron(eye(C), jnp.ones((1, K), dtype))
+    # Everything but the data is a NumPy constant: the tableau is one concatenation per block of
+    # rows (assembling it from many small pieces cost more than the scaling, under vmap).
+    template = _template(L, dtype)
     tableau = jnp.concatenate([
-        jnp.concatenate([A_eq, v[:, None], zeros((6, C + m + 1)), eye(6), zeros((6, 1))], axis=1),
-        jnp.concatenate([budget, zeros((C, 1)), eye(C), zeros((C, m + 1 + 6)), jnp.ones((C, 1), dtype)], axis=1),
-        jnp.concatenate([Hs, zeros((m, 1 + C)), eye(m), zeros((m, 1 + 6)), hs[:, None]], axis=1),
-        zeros((1, L.n_cols + 1)).at[0, L.t].set(1.0).at[0, L.q].set(1.0).at[0, -1].set(T),
-        zeros((1, L.n_cols + 1)).at[0, L.t].set(-1.0),  # reduced costs of min -t
+        jnp.concatenate([A_eq, v[:, None], template[:6, L.t + 1:]], axis=1),
+        template[6:6 + C],
+        jnp.concatenate([Hs, template[6 + C:6 + C + m, L.t:-1], hs[:, None]], axis=1),
+        jnp.concatenate([template[L.rows - 1:L.rows, :-1], T[None, None]], axis=1),
+        template[L.rows:],
     ], axis=0)
     return tableau, _Data(A_eq, v, T, rho, row_scale, fmax, Hs, hs, hnorm)
+
+
+@functools.lru_cache(maxsize=None)
+def _template(L, dtype):
+    """The tableau's constant entries: budget rows (ones over each contact's columns, the slack,
+    the right-hand side 1), the slacks' and artificials' identity, the t-bound row and the
+    objective (minimize -t)."""
+    table = np.zeros((L.rows + 1, L.n_cols + 1), dtype)
+    for c in range(L.C):
+        table[6 + c, c * L.K:(c + 1) * L.K] = 1.0
+        table[6 + c, -1] = 1.0
+    table[np.arange(L.rows), L.identity_columns()] = 1.0
+    table[L.rows - 1, L.t] = 1.0
+    table[L.rows, L.t] = -1.0
+    return table
 
 
 def _entering(tableau, bland, L, optimal_tol):
     """``(j, improvable)``: the entering column, by Dantzig's rule (most negative reduced cost)
     or Bland's (the first negative one), and whether any reduced cost is negative."""
-    reduced = jnp.where(jnp.arange(L.n_cols) < L.a, tableau[L.rows, :L.n_cols], jnp.inf)
-    improving = reduced < -optimal_tol
-    j = jnp.where(bland, jnp.argmax(improving), jnp.argmin(reduced)).astype(jnp.int32)
-    return j, jnp.any(improving)
+    index = jnp.arange(L.n_cols)
+    reduced = jnp.where(index < L.a, tableau[L.rows, :L.n_cols], jnp.inf)
+    # One reduction for both rules (each reduction is a kernel of its own in the pivot loop).
+    key = jnp.where(bland, jnp.where(reduced < -optimal_tol, index.astype(reduced.dtype), jnp.inf), reduced)
+    j = jnp.argmin(key).astype(jnp.int32)
+    smallest = key[j]
+    return j, jnp.where(bland, smallest < jnp.inf, smallest < -optimal_tol)
 
 
 def _pivot(state, max_pivots, L, tols):
@@ -173,7 +191,8 @@ def _pivot(state, max_pivots, L, tols):
     tied = ratio <= best + tie * (1.0 + best)
     # Among tied rows: artificials first, then the largest pivot (stable), or under Bland's rule
     # the smallest basic index (artificials count as smallest: they never re-enter).
-    largest = jnp.abs(column) + 2.0 * artificial * (1.0 + jnp.max(jnp.abs(column)))
+    size = jnp.abs(column)
+    largest = size / (1.0 + size) + 2.0 * artificial  # artificials in [2, 3), the others in [0, 1)
     smallest = -jnp.where(artificial, -1, basis).astype(column.dtype)
     i = jnp.argmax(jnp.where(tied, jnp.where(bland, smallest, largest), -jnp.inf))
     # No blocking row cannot happen in this bounded LP but by round-off: the LP stops there.
