@@ -519,8 +519,9 @@ CPU_CHUNK_LPS = 64
 # (11 pivots on average, ~20 for the slowest of 16), and its pivots are small (an 11 x 54 tableau
 # per LP), so small groups waste less; a call carries several groups, since each call costs tens
 # of microseconds of dispatch. Measured on one core, 8,192 bench LPs in 256-LP calls: 12-13 us
-# per LP with groups of 16 or 32, 22 with 64 or more.
-SIMPLEX_PIECE_LPS = 256
+# per LP with groups of 16 or 32, 22 with 64 or more; on 2 cores with the worker threads, 32,768
+# bench LPs: 1.0e5 / 1.2e5 / 1.3-1.46e5 / 1.49e5 LP/s with 128 / 256 / 512 / 1024-LP pieces.
+SIMPLEX_PIECE_LPS = 512
 SIMPLEX_GROUP_LPS = 16
 # Iterations every CPU piece gets before the LPs not yet frozen are re-solved with the full budget
 # (see _solve_chunked; 99.4% of grasp LPs freeze within 16).
