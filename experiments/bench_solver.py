@@ -357,7 +357,8 @@ def main(argv=None):
         if mixed is not None:
             a_b, kw_b = jax_inputs(P, slice(0, b))
             t = time_best(lambda: np.asarray(solver.safety_factor_mixed(*a_b, **kw_b)), repeats)
-            rows.append(dict(method="jaxforce mixed (f32 + f64 re-check)", batch=b, lps=b / t,
+            # the float32 solve takes the default method: the simplex on a CPU
+            rows.append(dict(method=f"jaxforce mixed ({solver._default_method(b)} f32 + f64 re-check)", batch=b, lps=b / t,
                              err=float(np.max(np.abs(mixed[0] - ref) / np.maximum(ref, 1e-3)))))
     fused_info = {}
     if not args.no_fused:
@@ -397,13 +398,13 @@ def main(argv=None):
     # always needs it), an upper bound on the CPU, whose pieces mostly stop after ~16 iterations.
     for r in rows:
         prec = "float32" if "float32" in r["method"] else "float64"
-        if "simplex" in r["method"]:
+        if "mean_pivots" in r:
             # analytic: each pivot updates the whole (rows + 1) x (columns + 1) tableau with one
             # multiply-add per entry (11 x 54 for 4 soft contacts; pricing and ratio test are ~5%)
             C, K = N_CONTACTS, EDGES + 2
             r["flops_per_lp"] = r["mean_pivots"] * 2 * (6 + C + 2) * (C * K + C + 9)
             r["gflops"] = r["flops_per_lp"] * r["lps"] / 1e9
-        elif r["method"].startswith("jaxforce") and prec in flops:
+        elif r["method"].startswith("jaxforce") and "mixed" not in r["method"] and prec in flops:
             r["flops_per_lp"] = flops[prec][0]
             r["gflops"] = flops[prec][0] * r["lps"] / 1e9
     dec64 = s64 >= 1
@@ -418,14 +419,14 @@ def main(argv=None):
     decision_mismatch["simplex_not_converged"] = int(np.sum(np.asarray(simplex_sol.status) != 0))
     decision_mismatch["simplex_pivots_mean_max"] = (float(pivots.mean()), int(pivots.max()))
     print(f"device: {device}; jax {jax.__version__}; reference ({reference}) on {n_highs} LPs")
-    print(f"{'method':42s} {'batch':>7s} {'LP/s':>11s} {'x highspy':>10s} {'max rel err':>12s} {'GFLOP/s':>8s} "
+    print(f"{'method':48s} {'batch':>7s} {'LP/s':>11s} {'x highspy':>10s} {'max rel err':>12s} {'GFLOP/s':>8s} "
           f"{'of floor':>9s}")
     for r in rows:
         r["ratio_highspy"] = r["lps"] / lps_highspy
         r["floor_share"] = r["lps"] / FLOOR_LPS if jax.devices()[0].platform == "gpu" else float("nan")
         extra = f" {r['mean_iterations']:.1f} it/LP" if "mean_iterations" in r else ""
         extra += f" {r['mean_pivots']:.1f} pivots/LP" if "mean_pivots" in r else ""
-        print(f"{r['method']:42s} {r['batch']:7d} {r['lps']:11.4g} {r['ratio_highspy']:10.3g} {r['err']:12.2e} "
+        print(f"{r['method']:48s} {r['batch']:7d} {r['lps']:11.4g} {r['ratio_highspy']:10.3g} {r['err']:12.2e} "
               f"{r.get('gflops', float('nan')):8.3g} {_percent(r['floor_share']):>9s}{extra}")
     print("flops per LP (total, per iteration):", {k: (f"{v[0]:.3g}", f"{v[1]:.3g}") for k, v in flops.items()})
     print("decision mismatches vs float64 (s >= 1):", decision_mismatch)
