@@ -13,9 +13,8 @@ import pytest
 
 from jaxforce import simplex, solver
 from jaxforce.solver import Status, solve_safety_factor
-from reference import reference_generators
-from test_solver import (DECISION_BAND, F64_REL_TOL, GROUPS, S_MAX, hard_problems, random_problems, relative_error,
-                         solve_jax, take, tiny_loads)
+from test_solver import (DECISION_BAND, F64_REL_TOL, GROUPS, S_MAX, assert_primal_feasible, hard_problems,
+                         random_problems, relative_error, solve_jax, take, tiny_loads)
 
 
 @pytest.fixture(scope="module")
@@ -61,15 +60,7 @@ def test_no_hard_lp_needs_the_whole_pivot_budget(simplex_sets):
 
 def test_simplex_primal_solution_is_feasible(simplex_sets):
     P, ref, sol = simplex_sets[3]  # with H rows
-    lam, s = np.asarray(sol.lam), np.asarray(sol.s)
-    for i in range(0, len(ref), 7):
-        G = reference_generators(P["points"][i], P["normals"][i], P["mu"][i], P["edges"], None)
-        scale = P["fmax"][i].mean()
-        assert np.abs(G @ lam[i] + s[i] * P["wrench"][i]).max() <= 1e-9 * scale * (1 + np.abs(G).max())
-        assert lam[i].min() >= 0
-        assert np.all(lam[i].reshape(6, -1).sum(-1) <= P["fmax"][i] * (1 + 1e-9))
-        H, h = P["limits"][0][i], P["limits"][1][i]
-        assert np.all(H @ lam[i] <= h + 1e-9 * scale)
+    assert_primal_feasible(P, sol, range(0, len(ref), 7), 1e-9)  # the interior-point method's: 1e-7
 
 
 def test_simplex_duals_are_optimal_certificates(simplex_sets):

@@ -151,18 +151,23 @@ def test_float64_matches_highs(reference_sets):
         assert np.all(np.isfinite(np.asarray(sol.lam))) and np.all(np.isfinite(np.asarray(sol.dual)))
 
 
-def test_float64_primal_solution_is_feasible(reference_sets):
-    P, ref = reference_sets[3]  # with H rows
-    sol = solve_jax(P, S_MAX)
+def assert_primal_feasible(P, sol, rows, tol):
+    """``sol.lam`` balances ``s w`` and keeps the budgets and H rows of the point-contact LPs
+    ``rows`` of ``P``, to ``tol`` relative to the forces."""
     lam, s = np.asarray(sol.lam), np.asarray(sol.s)
-    for i in range(0, len(ref), 17):
+    for i in rows:
         G = reference_generators(P["points"][i], P["normals"][i], P["mu"][i], P["edges"], None)
         scale = P["fmax"][i].mean()
-        assert np.abs(G @ lam[i] + s[i] * P["wrench"][i]).max() <= 1e-7 * scale * (1 + np.abs(G).max())
+        assert np.abs(G @ lam[i] + s[i] * P["wrench"][i]).max() <= tol * scale * (1 + np.abs(G).max())
         assert lam[i].min() >= 0
-        assert np.all(lam[i].reshape(6, -1).sum(-1) <= P["fmax"][i] * (1 + 1e-8))
+        assert np.all(lam[i].reshape(len(P["fmax"][i]), -1).sum(-1) <= P["fmax"][i] * (1 + tol))
         H, h = P["limits"][0][i], P["limits"][1][i]
-        assert np.all(H @ lam[i] <= h + 1e-7 * scale)
+        assert np.all(H @ lam[i] <= h + tol * scale)
+
+
+def test_float64_primal_solution_is_feasible(reference_sets):
+    P, ref = reference_sets[3]  # with H rows
+    assert_primal_feasible(P, solve_jax(P, S_MAX), range(0, len(ref), 17), 1e-7)
 
 
 def test_float32_within_documented_tolerance(reference_sets):
