@@ -4,11 +4,12 @@ The LP and its scaling are :mod:`jaxforce.solver`'s (``solver._scaling``): varia
 ``x = lam / fmax_c`` with budgets ``sum_k x_ck <= 1``, ``t = s rho <= T``, the equality rows
 ``A x + v t = 0`` and the normalized ``H`` rows ``Hs x <= hs``. It is small (``R = 6 + C + m + 1``
 rows, ``C K + 1`` structural columns; 11 x 41 for two soft grippers) and its optimum is a vertex,
-so a primal simplex reaches it exactly in a few pivots: on the benchmark's grasp LPs 11 on
-average, at most ~30 (``experiments/solver_notes.md``), where the interior-point method needs
-16-40 iterations of a 6 x 6 factorization each. On a CPU that makes it several times faster.
+so a primal simplex reaches it exactly in a few pivots: on the benchmark's grasp LPs 11.2 on
+average, 23 at most (``experiments/solver_notes.md``), where the interior-point method needs
+16-40 iterations of a 6 x 6 factorization each. On a CPU that makes it 4x faster.
 
-The method, written for one LP (vmapped at the edge):
+The method, written for one LP (vmapped at the edge; the pivot loop runs over a group of LPs
+until the group's slowest is done, with masked pivots, see :func:`_solve_group`):
 
 * Tableau ``[x, t, u, r, q, a | rhs]`` with slacks ``u`` (budgets), ``r`` (H rows), ``q``
   (``t <= T``) and one artificial ``a`` per equality row. The start ``x = 0, t = 0`` is feasible,
@@ -17,8 +18,11 @@ The method, written for one LP (vmapped at the edge):
   leave the basis first; an artificial that never leaves marks a rank-deficient grasp, and its
   row stays satisfied). An artificial never re-enters.
 * Dantzig pricing (most negative reduced cost); ratio test with ties (degenerate vertices, which
-  this homogeneous LP has many of) broken toward artificials, then the largest pivot.
-* A lane stops when no reduced cost is below ``-tol``, or after ``max_pivots``.
+  this homogeneous LP has many of) broken toward artificials, then the largest pivot. After
+  ``_STALL_PIVOTS`` degenerate pivots in a row, Bland's rule until one makes progress (it cannot
+  cycle; Dantzig's alone cycled on 2 of the 1,000 hard test LPs).
+* An LP stops when no reduced cost is below ``-tol``, or after ``max_pivots``.
+* One step of iterative refinement with ``B^-1`` (the columns that started as the identity).
 
 Nothing of the tableau is trusted. The primal ``x, t`` (basic values) and the duals (``y``, and
 the budget, limit and bound multipliers, read from the objective row) are checked against the
@@ -45,8 +49,8 @@ from .contacts import generators_per_contact
 __all__ = ["MAX_PIVOTS"]
 
 # Pivots per LP before a lane gives up (INACCURATE, re-solved by the interior-point method).
-# Measured on the benchmark's grasp LPs: 11 on average, at most ~30; the hard test sets (1-6
-# contacts, H rows) in tests/test_simplex.py stay far below.
+# Measured on the benchmark's grasp LPs: 11.2 on average, 23 at most; on the hard test sets
+# (1-6 contacts, up to 28 H rows, tests/test_simplex.py) 2.5-18 on average, 65 at most.
 MAX_PIVOTS = 120
 
 # A reduced cost above -_OPTIMAL_TOL counts as nonnegative; a pivot entry below _PIVOT_TOL as zero.
