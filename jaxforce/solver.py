@@ -523,6 +523,10 @@ CPU_CHUNK_LPS = 64
 # bench LPs: 1.0e5 / 1.2e5 / 1.3-1.46e5 / 1.49e5 LP/s with 128 / 256 / 512 / 1024-LP pieces.
 SIMPLEX_PIECE_LPS = 512
 SIMPLEX_GROUP_LPS = 16
+# A batch's last (or only) simplex piece is padded to a power of two times this: 4 call shapes in
+# all (4 compiles per LP variant, 1-2 s each on 2 cores), and a tiny batch pays for at most 64 LPs
+# (under a millisecond).
+SIMPLEX_SMALLEST_PIECE = 64
 # Iterations every CPU piece gets before the LPs not yet frozen are re-solved with the full budget
 # (see _solve_chunked; 99.4% of grasp LPs freeze within 16).
 CPU_FIRST_SEGMENT = 16
@@ -606,7 +610,7 @@ def _solve_pieces(batch, *args, edges, soft, n_iter, method="structured"):
     but a piece no longer runs all its LPs as long as its slowest one needs.
     """
     kernel = _batched_solver(method, group=SIMPLEX_GROUP_LPS)
-    piece_lps, smallest = (SIMPLEX_PIECE_LPS, SIMPLEX_GROUP_LPS) if method == "simplex" else (CPU_CHUNK_LPS, None)
+    piece_lps, smallest = (SIMPLEX_PIECE_LPS, SIMPLEX_SMALLEST_PIECE) if method == "simplex" else (CPU_CHUNK_LPS, None)
     arrays = args[:8]
     n_lps = math.prod(batch)
     shape = batch
