@@ -516,7 +516,7 @@ def _solve_batched(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, e
 # 512. GPUs want the whole batch at once.
 CPU_CHUNK_LPS = 64
 # The simplex's pieces, pivoted in groups: a group's pivot loop runs as long as its slowest LP
-# (11 pivots on average, ~20 for the slowest of 16), and its pivots are small (an 11 x 54 tableau
+# (11 pivots on average, ~20 for the slowest of 16), and its pivots are small (a 12 x 53 tableau
 # per LP), so small groups waste less; a call carries several groups, since each call costs tens
 # of microseconds of dispatch. Measured on one core, 8,192 bench LPs in 256-LP calls: 12-13 us
 # per LP with groups of 16 or 32, 22 with 64 or more; on 2 cores with the worker threads, 32,768
