@@ -14,7 +14,7 @@ import pytest
 from jaxforce import simplex, solver
 from jaxforce.solver import Status, solve_safety_factor
 from test_solver import (DECISION_BAND, F64_REL_TOL, GROUPS, S_MAX, assert_primal_feasible, hard_problems,
-                         random_problems, relative_error, solve_jax, take, tiny_loads)
+                         random_problems, relative_error, solve_jax, solve_reference, take, tiny_loads)
 
 
 @pytest.fixture(scope="module")
@@ -164,3 +164,13 @@ def test_second_call_with_same_shapes_compiles_nothing():
 def test_unknown_method_is_named():
     with pytest.raises(ValueError, match="method"):
         solve_safety_factor(np.zeros((1, 3)), np.array([[0, 0, 1.0]]), np.zeros(6), mu=0.5, fmax=1.0, method="dual")
+
+
+@pytest.mark.parametrize("C, soft, m, edges", [(1, False, 0, 3), (3, True, 0, 16), (8, True, 2, 6), (2, True, 14, 8)])
+def test_other_contact_shapes_match_highs(C, soft, m, edges):
+    """Shapes outside the reference sets: one point contact with a 3-edge pyramid, 16 edges, 8
+    contacts, one gripper with joint-torque-like rows."""
+    P = random_problems(np.random.default_rng(100 + C), 40, C, soft=soft, m=m, edges=edges)
+    sol = solve_jax(P, S_MAX, method="simplex")
+    assert np.all(np.asarray(sol.status) == Status.CONVERGED)
+    assert relative_error(np.asarray(sol.s), solve_reference(P, S_MAX)).max() <= F64_REL_TOL
