@@ -303,15 +303,16 @@ def test_batched_equals_loop_of_singles(seed):
         assert int(single.status) == int(batched.status[i])
 
 
-def test_cpu_worker_threads_change_no_bit(monkeypatch):
+@pytest.mark.parametrize("method", ["structured", "simplex"])
+def test_cpu_worker_threads_change_no_bit(monkeypatch, method):
     """CPU pieces solved side by side by worker threads give bitwise the one-thread result, in
     the caller's precision (JAX's x64 setting is thread-local)."""
     rng = np.random.default_rng(5)
-    P = random_problems(rng, 700, 4, soft=True, m=2)
+    P = random_problems(rng, 700 if method == "structured" else 1100, 4, soft=True, m=2)  # several pieces
     results = {}
     for workers in (1, 2):
         monkeypatch.setattr(solver, "CPU_WORKERS", workers)
-        results[workers] = [solve_jax(P, S_MAX), solve_jax(P, S_MAX, dtype=np.float32)]
+        results[workers] = [solve_jax(P, S_MAX, method=method), solve_jax(P, S_MAX, dtype=np.float32, method=method)]
     for one, two in zip(results[1], results[2]):
         for a, b in zip(one, two):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
