@@ -164,6 +164,40 @@ def _template(L, dtype):
     return table
 
 
+def _min(values):
+    """``jnp.min`` of a vector, folded in halves to at most 32 entries first: XLA CPU splits a
+    wider reduction into two kernels, and kernels, not arithmetic, bound the pivot loop."""
+    while values.shape[0] > 32:
+        half = (values.shape[0] + 1) // 2
+        values = jnp.minimum(values[:half], values[values.shape[0] - half:])  # overlapping halves
+    return jnp.min(values)
+
+
+def _first_argmin(values):
+    """``(i, v)``: the index of the smallest of ``values`` (a vector) and that value, in ONE plain
+    integer reduction, where ``jnp.argmin`` is a variadic reduction with a comparator that XLA
+    CPU runs slower than the whole tableau update.
+
+    Each value's order-preserving integer image (its bits, all but the sign flipped where
+    negative) gets the index in its lowest ``ceil(log2 n)`` bits; the smallest of those is the
+    smallest value, and among values that agree but for those bits (within 2^-46 relative in
+    float64 with 52 columns, 2^-17 in float32), the first. Such near-ties are broken toward the
+    first index, which Dantzig's rule allows, and Bland's keys (small integers) are exact. A NaN
+    sorts last. ``v`` is the smallest value with those low bits cleared."""
+    n = values.shape[0]
+    bits = max(1, (n - 1).bit_length())
+    itype = jnp.int64 if values.dtype == jnp.float64 else jnp.int32
+    ones = jnp.asarray(np.iinfo(itype).max, itype)
+    image = jax.lax.bitcast_convert_type(values, itype)
+    image = jnp.where(image < 0, image ^ ones, image)  # negative floats: larger bits, smaller value
+    low = jnp.asarray((1 << bits) - 1, itype)
+    packed = _min((image & ~low) | jnp.arange(n, dtype=itype))
+    index = (packed & low).astype(jnp.int32)
+    value = packed & ~low
+    value = jax.lax.bitcast_convert_type(jnp.where(value < 0, value ^ ones, value), values.dtype)
+    return jnp.minimum(index, n - 1), value
+
+
 def _entering(tableau, bland, L, optimal_tol):
     """``(j, improvable)``: the entering column, by Dantzig's rule (most negative reduced cost)
     or Bland's (the first negative one), and whether any reduced cost is negative."""
@@ -171,8 +205,7 @@ def _entering(tableau, bland, L, optimal_tol):
     reduced = jnp.where(index < L.a, tableau[L.rows, :L.n_cols], jnp.inf)
     # One reduction for both rules (each reduction is a kernel of its own in the pivot loop).
     key = jnp.where(bland, jnp.where(reduced < -optimal_tol, index.astype(reduced.dtype), jnp.inf), reduced)
-    j = jnp.argmin(key).astype(jnp.int32)
-    smallest = key[j]
+    j, smallest = _first_argmin(key)
     return j, jnp.where(bland, smallest < jnp.inf, smallest < -optimal_tol)
 
 
@@ -198,7 +231,7 @@ def _pivot(state, max_pivots, L, tols):
     size = jnp.abs(column)
     largest = size / (1.0 + size) + 2.0 * artificial  # artificials in [2, 3), the others in [0, 1)
     smallest = -jnp.where(artificial, -1, basis).astype(column.dtype)
-    i = jnp.argmax(jnp.where(tied, jnp.where(bland, smallest, largest), -jnp.inf))
+    i, _ = _first_argmin(jnp.where(tied, -jnp.where(bland, smallest, largest), jnp.inf))
     # No blocking row cannot happen in this bounded LP but by round-off: the LP stops there.
     blocked = blocked | (active & ~jnp.isfinite(best))
     go = active & ~blocked
