@@ -346,3 +346,226 @@ def solve_batched(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, ed
     """``solver._solve_batched``'s contract (``n_iter`` is the pivot budget), by the simplex."""
     return _solve_batched_jit(points, normals, wrench, mu, fmax, torsion, H, h, s_max, np.int32(n_iter), edges=edges,
                               soft=soft, group=group)[:7]
+
+
+# --------------------------------------------------------------------------------------------
+# The pivot loop with one LP per lane: a Pallas (Triton) kernel for GPUs.
+# --------------------------------------------------------------------------------------------
+#
+# Above, XLA runs each pivot as ~18 kernels over the whole batch, and each reads and writes the
+# tableaus in memory. Here the same pivot rule is written for ONE LP whose every tableau entry is
+# a lane vector, so a pivot is straight-line elementwise arithmetic: in a Pallas kernel a program
+# keeps a block of LPs' tableaus on chip for all its pivots and stops with its block's slowest
+# LP. Gathers become select chains (the entering column, the leaving row), argmins running
+# strict minima. The set-up and the certificate stay XLA (:func:`_start`, :func:`_certificate`,
+# vmapped), so every result is certified exactly as above.
+
+# LPs per Pallas program (one per thread at 4 warps) and Triton's warps per program.
+LANE_BLOCK = 128
+LANE_WARPS = 4
+# LPs per kernel call: a batch runs in padded pieces of exactly this many lanes, so one Triton
+# compilation (minutes for the fused IPM, see jaxforce.fused) serves every batch size.
+LANE_PIECE = 1 << 17
+
+
+def _lane_argmin(keys):
+    """``(index, value)``: the first smallest of a list of lanes (a running strict minimum; a NaN
+    never wins)."""
+    best, index = keys[0], jnp.zeros(keys[0].shape, jnp.int32)
+    for c in range(1, len(keys)):
+        better = keys[c] < best
+        best = jnp.where(better, keys[c], best)
+        index = jnp.where(better, c, index)
+    return index, best
+
+
+def _lane_pick(masks, values):
+    """``values[i]`` per lane, where ``masks[c]`` is ``i == c``: a select chain."""
+    out = values[0]
+    for c in range(1, len(values)):
+        out = jnp.where(masks[c], values[c], out)
+    return out
+
+
+def _lane_entering(objective, bland, L, optimal_tol):
+    """:func:`_entering` on the objective row, a list of lanes."""
+    keys = [jnp.where(bland, jnp.where(rc < -optimal_tol, float(c), np.inf), rc) for c, rc in enumerate(objective[:L.a])]
+    j, smallest = _lane_argmin(keys)
+    return j, jnp.where(bland, smallest < np.inf, smallest < -optimal_tol)
+
+
+def _lane_pivot(state, max_pivots, L, tols):
+    """:func:`_pivot` with the tableau as a list of rows of lanes and the basis as a list of
+    lanes; the same rule and the same operations per entry."""
+    tableau, basis, j, improvable, blocked, stalled, k = state
+    optimal_tol, pivot_tol, tie = tols
+    R = L.rows
+    active = improvable & ~blocked & (k < max_pivots)
+    bland = stalled >= _STALL_PIVOTS
+    j_masks = [j == c for c in range(L.n_cols)]
+    column = [_lane_pick(j_masks, row[:L.n_cols]) for row in tableau]  # rows 0..R (objective last)
+    ratios, keys = [], []
+    for r in range(R):
+        artificial = basis[r] >= L.a
+        rhs = jnp.maximum(tableau[r][-1], 0.0)
+        blocks = jnp.where(artificial, jnp.abs(column[r]) > pivot_tol, column[r] > pivot_tol)
+        ratios.append(jnp.where(blocks, jnp.where(artificial, 0.0, rhs) / jnp.where(blocks, column[r], 1.0), np.inf))
+        size = jnp.abs(column[r])
+        largest = size / (1.0 + size) + jnp.where(artificial, 2.0, 0.0)
+        smallest = -jnp.where(artificial, -1, basis[r]).astype(size.dtype)
+        keys.append(-jnp.where(bland, smallest, largest))
+    best = ratios[0]
+    for ratio in ratios[1:]:
+        best = jnp.minimum(best, ratio)
+    i, _ = _lane_argmin([jnp.where(ratio <= best + tie * (1.0 + best), key, np.inf)
+                         for ratio, key in zip(ratios, keys)])
+    blocked = blocked | (active & ~jnp.isfinite(best))
+    go = active & ~blocked
+    i_masks = [i == r for r in range(R)]
+    pivot = _lane_pick(i_masks, column[:R])
+    pivot_or_one = jnp.where(go, pivot, 1.0)
+    row = [_lane_pick(i_masks, [tableau[r][c] for r in range(R)]) / pivot_or_one for c in range(L.n_cols + 1)]
+    factors = [jnp.where(go, column[r] - jnp.where(i_masks[r], 1.0, 0.0), 0.0) for r in range(R)]
+    factors.append(jnp.where(go, column[R], 0.0))
+    tableau = [[entry - factor * row[c] for c, entry in enumerate(tab_row)] for factor, tab_row in zip(factors, tableau)]
+    basis = [jnp.where(go & i_masks[r], j, basis[r]) for r in range(R)]
+    stalled = jnp.where(go, jnp.where(best * jnp.abs(pivot) <= tie, stalled + 1, 0), stalled)
+    j_next, improvable_next = _lane_entering(tableau[R], stalled >= _STALL_PIVOTS, L, optimal_tol)
+    return (tableau, basis, jnp.where(go, j_next, j), jnp.where(go, improvable_next, improvable), blocked, stalled,
+            k + active.astype(jnp.int32))
+
+
+def _lane_pivots(tableau, max_pivots, L, tols):
+    """The pivot loop over lanes until every lane is done: ``tableau`` is a list of rows of lanes
+    (the starting tableaus); returns the final ones, the basis (a list of lanes), and the lanes
+    ``improvable``, ``blocked`` and ``pivots`` (int32)."""
+    shape = tableau[0][0].shape
+    basis = [jnp.full(shape, col, jnp.int32) for col in L.identity_columns()]
+    j, improvable = _lane_entering(tableau[L.rows], jnp.zeros(shape, bool), L, tols[0])
+    zero = jnp.zeros(shape, jnp.int32)
+    state = (tableau, basis, j, improvable, jnp.zeros(shape, bool), zero, zero)
+
+    def running(state):
+        _, _, _, improvable, blocked, _, k = state
+        # a max over int32 lanes: Triton reduces numbers, not booleans
+        return jnp.max((improvable & ~blocked & (k < max_pivots)).astype(jnp.int32)) > 0
+
+    tableau, basis, _, improvable, blocked, _, pivots = jax.lax.while_loop(
+        running, lambda st: _lane_pivot(st, max_pivots, L, tols), state)
+    return tableau, basis, improvable.astype(jnp.int32), blocked.astype(jnp.int32), pivots
+
+
+def _pallas_pivots(rows, max_pivots, L, tols, *, block, num_warps, interpret):
+    """:func:`_lane_pivots` as one Pallas call over lanes: ``rows`` is ``(F, n)``, the tableaus'
+    entries (row-major) by LP; returns ``(F, n)`` final entries, ``(rows, n)`` basis and
+    ``(3, n)`` int32 flags ``(improvable, blocked, pivots)``."""
+    from jax.experimental import pallas as pl
+
+    F, n = rows.shape
+    W = L.n_cols + 1
+
+    def kernel(rows_ref, out_ref, basis_ref, flags_ref):
+        tableau = [[rows_ref[r * W + c, :] for c in range(W)] for r in range(L.rows + 1)]
+        tableau, basis, *flags = _lane_pivots(tableau, max_pivots, L, tols)
+        for r, tab_row in enumerate(tableau):
+            for c, entry in enumerate(tab_row):
+                out_ref[r * W + c, :] = entry
+        for r, b in enumerate(basis):
+            basis_ref[r, :] = b
+        for f, flag in enumerate(flags):
+            flags_ref[f, :] = flag
+
+    params = {}
+    if not interpret:
+        from jax.experimental.pallas import triton as pltriton
+
+        params = dict(compiler_params=pltriton.CompilerParams(num_warps=num_warps, num_stages=1))
+    return pl.pallas_call(
+        kernel,
+        out_shape=(jax.ShapeDtypeStruct((F, n), rows.dtype), jax.ShapeDtypeStruct((L.rows, n), jnp.int32),
+                   jax.ShapeDtypeStruct((3, n), jnp.int32)),
+        grid=(n // block,),
+        in_specs=[pl.BlockSpec((F, block), lambda p: (0, p))],
+        out_specs=(pl.BlockSpec((F, block), lambda p: (0, p)), pl.BlockSpec((L.rows, block), lambda p: (0, p)),
+                   pl.BlockSpec((3, block), lambda p: (0, p))),
+        interpret=interpret,
+        **params,
+    )(rows)
+
+
+def _flat_lps(arrays):
+    """The kernel's arrays broadcast and flattened to one leading axis, and the batch shape."""
+    lead = tuple(np.broadcast_shapes(*(a.shape[:a.ndim - n] for a, n in zip(arrays, solver._CORE_NDIM))))
+    n_lps = math.prod(lead)
+    return [jnp.broadcast_to(a, lead + a.shape[a.ndim - n:]).reshape((n_lps,) + a.shape[a.ndim - n:])
+            for a, n in zip(arrays, solver._CORE_NDIM)], lead
+
+
+def _lane_layout(points, H, edges, soft):
+    d = np.dtype(points.dtype)
+    return (_Layout(points.shape[-2], generators_per_contact(edges, soft), H.shape[-2]),
+            (_OPTIMAL_TOL[d], _PIVOT_TOL[d], _RATIO_TIE[d]))
+
+
+@functools.partial(jax.jit, static_argnames=("edges", "soft"))
+def _lane_start(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft):
+    """The starting tableaus ``(n, rows + 1, n_cols + 1)``, their entries by lane ``(F, n)`` and
+    the scaled data, of one flat piece of LPs."""
+    start, data = jax.vmap(functools.partial(_start, edges=edges, soft=soft), in_axes=(0,) * 8 + (None,))(
+        points, normals, wrench, mu, fmax, torsion, H, h, s_max)
+    return start, start.reshape(start.shape[0], -1).T, data
+
+
+@functools.partial(jax.jit, static_argnames=("L", "tols", "max_pivots", "block", "num_warps"))
+def _pallas_pivots_jit(rows, *, L, tols, max_pivots, block, num_warps):
+    return _pallas_pivots(rows, max_pivots, L, tols, block=block, num_warps=num_warps, interpret=False)
+
+
+def _eager_pivots(rows, *, L, tols, max_pivots):
+    """:func:`_lane_pivots` op by op (``jax.disable_jit``): the lane code checked on a CPU, where
+    XLA takes longer to compile its ~4,000 operations per pivot than Triton does."""
+    W = L.n_cols + 1
+    with jax.disable_jit():
+        tableau, basis, *flags = _lane_pivots([[rows[r * W + c] for c in range(W)] for r in range(L.rows + 1)],
+                                              max_pivots, L, tols)
+    return jnp.stack([e for tab_row in tableau for e in tab_row]), jnp.stack(basis), jnp.stack(flags)
+
+
+@functools.partial(jax.jit, static_argnames=("L",))
+def _lane_certificate(start, final, basis, flags, data, s_max, *, L):
+    out = jax.vmap(lambda *a: _certificate(*a, s_max, L))(start, final.T.reshape(start.shape), basis.T, flags[0] > 0,
+                                                           flags[1] > 0, data)
+    return out + (flags[2],)
+
+
+def solve_lanes(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, n_iter, backend=None,
+                block=LANE_BLOCK, num_warps=LANE_WARPS, piece=None):
+    """:func:`solve_batched`'s contract (``n_iter`` is the pivot budget), plus the pivots per LP
+    last, with the pivot loop in lane form. ``backend``: "pallas" (the Triton kernel; GPUs, the
+    default there) or "eager" (the same lane code op by op: tests on a CPU). The flattened batch
+    runs in padded pieces of ``piece`` LPs, a multiple of ``block`` (default :data:`LANE_PIECE`
+    for the kernel, so one compilation serves every batch size; the batch, rounded up to a whole
+    block, for "eager")."""
+    if backend is None:
+        backend = "pallas" if jax.default_backend() == "gpu" else "eager"
+    if backend not in ("pallas", "eager"):
+        raise ValueError(f"backend must be 'pallas', 'eager' or None; got {backend!r}")
+    flat, lead = _flat_lps((points, normals, wrench, mu, fmax, torsion, H, h))
+    n_lps = math.prod(lead)
+    if piece is None:
+        piece = LANE_PIECE if backend == "pallas" else -(-max(n_lps, 1) // block) * block
+    if piece % block:
+        raise ValueError(f"block ({block}) must divide piece ({piece})")
+    L, tols = _lane_layout(points, H, edges, soft)
+    parts = []
+    for first in range(0, n_lps, piece):
+        idx = np.minimum(np.arange(first, first + piece), n_lps - 1)  # the last piece repeats its last LP
+        start, rows, data = _lane_start(*(a[idx] for a in flat), s_max, edges=edges, soft=soft)
+        if backend == "pallas":
+            pivoted = _pallas_pivots_jit(rows, L=L, tols=tols, max_pivots=int(n_iter), block=block,
+                                         num_warps=num_warps)
+        else:
+            pivoted = _eager_pivots(rows, L=L, tols=tols, max_pivots=int(n_iter))
+        parts.append(_lane_certificate(start, *pivoted, data, s_max, L=L))
+    out = [jnp.concatenate(p)[:n_lps] for p in zip(*parts)]
+    return tuple(o.reshape(lead + o.shape[1:]) for o in out)

@@ -174,3 +174,37 @@ def test_other_contact_shapes_match_highs(C, soft, m, edges):
     sol = solve_jax(P, S_MAX, method="simplex")
     assert np.all(np.asarray(sol.status) == Status.CONVERGED)
     assert relative_error(np.asarray(sol.s), solve_reference(P, S_MAX)).max() <= F64_REL_TOL
+
+
+def _prepared(P, dtype=None):
+    return solver._prepare(P["points"], P["normals"], P["wrench"], P["mu"], P["fmax"], P["edges"],
+                           0.0 if P["torsion"] is None else P["torsion"], S_MAX, P["limits"], dtype)
+
+
+@pytest.mark.parametrize("which, n", [(0, 48), (1, 64)])
+def test_lane_form_matches_highs_and_the_grouped_simplex(simplex_sets, which, n):
+    """The pivot loop in lane form (the GPU kernel's code, here op by op on the CPU) on the hard
+    sets: 4 soft contacts, and 2 contacts, half near s = 1."""
+    P, ref, sol = simplex_sets[which]
+    with jax.enable_x64(True):
+        args, static, _, dtype = _prepared(P)
+        args = [a[:n] if a.shape[0] > 1 else a for a in args]
+        out = simplex.solve_lanes(*args, np.asarray(S_MAX, dtype), n_iter=simplex.MAX_PIVOTS, backend="eager",
+                                  block=32, **static)
+    s, status, pivots = np.asarray(out[0]), np.asarray(out[1]), np.asarray(out[-1])
+    assert s.shape == (n,) and np.all(status == Status.CONVERGED)
+    assert relative_error(s, ref[:n]).max() <= F64_REL_TOL
+    np.testing.assert_allclose(s, np.asarray(sol.s)[:n], rtol=1e-12, atol=1e-14)
+    assert np.all(np.asarray(out[2]) < 1e-9) and 1 <= pivots.mean() <= 25
+    for field in out:
+        assert np.all(np.isfinite(np.asarray(field)))
+
+
+def test_lane_form_reports_a_short_budget():
+    P = random_problems(np.random.default_rng(6), 20, 3, soft=True)
+    with jax.enable_x64(True):
+        args, static, _, dtype = _prepared(P)
+        out = simplex.solve_lanes(*args, np.asarray(S_MAX, dtype), n_iter=2, backend="eager", block=8, **static)
+    assert np.all(np.asarray(out[-1]) <= 2) and np.mean(np.asarray(out[1]) != Status.CONVERGED) > 0.5
+    with pytest.raises(ValueError, match="backend"):
+        simplex.solve_lanes(*args, np.asarray(S_MAX, dtype), n_iter=2, backend="xla", **static)
