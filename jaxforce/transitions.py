@@ -32,6 +32,7 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import jax
 import numpy as np
 
 from . import solver
@@ -52,8 +53,9 @@ __all__ = [
 ARMS = ("left", "right")
 DEFAULT_ANGLES_DEG = (15.0, 30.0, 45.0, 60.0, 90.0, 135.0, 180.0)
 DEFAULT_N_AXES = 14
-# Gravity LPs per solver call are padded to a power of two at least this large: a handful of
-# compiled shapes serves a whole plan.
+# Gravity LPs per accelerator call are padded to a power of two at least this large: a handful
+# of compiled shapes serves a whole plan. (CPU calls are not: the solver cuts them into padded
+# pieces of its own.)
 _MIN_BATCH = 16
 _PER_GRASP_FIELDS = ("reachable_left", "reachable_right", "q_left", "q_right", "jacobian_left",
                      "jacobian_right", "flipped_left", "flipped_right")
@@ -92,17 +94,19 @@ def hold_margins(contacts, obj, rotations, *, edges: int = 8, s_max: float = 10.
     """Gravity-only safety factors ``(n,)`` of contact sets ``contacts`` (n configurations), each
     at its own object orientation ``rotations (n, 3, 3)``.
 
-    The batch is padded to a power of two (repeating the last entry) so that repeated calls
-    reuse a few compiled solver shapes. Certified (``solver.certified_safety_factor``): a regrasp
+    On an accelerator the batch is padded to a power of two (repeating the last entry) so that
+    repeated calls reuse a few compiled solver shapes. Certified (``solver.certified_safety_factor``): a regrasp
     is planned on these decisions, and no gradient is needed.
     """
     R = np.asarray(rotations, dtype=float).reshape(-1, 3, 3)
     n = contacts.n_configs
     if len(R) != n:
         raise ValueError(f"{n} contact sets but {len(R)} rotations")
-    size = _MIN_BATCH
-    while size < n:
-        size *= 2
+    size = n
+    if jax.default_backend() != "cpu" and solver.host_device_for(n) is None:
+        size = _MIN_BATCH
+        while size < n:
+            size *= 2
     idx = np.minimum(np.arange(size), n - 1)
     limits = None if contacts.limits is None else tuple(a[idx] for a in contacts.limits)
     s = solver.certified_safety_factor(
