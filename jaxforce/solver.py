@@ -991,8 +991,9 @@ def _default_method(n_lps=None):
 
 def _first_solve(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, dtype, method, want_dual=False):
     """``(s, status, residual, dual)`` as NumPy, by ``method``; ``dual`` is the equality rows'
-    multipliers ``y (..., 6)`` where ``want_dual``, else ``None``. LPs with limits (H rows)
-    always take the structured kernel: the fused one has no H rows."""
+    multipliers ``y (..., 6)`` where ``want_dual``, else ``None``. With "fused", LPs with limits
+    (H rows; the fused kernel has none) take the structured kernel, and a batch small enough for
+    the host CPU (:func:`host_device_for`) the simplex."""
     if method is None:
         try:
             n_lps = math.prod(np.broadcast_shapes(np.shape(points)[:-2], np.shape(normals)[:-2], np.shape(wrench)[:-1]))
@@ -1001,17 +1002,21 @@ def _first_solve(points, normals, wrench, mu, fmax, edges, torsion, s_max, limit
         method = _default_method(n_lps)
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS} or None; got {method!r}")
-    if method == "fused" and limits is None:
+    kernel = method
+    if method == "fused":
         from . import fused
 
+        kernel = "structured"  # for LPs with limits
         with jax.enable_x64(True):
             args, static, batch, _ = _prepare(points, normals, wrench, mu, fmax, edges, torsion, s_max, None, dtype)
-            if host_device_for(math.prod(batch)) is None:  # a small batch goes to the host, structured
+            if host_device_for(math.prod(batch)) is not None:  # a small batch runs on the host CPU: the simplex
+                kernel = "simplex"
+            elif limits is None:
                 out = fused.solve_fused(*args[:6], n_iter=N_ITERATIONS, s_max=s_max, **static)
                 dual = fused.dual_in_original_rows(out[4], *args[:6], s_max, **static) if want_dual else None
                 return tuple(np.asarray(o) for o in out[:3]) + (None if dual is None else np.asarray(dual),)
     sol = solve_safety_factor(points, normals, wrench, mu=mu, fmax=fmax, edges=edges, torsion=torsion, s_max=s_max,
-                              limits=limits, dtype=dtype, method="simplex" if method == "simplex" else "structured")
+                              limits=limits, dtype=dtype, method=kernel)
     dual = np.asarray(sol.dual) if want_dual else None
     return np.asarray(sol.s), np.asarray(sol.status), np.asarray(sol.residual), dual
 
