@@ -455,7 +455,7 @@ def _lane_pivots(tableau, max_pivots, L, tols):
     return tableau, basis, improvable.astype(jnp.int32), blocked.astype(jnp.int32), pivots
 
 
-def _pallas_pivots(rows, max_pivots, L, tols, *, block, num_warps, interpret):
+def _pallas_pivots(rows, max_pivots, L, tols, *, block, num_warps):
     """:func:`_lane_pivots` as one Pallas call over lanes: ``rows`` is ``(F, n)``, the tableaus'
     entries (row-major) by LP; returns ``(F, n)`` final entries, ``(rows, n)`` basis and
     ``(3, n)`` int32 flags ``(improvable, blocked, pivots)``."""
@@ -475,11 +475,8 @@ def _pallas_pivots(rows, max_pivots, L, tols, *, block, num_warps, interpret):
         for f, flag in enumerate(flags):
             flags_ref[f, :] = flag
 
-    params = {}
-    if not interpret:
-        from jax.experimental.pallas import triton as pltriton
+    from jax.experimental.pallas import triton as pltriton
 
-        params = dict(compiler_params=pltriton.CompilerParams(num_warps=num_warps, num_stages=1))
     return pl.pallas_call(
         kernel,
         out_shape=(jax.ShapeDtypeStruct((F, n), rows.dtype), jax.ShapeDtypeStruct((L.rows, n), jnp.int32),
@@ -488,8 +485,7 @@ def _pallas_pivots(rows, max_pivots, L, tols, *, block, num_warps, interpret):
         in_specs=[pl.BlockSpec((F, block), lambda p: (0, p))],
         out_specs=(pl.BlockSpec((F, block), lambda p: (0, p)), pl.BlockSpec((L.rows, block), lambda p: (0, p)),
                    pl.BlockSpec((3, block), lambda p: (0, p))),
-        interpret=interpret,
-        **params,
+        compiler_params=pltriton.CompilerParams(num_warps=num_warps, num_stages=1),
     )(rows)
 
 
@@ -502,6 +498,7 @@ def _flat_lps(arrays):
 
 
 def _lane_layout(points, H, edges, soft):
+    """The tableau's layout and the tolerances ``(optimal, pivot, tie)`` for these LPs."""
     d = np.dtype(points.dtype)
     return (_Layout(points.shape[-2], generators_per_contact(edges, soft), H.shape[-2]),
             (_OPTIMAL_TOL[d], _PIVOT_TOL[d], _RATIO_TIE[d]))
@@ -518,7 +515,7 @@ def _lane_start(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edge
 
 @functools.partial(jax.jit, static_argnames=("L", "tols", "max_pivots", "block", "num_warps"))
 def _pallas_pivots_jit(rows, *, L, tols, max_pivots, block, num_warps):
-    return _pallas_pivots(rows, max_pivots, L, tols, block=block, num_warps=num_warps, interpret=False)
+    return _pallas_pivots(rows, max_pivots, L, tols, block=block, num_warps=num_warps)
 
 
 def _eager_pivots(rows, *, L, tols, max_pivots):
