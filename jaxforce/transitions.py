@@ -95,8 +95,9 @@ def hold_margins(contacts, obj, rotations, *, edges: int = 8, s_max: float = 10.
     at its own object orientation ``rotations (n, 3, 3)``.
 
     On an accelerator the batch is padded to a power of two (repeating the last entry) so that
-    repeated calls reuse a few compiled solver shapes. Certified (``solver.certified_safety_factor``): a regrasp
-    is planned on these decisions, and no gradient is needed.
+    repeated calls reuse a few compiled solver shapes. Certified
+    (``solver.certified_safety_factor``): a regrasp is planned on these decisions, and no gradient
+    is needed.
     """
     R = np.asarray(rotations, dtype=float).reshape(-1, 3, 3)
     n = contacts.n_configs
