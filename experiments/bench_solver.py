@@ -406,7 +406,8 @@ def main(argv=None):
                                     certified_mismatches=int(np.sum(((s_l >= 1) != (s64 >= 1)) & certified)),
                                     converged_share=float(np.mean(certified)), pivots_mean=float(piv_l.mean()),
                                     pivots_max=int(piv_l.max()))
-            err_l = float(np.max(np.abs(s_l - ref)[certified] / np.maximum(ref[certified], 1e-3), initial=0.0))
+            err_l = (float(np.max(np.abs(s_l - ref)[certified] / np.maximum(ref[certified], 1e-3)))
+                     if certified.any() else float("nan"))
             for b in batches:
                 t = time_best(lambda: lanes_solve(P, slice(0, b), np.dtype(name)), repeats)
                 kind = "Pallas" if jax.devices()[0].platform == "gpu" else "eager, op by op"
