@@ -183,18 +183,19 @@ def _first_argmin(values):
     smallest value, and among values that agree but for those bits (within 2^-46 relative in
     float64 with 52 columns, 2^-17 in float32), the first. Such near-ties are broken toward the
     first index, which Dantzig's rule allows, and Bland's keys (small integers) are exact. A NaN
-    sorts last. ``v`` is the smallest value with those low bits cleared."""
+    sorts last; -0.0 equals 0.0. ``v`` is the smallest value with those low bits cleared."""
     n = values.shape[0]
     bits = max(1, (n - 1).bit_length())
     itype = jnp.int64 if values.dtype == jnp.float64 else jnp.int32
     ones = jnp.asarray(np.iinfo(itype).max, itype)
-    image = jax.lax.bitcast_convert_type(values, itype)
+    image = jax.lax.bitcast_convert_type(values + 0.0, itype)  # + 0.0: -0.0 becomes 0.0, its equal
     image = jnp.where(image < 0, image ^ ones, image)  # negative floats: larger bits, smaller value
     low = jnp.asarray((1 << bits) - 1, itype)
     packed = _min((image & ~low) | jnp.arange(n, dtype=itype))
     index = (packed & low).astype(jnp.int32)
     value = packed & ~low
-    value = jax.lax.bitcast_convert_type(jnp.where(value < 0, value ^ ones, value), values.dtype)
+    # back to the float's bits, with the low bits cleared there too (toward zero: -inf stays -inf)
+    value = jax.lax.bitcast_convert_type(jnp.where(value < 0, value ^ ones, value) & ~low, values.dtype)
     return jnp.minimum(index, n - 1), value
 
 

@@ -208,3 +208,20 @@ def test_lane_form_reports_a_short_budget():
     assert np.all(np.asarray(out[-1]) <= 2) and np.mean(np.asarray(out[1]) != Status.CONVERGED) > 0.5
     with pytest.raises(ValueError, match="backend"):
         simplex.solve_lanes(*args, np.asarray(S_MAX, dtype), n_iter=2, backend="xla", **static)
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_packed_argmin_is_numpys_argmin(dtype):
+    """The pivot loop's argmin (order-preserving integer images with the index in the low bits):
+    the first smallest, over signs, zeros, infinities and exact ties; NaN sorts last."""
+    rng = np.random.default_rng(7)
+    cases = [rng.normal(size=52) * 10.0 ** rng.integers(-12, 12, size=52) for _ in range(200)]
+    cases += [np.r_[np.full(10, np.inf), -3.0, 5.0, -3.0], np.full(11, np.inf), np.r_[0.0, -0.0, 1e-300, -1e-300],
+              np.r_[2.0, 1.0, 1.0, np.inf, -np.inf, -np.inf], np.r_[np.nan, 4.0, -1.0, np.nan], np.arange(52.0)[::-1]]
+    with jax.enable_x64(True):
+        for values in cases:
+            values = values.astype(dtype)
+            i, v = simplex._first_argmin(jax.numpy.asarray(values))
+            expected = np.nanargmin(values) if not np.all(np.isnan(values)) else len(values) - 1
+            assert int(i) == expected, (values, int(i), expected)
+            np.testing.assert_allclose(float(v), values[expected], rtol=2.0 ** -17)
