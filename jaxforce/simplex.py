@@ -292,15 +292,27 @@ def _certificate(start, tableau, basis, improvable, blocked, data, s_max, L):
     return (s, status, residual, lam, y * data.row_scale / rho, pu / (rho * data.fmax), pr / (rho * data.hnorm))
 
 
+def _layout_and_tolerances(points, H, edges, soft):
+    """The tableau's layout and the tolerances ``(optimal, pivot, tie)`` for these LPs."""
+    d = np.dtype(points.dtype)
+    return (_Layout(points.shape[-2], generators_per_contact(edges, soft), H.shape[-2]),
+            (_OPTIMAL_TOL[d], _PIVOT_TOL[d], _RATIO_TIE[d]))
+
+
+def _flat_lps(arrays):
+    """The kernel's arrays broadcast and flattened to one leading axis, and the batch shape."""
+    lead = tuple(np.broadcast_shapes(*(a.shape[:a.ndim - n] for a, n in zip(arrays, solver._CORE_NDIM))))
+    n_lps = math.prod(lead)
+    return [jnp.broadcast_to(a, lead + a.shape[a.ndim - n:]).reshape((n_lps,) + a.shape[a.ndim - n:])
+            for a, n in zip(arrays, solver._CORE_NDIM)], lead
+
+
 def _solve_group(points, normals, wrench, mu, fmax, torsion, H, h, s_max, max_pivots, *, edges, soft):
     """A group of LPs (one leading axis): set-up and certificate vmapped per LP, the pivots in one
     loop over the group that stops with its slowest LP. Returns the certificate's outputs and
     the pivots each LP took."""
     n = points.shape[0]
-    dtype = points.dtype
-    L = _Layout(points.shape[1], generators_per_contact(edges, soft), H.shape[1])
-    d = np.dtype(dtype)
-    tols = (_OPTIMAL_TOL[d], _PIVOT_TOL[d], _RATIO_TIE[d])
+    L, tols = _layout_and_tolerances(points, H, edges, soft)
     start, data = jax.vmap(functools.partial(_start, edges=edges, soft=soft), in_axes=(0,) * 8 + (None,))(
         points, normals, wrench, mu, fmax, torsion, H, h, s_max)
     basis = jnp.broadcast_to(jnp.asarray(L.identity_columns(), jnp.int32), (n, L.rows))
@@ -328,18 +340,12 @@ def _solve_batched_jit(points, normals, wrench, mu, fmax, torsion, H, h, s_max, 
     wastes fewer pivots than one loop over the whole batch, while one call still carries many
     LPs (a call costs tens of microseconds of dispatch). ``None``: one loop over the batch (a GPU).
     """
-    arrays = (points, normals, wrench, mu, fmax, torsion, H, h)
-    lead = jnp.broadcast_shapes(*(a.shape[:a.ndim - n] for a, n in zip(arrays, solver._CORE_NDIM)))
+    flat, lead = _flat_lps((points, normals, wrench, mu, fmax, torsion, H, h))
     n_lps = math.prod(lead)
     if group is None or n_lps % group or n_lps <= group:
         group = n_lps
-
-    def grouped(a, n_core):
-        a = jnp.broadcast_to(a, lead + a.shape[a.ndim - n_core:])
-        return a.reshape((n_lps // group, group) + a.shape[len(lead):])
-
     solve = functools.partial(_solve_group, s_max=s_max, max_pivots=max_pivots, edges=edges, soft=soft)
-    out = jax.lax.map(lambda a: solve(*a), [grouped(a, n) for a, n in zip(arrays, solver._CORE_NDIM)])
+    out = jax.lax.map(lambda a: solve(*a), [a.reshape((n_lps // group, group) + a.shape[1:]) for a in flat])
     return tuple(o.reshape(lead + o.shape[2:]) for o in out)
 
 
@@ -490,21 +496,6 @@ def _pallas_pivots(rows, max_pivots, L, tols, *, block, num_warps):
     )(rows)
 
 
-def _flat_lps(arrays):
-    """The kernel's arrays broadcast and flattened to one leading axis, and the batch shape."""
-    lead = tuple(np.broadcast_shapes(*(a.shape[:a.ndim - n] for a, n in zip(arrays, solver._CORE_NDIM))))
-    n_lps = math.prod(lead)
-    return [jnp.broadcast_to(a, lead + a.shape[a.ndim - n:]).reshape((n_lps,) + a.shape[a.ndim - n:])
-            for a, n in zip(arrays, solver._CORE_NDIM)], lead
-
-
-def _lane_layout(points, H, edges, soft):
-    """The tableau's layout and the tolerances ``(optimal, pivot, tie)`` for these LPs."""
-    d = np.dtype(points.dtype)
-    return (_Layout(points.shape[-2], generators_per_contact(edges, soft), H.shape[-2]),
-            (_OPTIMAL_TOL[d], _PIVOT_TOL[d], _RATIO_TIE[d]))
-
-
 @functools.partial(jax.jit, static_argnames=("edges", "soft"))
 def _lane_start(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft):
     """The starting tableaus ``(n, rows + 1, n_cols + 1)``, their entries by lane ``(F, n)`` and
@@ -554,7 +545,7 @@ def solve_lanes(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edge
         piece = LANE_PIECE if backend == "pallas" else -(-max(n_lps, 1) // block) * block
     if piece % block:
         raise ValueError(f"block ({block}) must divide piece ({piece})")
-    L, tols = _lane_layout(points, H, edges, soft)
+    L, tols = _layout_and_tolerances(points, H, edges, soft)
     parts = []
     for first in range(0, n_lps, piece):
         idx = np.minimum(np.arange(first, first + piece), n_lps - 1)  # the last piece repeats its last LP
