@@ -4,9 +4,9 @@ The LP and its scaling are :mod:`jaxforce.solver`'s (``solver._scaling``): varia
 ``x = lam / fmax_c`` with budgets ``sum_k x_ck <= 1``, ``t = s rho <= T``, the equality rows
 ``A x + v t = 0`` and the normalized ``H`` rows ``Hs x <= hs``. It is small (``R = 6 + C + m + 1``
 rows, ``C K + 1`` structural columns; 11 x 41 for two soft grippers) and its optimum is a vertex,
-so a primal simplex reaches it exactly in a few pivots: on the benchmark's grasp LPs 11.2 on
-average, 23 at most (``experiments/solver_notes.md``), where the interior-point method needs
-16-40 iterations of a 6 x 6 factorization each. On a CPU that makes it 4x faster.
+so a primal simplex reaches it exactly in a few pivots: on the benchmark's grasp LPs 11.3 on
+average, 26 at most (``experiments/solver_notes.md``), where the interior-point method needs
+16-40 iterations of a 6 x 6 factorization each. On a CPU that makes it 5-6x faster.
 
 The method, written for one LP (vmapped at the edge; the pivot loop runs over a group of LPs
 until the group's slowest is done, with masked pivots, see :func:`_solve_group`):
@@ -49,7 +49,7 @@ from .contacts import generators_per_contact
 __all__ = ["MAX_PIVOTS"]
 
 # Pivots per LP before a lane gives up (INACCURATE, re-solved by the interior-point method).
-# Measured on the benchmark's grasp LPs: 11.2 on average, 23 at most; on the hard test sets
+# Measured on the benchmark's grasp LPs: 11.3 on average, 26 at most; on the hard test sets
 # (1-6 contacts, up to 28 H rows, tests/test_simplex.py) 2.5-18 on average, 65 at most.
 MAX_PIVOTS = 120
 

@@ -978,7 +978,7 @@ METHODS = ("structured", "fused", "simplex")
 
 
 def _default_method(n_lps=None):
-    """``$JAXFORCE_SOLVER``, else the simplex wherever the solve runs on a CPU (3-4x faster there
+    """``$JAXFORCE_SOLVER``, else the simplex wherever the solve runs on a CPU (5-6x faster there
     than the interior-point method, experiments/solver_notes.md: the default backend, or a batch
     of ``n_lps`` small enough for the host, see :func:`host_device_for`), else "structured" (the
     simplex's one loop per batch is not yet measured on accelerators)."""
