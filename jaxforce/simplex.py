@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import functools
 import math
+import os
 from typing import NamedTuple
 
 import jax
@@ -299,9 +300,14 @@ def _layout_and_tolerances(points, H, edges, soft):
             (_OPTIMAL_TOL[d], _PIVOT_TOL[d], _RATIO_TIE[d]))
 
 
+def _batch_shape(arrays):
+    """The broadcast batch shape of the kernel's arrays."""
+    return tuple(np.broadcast_shapes(*(a.shape[:a.ndim - n] for a, n in zip(arrays, solver._CORE_NDIM))))
+
+
 def _flat_lps(arrays):
     """The kernel's arrays broadcast and flattened to one leading axis, and the batch shape."""
-    lead = tuple(np.broadcast_shapes(*(a.shape[:a.ndim - n] for a, n in zip(arrays, solver._CORE_NDIM))))
+    lead = _batch_shape(arrays)
     n_lps = math.prod(lead)
     return [jnp.broadcast_to(a, lead + a.shape[a.ndim - n:]).reshape((n_lps,) + a.shape[a.ndim - n:])
             for a, n in zip(arrays, solver._CORE_NDIM)], lead
@@ -350,7 +356,13 @@ def _solve_batched_jit(points, normals, wrench, mu, fmax, torsion, H, h, s_max, 
 
 
 def solve_batched(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, n_iter, group=None):
-    """``solver._solve_batched``'s contract (``n_iter`` is the pivot budget), by the simplex."""
+    """``solver._solve_batched``'s contract (``n_iter`` is the pivot budget), by the simplex. On a
+    GPU, with :data:`LANES_ON_GPU`, concrete batches of at least :data:`LANE_BLOCK` LPs take the
+    lane-form kernel (:func:`solve_lanes`)."""
+    arrays = (points, normals, wrench, mu, fmax, torsion, H, h)
+    if LANES_ON_GPU and jax.default_backend() == "gpu" and all(solver._is_concrete(a) for a in arrays):
+        if math.prod(_batch_shape(arrays)) >= LANE_BLOCK:
+            return solve_lanes(*arrays, s_max, edges=edges, soft=soft, n_iter=n_iter)[:7]
     return _solve_batched_jit(points, normals, wrench, mu, fmax, torsion, H, h, s_max, np.int32(n_iter), edges=edges,
                               soft=soft, group=group)[:7]
 
@@ -373,6 +385,9 @@ LANE_WARPS = 4
 # LPs per kernel call: a batch runs in padded pieces of exactly this many lanes, so one Triton
 # compilation (minutes for the fused IPM, see jaxforce.fused) serves every batch size.
 LANE_PIECE = 1 << 17
+# Whether :func:`solve_batched` sends GPU batches to the lane kernel. Off until it is measured
+# on a GPU (experiments/solver_notes.md); ``JAXFORCE_GPU_LANES=1`` turns it on.
+LANES_ON_GPU = os.environ.get("JAXFORCE_GPU_LANES", "0") == "1"
 
 
 def _lane_argmin(keys):
