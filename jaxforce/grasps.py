@@ -666,7 +666,7 @@ def _exit_points(mesh, p0, dirs):
     if mesh.is_convex:
         tri, ray, loc = _convex_exits(mesh, origins, dirs)
     else:
-        tri, ray, loc = mesh.ray.intersects_id(origins, dirs, multiple_hits=False, return_locations=True)
+        tri, ray, loc = _first_hits_beyond(mesh, origins, dirs, 10.0 * eps)
     hit = np.zeros(len(p0), dtype=bool)
     p1 = np.zeros_like(p0)
     n1 = np.zeros_like(p0)
@@ -676,6 +676,24 @@ def _exit_points(mesh, p0, dirs):
     thickness = np.full(len(p0), np.inf)
     thickness[ray] = np.linalg.norm(loc - p0[ray], axis=1)
     return hit, p1, n1, thickness
+
+
+def _first_hits_beyond(mesh, origins, dirs, min_distance):
+    """``(face, ray, location)`` of each ray's nearest hit farther than ``min_distance``.
+
+    trimesh's own first hit (``multiple_hits=False``) is often the face the ray starts on: on a
+    non-convex annulus, half the rays from just inside its side walls reported that face at
+    distance 0, and their grasps were lost. All hits are taken here (twice the time) and those
+    within ``min_distance`` of the origin dropped."""
+    tri, ray, loc = mesh.ray.intersects_id(origins, dirs, multiple_hits=True, return_locations=True)
+    tri, ray = np.asarray(tri, dtype=int), np.asarray(ray, dtype=int)
+    loc = np.asarray(loc, dtype=float).reshape(-1, 3)
+    dist = np.einsum("ij,ij->i", loc - origins[ray], dirs[ray])
+    ahead = dist > min_distance
+    tri, ray, loc, dist = tri[ahead], ray[ahead], loc[ahead], dist[ahead]
+    order = np.lexsort((dist, ray))  # by ray, nearest first
+    first = order[np.r_[True, ray[order][1:] != ray[order][:-1]]] if len(order) else order
+    return tri[first], ray[first], loc[first]
 
 
 def _convex_exits(mesh, origins, dirs, chunk=2_000_000):

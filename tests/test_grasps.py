@@ -117,6 +117,24 @@ def test_contains_matches_trimesh():
         np.testing.assert_array_equal(G._contains(mesh, pts), mesh.contains(pts))
 
 
+def test_rays_leave_a_non_convex_mesh_where_its_wall_ends():
+    # An annulus 2 cm high with 3 cm walls: a ray along the inward normal of any face leaves
+    # through the opposite face, 2 cm away (top, bottom) or about 3 cm (side walls; the walls
+    # are 32-gons, so chords differ from 3 cm by up to ~3e-4 m). trimesh's own first hit is
+    # often the starting face itself (distance 0).
+    mesh = trimesh.creation.annulus(r_min=0.03, r_max=0.06, height=0.02)
+    assert not mesh.is_convex
+    p0, face = G._sample_surface(mesh, 3000, np.random.default_rng(0))
+    hit, p1, n1, thickness = G._exit_points(mesh, p0, -mesh.face_normals[face])
+    assert hit.all()
+    caps = np.abs(mesh.face_normals[face, 2]) > 0.5
+    np.testing.assert_allclose(thickness[caps], 0.02, atol=1e-6)
+    np.testing.assert_allclose(thickness[~caps], 0.03, atol=5e-4)
+    assert (~caps).sum() > 500  # the side walls were sampled
+    # the exit normal is the face's own inward normal there: opposite the ray on the caps
+    np.testing.assert_allclose(n1[caps], mesh.face_normals[face][caps], atol=1e-9)
+
+
 def test_board_grasps_cover_all_edges(board, board_grasps):
     c = board_grasps.poses[:, :3, 3]
     x, y = board.mesh.extents[:2] / 2
