@@ -167,19 +167,30 @@ def check_feasible(stable, margin=None):
 def _lex_best(K, M, axes):
     """Lexicographic best (min K, then max M, then first index) over ``axes`` (keepdims).
 
-    Returns ``(K_best, M_best, flat_index)``; the flat index is row-major over ``axes``.
+    Returns ``(K_best, M_best, flat_index)``; the flat index is row-major over ``axes``. Three
+    plain reductions (min, max, then the first index where both are attained): XLA CPU runs
+    ``argmax`` as a variadic reduction with a comparator, 3-6x slower over a DP state tensor,
+    and needs no transposes this way.
     """
-    kept = [ax for ax in range(K.ndim) if ax not in axes]
-    perm = kept + list(axes)
-    kept_shape = tuple(K.shape[ax] for ax in kept)
-    keep_dims = tuple(1 if ax in axes else K.shape[ax] for ax in range(K.ndim))
-    Kt = jnp.transpose(K, perm).reshape(kept_shape + (-1,))
-    Mt = jnp.transpose(M, perm).reshape(kept_shape + (-1,))
-    kmin = Kt.min(axis=-1, keepdims=True)
-    Mm = jnp.where(Kt == kmin, Mt, -jnp.inf)
-    idx = jnp.argmax(Mm, axis=-1)
-    mbest = jnp.take_along_axis(Mm, idx[..., None], axis=-1)
-    return kmin.reshape(keep_dims), mbest.reshape(keep_dims), idx.reshape(keep_dims).astype(jnp.int32)
+    kmin = K.min(axis=axes, keepdims=True)
+    Mm = jnp.where(K == kmin, M, -jnp.inf)
+    mbest = Mm.max(axis=axes, keepdims=True)
+    return kmin, mbest, _first_index(Mm == mbest, axes)
+
+
+def _first_index(mask, axes):
+    """The first True of ``mask`` over ``axes`` (keepdims) as a row-major flat index over them;
+    0 where there is none."""
+    flat = jnp.zeros((1,) * mask.ndim, jnp.int32)
+    stride = 1
+    for ax in sorted(axes, reverse=True):
+        shape = [1] * mask.ndim
+        shape[ax] = mask.shape[ax]
+        flat = flat + jnp.arange(mask.shape[ax], dtype=jnp.int32).reshape(shape) * stride
+        stride *= mask.shape[ax]
+    none = jnp.iinfo(jnp.int32).max
+    first = jnp.min(jnp.where(mask, flat, none), axis=axes, keepdims=True)
+    return jnp.where(first == none, 0, first)
 
 
 def _transition_add(k, W):
@@ -190,38 +201,33 @@ def _dp_step(carry, xs, W):
     K, M = carry
     stable, margin, fsrc, fdst = xs
     shape = K.shape
-    cand_K, cand_M, pointers = [], [], []
-    for k, axes in enumerate(_KIND_AXES):
-        if axes:
-            Kb, Mb, idx = _lex_best(K, M, axes)
-            pointers.append(idx)
-        else:
-            Kb, Mb = K, M
-        cand_K.append(jnp.broadcast_to(Kb + _transition_add(k, W), shape))
-        cand_M.append(jnp.broadcast_to(Mb, shape))
-    cand_K, cand_M = jnp.stack(cand_K), jnp.stack(cand_M)
-    kmin = cand_K.min(axis=0)
-    Mm = jnp.where(cand_K == kmin, cand_M, -jnp.inf)
-    kind = jnp.argmax(Mm, axis=0).astype(jnp.int8)  # first best kind: fewest changes on ties
-    newK, newM = kmin, jnp.max(Mm, axis=0)
+    # The best kind of move into each state, folded kind by kind (lexicographic: fewest changes,
+    # then largest margin, then the first kind, which changes least): one fused pass over the
+    # states instead of a stack of eight candidates and an argmax over it.
+    pointers = []
+    newK, newM, kind = K + _transition_add(0, W), M, jnp.zeros(shape, jnp.int8)
+    for k, axes in enumerate(_KIND_AXES[1:], start=1):
+        Kb, Mb, idx = _lex_best(K, M, axes)
+        pointers.append(idx)
+        Kb = Kb + _transition_add(k, W)
+        better = (Kb < newK) | ((Kb == newK) & (Mb > newM))
+        newK, newM, kind = jnp.where(better, Kb, newK), jnp.where(better, Mb, newM), jnp.where(better, jnp.int8(k), kind)
 
     # Forbidden edges (src -> dst, flat state indices; -1 = padding): recompute the best
     # predecessor of each such dst directly over all states, excluding its forbidden sources.
+    # The states' coordinates broadcast, not divided out of flat indices: integer division has
+    # no vector instruction on a CPU, and this ran over every state for every forbidden edge.
     n = K.size
     P, A, B = shape
-    s = jnp.arange(n)
-    sp, sa, sb = s // (A * B), s // B % A, s % B
-    Kf, Mf = K.reshape(-1), M.reshape(-1)
+    p, a, b = jnp.arange(P)[:, None, None], jnp.arange(A)[None, :, None], jnp.arange(B)[None, None, :]
+    Mf = M.reshape(-1)
 
     def explicit(dst):
         dp, da, db = dst // (A * B), dst // B % A, dst % B
-        key = Kf + W * ((sa != da).astype(jnp.int32) + (sb != db)) + (sp != dp)
-        banned = jnp.any((fdst[:, None] == dst) & (fsrc[:, None] == s[None, :]), axis=0)
-        key = jnp.where(banned, _INF, key)
-        kb = key.min()
-        mm = jnp.where(key == kb, Mf, -jnp.inf)
-        src = jnp.argmax(mm)
-        return jnp.minimum(kb, _INF), mm[src], src.astype(jnp.int32)
+        key = (K + W * ((a != da).astype(jnp.int32) + (b != db)) + (p != dp)).reshape(-1)
+        key = key.at[jnp.where((fdst == dst) & (fsrc >= 0), fsrc, n)].set(_INF, mode="drop")  # its banned sources
+        kb, mb, src = _lex_best(key, Mf, (0,))
+        return jnp.minimum(kb[0], _INF), mb[0], src[0]
 
     eK, eM, esrc = jax.vmap(explicit)(jnp.maximum(fdst, 0))
     active = fdst >= 0

@@ -576,16 +576,29 @@ def _batched_solver(method, group=None):
     return _solve_batched
 
 
-def _solve_chunked(*args, edges, soft, n_iter, method="structured"):
+def _solve_chunked(*args, edges, soft, n_iter, method="structured", outputs=None):
     """The batched kernel of ``method`` where it is fastest: on the CPU (the default one, or the
     host's for a small batch on an accelerator, see :func:`host_device_for`) in
     :func:`_solve_pieces`; a large batch on an accelerator, or traced arrays, in one call.
-    ``n_iter`` is the interior-point iteration budget, or the simplex's pivot budget."""
+    ``n_iter`` is the interior-point iteration budget, or the simplex's pivot budget.
+
+    Returns the kernel's seven outputs as JAX arrays, or with ``outputs`` (indices into them)
+    only those, as NumPy arrays: the contact forces and the budget and limit multipliers are
+    about 90% of the outputs' bytes (with joint limits), and a caller that needs only ``s`` and
+    the status should not copy them (they cost 8 s of a 30 s CPU plan)."""
     arrays = args[:8]
     batch = tuple(np.broadcast_shapes(*(a.shape[:a.ndim - n] for a, n in zip(arrays, _CORE_NDIM))))
     n_lps = math.prod(batch)
-    whole = functools.partial(_batched_solver(method), *args, edges=edges, soft=soft, n_iter=n_iter)
-    pieces = functools.partial(_solve_pieces, batch, *args, edges=edges, soft=soft, n_iter=n_iter, method=method)
+    keep = tuple(range(7)) if outputs is None else tuple(outputs)
+
+    def whole():
+        out = _batched_solver(method)(*args, edges=edges, soft=soft, n_iter=n_iter)
+        return out if outputs is None else tuple(np.asarray(out[k]) for k in keep)
+
+    def pieces():
+        out = _solve_pieces(batch, *args, edges=edges, soft=soft, n_iter=n_iter, method=method, outputs=keep)
+        return tuple(jnp.asarray(o) for o in out) if outputs is None else out
+
     if n_lps == 0 or not all(_is_concrete(a) for a in arrays):
         return whole()
     if jax.default_backend() != "cpu":
@@ -597,11 +610,11 @@ def _solve_chunked(*args, edges, soft, n_iter, method="structured"):
     return pieces()
 
 
-def _solve_pieces(batch, *args, edges, soft, n_iter, method="structured"):
-    """The batched kernel of ``method`` over the flattened ``batch`` in padded pieces of
-    ``CPU_CHUNK_LPS`` LPs (``SIMPLEX_PIECE_LPS`` for the simplex) on the default device (a CPU).
-    Gathers run in NumPy: eager JAX indexing costs a dispatch, and a compile per new shape, for
-    every piece.
+def _solve_pieces(batch, *args, edges, soft, n_iter, method="structured", outputs=tuple(range(7))):
+    """The kernel outputs ``outputs`` (indices, as NumPy arrays) of ``method`` over the flattened
+    ``batch``, in padded pieces of ``CPU_CHUNK_LPS`` LPs (``SIMPLEX_PIECE_LPS`` for the simplex)
+    on the default device (a CPU). Gathers run in NumPy: eager JAX indexing costs a dispatch, and
+    a compile per new shape, for every piece.
 
     Two segments for the interior-point method: every piece first gets ``CPU_FIRST_SEGMENT``
     iterations; the LPs not frozen by then are solved again, from the start, with the full
@@ -610,6 +623,10 @@ def _solve_pieces(batch, *args, edges, soft, n_iter, method="structured"):
     but a piece no longer runs all its LPs as long as its slowest one needs.
     """
     kernel = _batched_solver(method, group=SIMPLEX_GROUP_LPS)
+    first = n_iter if method == "simplex" else min(n_iter, CPU_FIRST_SEGMENT)
+    wanted = tuple(outputs)
+    # the residual decides which LPs the second segment solves again
+    outputs = wanted + (2,) if first < n_iter and 2 not in wanted else wanted
     piece_lps, smallest = (SIMPLEX_PIECE_LPS, SIMPLEX_SMALLEST_PIECE) if method == "simplex" else (CPU_CHUNK_LPS, None)
     arrays = args[:8]
     n_lps = math.prod(batch)
@@ -625,26 +642,28 @@ def _solve_pieces(batch, *args, edges, soft, n_iter, method="structured"):
         for a, n_core in zip(host, _CORE_NDIM):
             lead = a.shape[:a.ndim - n_core]  # as many axes as batch (see _prepare), each full or 1
             sub.append(a[tuple(m if d > 1 else np.zeros_like(m) for m, d in zip(multi, lead))])
-        return [np.asarray(o) for o in kernel(*sub, np.asarray(args[8]), edges=edges, soft=soft, n_iter=budget)]
+        out = kernel(*sub, np.asarray(args[8]), edges=edges, soft=soft, n_iter=budget)
+        return [np.asarray(out[k]) for k in outputs]
 
     def run(indices, budget):
         """Yields ``(idx, outputs)`` for the pieces of ``indices``, solved by the worker threads."""
         return map_on_cpu_workers(lambda piece: (piece[0], solve(piece[1], budget)),
                                   list(_padded_pieces(indices, piece_lps, smallest)))
 
-    first = n_iter if method == "simplex" else min(n_iter, CPU_FIRST_SEGMENT)
     outs = None
     for idx, res in run(np.arange(n_lps), first):
         if outs is None:
             outs = [np.empty((n_lps,) + r.shape[1:], r.dtype) for r in res]
+        rows = slice(idx[0], idx[0] + len(idx))  # consecutive: a slice copies faster than an index
         for o, r in zip(outs, res):
-            o[idx] = r[:len(idx)]
+            o[rows] = r[:len(idx)]
     if first < n_iter:
-        residual = outs[2]
+        residual = outs[outputs.index(2)]
         for idx, res in run(np.flatnonzero(~(residual < _FREEZE_TOL[host[0].dtype])), n_iter):
             for o, r in zip(outs, res):
                 o[idx] = r[:len(idx)]
-    return tuple(jnp.asarray(o.reshape(shape + o.shape[1:])) for o in outs)
+    by_index = dict(zip(outputs, outs))
+    return tuple(by_index[k].reshape(shape + by_index[k].shape[1:]) for k in wanted)
 
 
 # Threads that solve CPU pieces at once. One 64-LP piece keeps about 1.2 of 2 cores busy (XLA's
@@ -835,6 +854,15 @@ def solve_safety_factor(points, normals, wrench, *, mu, fmax, edges=8, torsion=0
     Returns:
       :class:`SafetyFactorSolution` with leading axes the broadcast batch shape.
     """
+    s, status, residual, lam, dual, _, _ = _solve_lps(points, normals, wrench, mu, fmax, edges, torsion, s_max,
+                                                      limits, dtype, method, n_iter)
+    return SafetyFactorSolution(s, status, residual, lam, dual)
+
+
+def _solve_lps(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, dtype, method, n_iter=None,
+               outputs=None):
+    """:func:`solve_safety_factor`'s work: the kernel's outputs, all seven as JAX arrays, or
+    ``outputs`` (indices into them) as NumPy arrays (see :func:`_solve_chunked`)."""
     if method not in ("structured", "simplex"):
         raise ValueError(f"method must be 'structured' or 'simplex'; got {method!r}")
     if n_iter is None:
@@ -844,10 +872,8 @@ def solve_safety_factor(points, normals, wrench, *, mu, fmax, edges=8, torsion=0
     with jax.enable_x64(True):
         args, static, batch, dtype = _prepare(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits,
                                               dtype)
-        s, status, residual, lam, dual, _, _ = _solve_chunked(
-            *args, jnp.asarray(s_max, dtype), n_iter=int(n_iter), method=method, **static
-        )
-    return SafetyFactorSolution(s, status, residual, lam, dual)
+        return _solve_chunked(*args, jnp.asarray(s_max, dtype), n_iter=int(n_iter), method=method, outputs=outputs,
+                              **static)
 
 
 def safety_factor(points, normals, wrench, *, mu, fmax, edges=8, torsion=0.0, s_max=10.0, limits=None,
@@ -957,9 +983,10 @@ def _resolve_float64(idx, batch, points, normals, wrench, mu, fmax, edges, torsi
     sub = dict(points=pick(points, 2), normals=pick(normals, 2), wrench=pick(wrench, 1), mu=pick(mu, 1, True),
                fmax=pick(fmax, 1, True), torsion=torsion if _is_point_contact(torsion) else pick(torsion, 1, True),
                limits=None if limits is None else (pick(limits[0], 2), pick(limits[1], 1)))
-    sol = solve_safety_factor(**sub, edges=edges, s_max=s_max, n_iter=3 * N_ITERATIONS)
-    s = np.asarray(sol.s)[: idx.size].copy()
-    stuck = np.flatnonzero(np.asarray(sol.status)[: idx.size] != Status.CONVERGED)
+    s, status = _solve_lps(sub["points"], sub["normals"], sub["wrench"], sub["mu"], sub["fmax"], edges, sub["torsion"],
+                           s_max, sub["limits"], None, "structured", 3 * N_ITERATIONS, outputs=(0, 1))
+    s = s[: idx.size].copy()
+    stuck = np.flatnonzero(status[: idx.size] != Status.CONVERGED)
     if stuck.size:
         with jax.enable_x64(True):
             args, static, _, _ = _prepare(sub["points"], sub["normals"], sub["wrench"], sub["mu"], sub["fmax"], edges,
@@ -1015,10 +1042,9 @@ def _first_solve(points, normals, wrench, mu, fmax, edges, torsion, s_max, limit
                 out = fused.solve_fused(*args[:6], n_iter=N_ITERATIONS, s_max=s_max, **static)
                 dual = fused.dual_in_original_rows(out[4], *args[:6], s_max, **static) if want_dual else None
                 return tuple(np.asarray(o) for o in out[:3]) + (None if dual is None else np.asarray(dual),)
-    sol = solve_safety_factor(points, normals, wrench, mu=mu, fmax=fmax, edges=edges, torsion=torsion, s_max=s_max,
-                              limits=limits, dtype=dtype, method=kernel)
-    dual = np.asarray(sol.dual) if want_dual else None
-    return np.asarray(sol.s), np.asarray(sol.status), np.asarray(sol.residual), dual
+    out = _solve_lps(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, dtype, kernel,
+                     outputs=(0, 1, 2, 4) if want_dual else (0, 1, 2))
+    return out[:3] + (out[3] if want_dual else None,)
 
 
 def certified_safety_factor(points, normals, wrench, *, mu, fmax, edges=8, torsion=0.0, s_max=10.0, limits=None,
