@@ -582,3 +582,19 @@ def test_sharded_map_equals_one_device():
     out = subprocess.run([sys.executable, "-c", SHARDED_SCRIPT], env=env, capture_output=True, text=True,
                          timeout=300, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     assert out.returncode == 0 and "OK" in out.stdout, out.stdout + out.stderr
+
+
+@pytest.mark.parametrize("method", ["structured", "simplex"])
+def test_selected_outputs_equal_the_full_solution(method):
+    """The certified paths ask the kernel for a few outputs only, as NumPy: they must be the
+    full solution's, with the interior-point method's second segment (which needs the residual)
+    whether or not the residual is asked for."""
+    P = random_problems(np.random.default_rng(5), 150, 3, soft=True, m=4)
+    full = solve_jax(P, S_MAX, method=method)
+    args = (P["points"], P["normals"], P["wrench"], P["mu"], P["fmax"], P["edges"], P["torsion"], S_MAX,
+            P["limits"], None, method)
+    s, status, dual = solver._solve_lps(*args, outputs=(0, 1, 4))
+    assert all(isinstance(a, np.ndarray) for a in (s, status, dual))
+    np.testing.assert_array_equal(s, np.asarray(full.s))
+    np.testing.assert_array_equal(status, np.asarray(full.status))
+    np.testing.assert_array_equal(dual, np.asarray(full.dual))
