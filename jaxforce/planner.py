@@ -211,7 +211,8 @@ def _dp_step(carry, xs, W):
         pointers.append(idx)
         Kb = Kb + _transition_add(k, W)
         better = (Kb < newK) | ((Kb == newK) & (Mb > newM))
-        newK, newM, kind = jnp.where(better, Kb, newK), jnp.where(better, Mb, newM), jnp.where(better, jnp.int8(k), kind)
+        newK, newM = jnp.where(better, Kb, newK), jnp.where(better, Mb, newM)
+        kind = jnp.where(better, jnp.int8(k), kind)
 
     # Forbidden edges (src -> dst, flat state indices; -1 = padding): recompute the best
     # predecessor of each such dst directly over all states, excluding its forbidden sources.

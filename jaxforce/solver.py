@@ -585,7 +585,7 @@ def _solve_chunked(*args, edges, soft, n_iter, method="structured", outputs=None
     Returns the kernel's seven outputs as JAX arrays, or with ``outputs`` (indices into them)
     only those, as NumPy arrays: the contact forces and the budget and limit multipliers are
     about 90% of the outputs' bytes (with joint limits), and a caller that needs only ``s`` and
-    the status should not copy them (they cost 8 s of a 30 s CPU plan)."""
+    the status should not copy them (copying them all took 3.6 s of a 30 s CPU plan)."""
     arrays = args[:8]
     batch = tuple(np.broadcast_shapes(*(a.shape[:a.ndim - n] for a, n in zip(arrays, _CORE_NDIM))))
     n_lps = math.prod(batch)
