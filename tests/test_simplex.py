@@ -210,6 +210,32 @@ def test_lane_form_reports_a_short_budget():
         simplex.solve_lanes(*args, np.asarray(S_MAX, dtype), n_iter=2, backend="xla", **static)
 
 
+def test_gpu_batches_take_the_lane_kernel_only_when_switched_on(monkeypatch):
+    """``simplex.solve_batched`` routes a GPU batch of at least a lane block to ``solve_lanes``
+    with ``LANES_ON_GPU`` (``JAXFORCE_GPU_LANES=1``), and everything else to the grouped loop."""
+    P = random_problems(np.random.default_rng(8), simplex.LANE_BLOCK, 3, soft=True)
+    calls = []
+    grouped = simplex._solve_batched_jit
+
+    def lanes(*a, n_iter, **k):  # the grouped loop's answer, plus pivots, and a record of the call
+        calls.append(n_iter)
+        return grouped(*a, np.int32(n_iter), **k)
+
+    monkeypatch.setattr(simplex, "solve_lanes", lanes)
+    monkeypatch.setattr(simplex.jax, "default_backend", lambda: "gpu")
+    with jax.enable_x64(True):
+        args, static, _, dtype = _prepared(P)
+        solve = lambda a: simplex.solve_batched(*a, np.asarray(S_MAX, dtype), n_iter=50, **static)
+        small = [a[:8] if a.shape[0] > 1 else a for a in args]
+        off = solve(args)
+        monkeypatch.setattr(simplex, "LANES_ON_GPU", True)
+        solve(small)
+        assert calls == []  # below a block: the grouped loop
+        on = solve(args)
+    assert calls == [50] and len(on) == len(off) == 7
+    np.testing.assert_array_equal(np.asarray(on[0]), np.asarray(off[0]))
+
+
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
 def test_packed_argmin_is_numpys_argmin(dtype):
     """The pivot loop's argmin (order-preserving integer images with the index in the low bits):
