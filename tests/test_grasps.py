@@ -131,7 +131,7 @@ def test_rays_leave_a_non_convex_mesh_where_its_wall_ends():
     np.testing.assert_allclose(thickness[caps], 0.02, atol=1e-6)
     np.testing.assert_allclose(thickness[~caps], 0.03, atol=5e-4)
     assert (~caps).sum() > 500  # the side walls were sampled
-    # the exit normal is the face's own inward normal there: opposite the ray on the caps
+    # on the caps the exit face's inward normal points back along the ray: the start face's outward normal
     np.testing.assert_allclose(n1[caps], mesh.face_normals[face][caps], atol=1e-9)
 
 
