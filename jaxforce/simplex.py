@@ -313,14 +313,19 @@ def _flat_lps(arrays):
             for a, n in zip(arrays, solver._CORE_NDIM)], lead
 
 
+def _starts(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft):
+    """:func:`_start` for each LP of a flat batch (one leading axis)."""
+    return jax.vmap(functools.partial(_start, edges=edges, soft=soft), in_axes=(0,) * 8 + (None,))(
+        points, normals, wrench, mu, fmax, torsion, H, h, s_max)
+
+
 def _solve_group(points, normals, wrench, mu, fmax, torsion, H, h, s_max, max_pivots, *, edges, soft):
     """A group of LPs (one leading axis): set-up and certificate vmapped per LP, the pivots in one
     loop over the group that stops with its slowest LP. Returns the certificate's outputs and
     the pivots each LP took."""
     n = points.shape[0]
     L, tols = _layout_and_tolerances(points, H, edges, soft)
-    start, data = jax.vmap(functools.partial(_start, edges=edges, soft=soft), in_axes=(0,) * 8 + (None,))(
-        points, normals, wrench, mu, fmax, torsion, H, h, s_max)
+    start, data = _starts(points, normals, wrench, mu, fmax, torsion, H, h, s_max, edges=edges, soft=soft)
     basis = jnp.broadcast_to(jnp.asarray(L.identity_columns(), jnp.int32), (n, L.rows))
     j, improvable = jax.vmap(lambda tab: _entering(tab, False, L, tols[0]))(start)
     zero = jnp.zeros((n,), jnp.int32)
@@ -515,8 +520,7 @@ def _pallas_pivots(rows, max_pivots, L, tols, *, block, num_warps):
 def _lane_start(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft):
     """The starting tableaus ``(n, rows + 1, n_cols + 1)``, their entries by lane ``(F, n)`` and
     the scaled data, of one flat piece of LPs."""
-    start, data = jax.vmap(functools.partial(_start, edges=edges, soft=soft), in_axes=(0,) * 8 + (None,))(
-        points, normals, wrench, mu, fmax, torsion, H, h, s_max)
+    start, data = _starts(points, normals, wrench, mu, fmax, torsion, H, h, s_max, edges=edges, soft=soft)
     return start, start.reshape(start.shape[0], -1).T, data
 
 
