@@ -362,14 +362,212 @@ def _solve_batched_jit(points, normals, wrench, mu, fmax, torsion, H, h, s_max, 
 
 def solve_batched(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, n_iter, group=None):
     """``solver._solve_batched``'s contract (``n_iter`` is the pivot budget), by the simplex. On a
-    GPU, with :data:`LANES_ON_GPU`, concrete batches of at least :data:`LANE_BLOCK` LPs take the
-    lane-form kernel (:func:`solve_lanes`)."""
+    GPU, concrete batches of at least :data:`LANE_BLOCK` LPs take the Pallas kernel that
+    :data:`GPU_KERNEL` names (:func:`solve_blocks` or :func:`solve_lanes`), if any."""
     arrays = (points, normals, wrench, mu, fmax, torsion, H, h)
-    if LANES_ON_GPU and jax.default_backend() == "gpu" and all(solver._is_concrete(a) for a in arrays):
+    kernel = {"blocks": solve_blocks, "lanes": solve_lanes}.get(GPU_KERNEL)
+    if kernel and jax.default_backend() == "gpu" and all(solver._is_concrete(a) for a in arrays):
         if math.prod(_batch_shape(arrays)) >= LANE_BLOCK:
-            return solve_lanes(*arrays, s_max, edges=edges, soft=soft, n_iter=n_iter)[:7]
+            return kernel(*arrays, s_max, edges=edges, soft=soft, n_iter=n_iter)[:7]
     return _solve_batched_jit(points, normals, wrench, mu, fmax, torsion, H, h, s_max, np.int32(n_iter), edges=edges,
                               soft=soft, group=group)[:7]
+
+
+# --------------------------------------------------------------------------------------------
+# The pivot loop over a few LPs per program: a small Pallas (Triton) kernel for GPUs.
+# --------------------------------------------------------------------------------------------
+#
+# The lane form below keeps 128 LPs per program, one per thread, so each thread holds a whole
+# 636-entry tableau (far beyond its registers) and the program waits for the slowest of 128 LPs.
+# Here a program holds a block of a few LPs as one (B, RP, CP) array, the tableaus padded to
+# powers of two (16 x 64 for two soft grippers). Triton spreads each tableau over the program's
+# threads (32 entries a thread for B = 4 at 4 warps), so it stays in registers, and the entering
+# column, the leaving row and the objective row are masked sums along an axis (warp shuffles),
+# the argmins two plain reductions. The traced kernel is ~30x smaller than the lane form's. The
+# padding rows and columns are zero and can neither leave nor enter. Same pivot rule and update
+# as :func:`_pivot`, but for ties of the argmins (the exact first minimum here).
+
+# LPs per program and Triton's warps per program.
+BLOCK_LPS = 4
+BLOCK_WARPS = 4
+# Which kernel :func:`solve_batched` sends concrete GPU batches of ``method="simplex"`` to:
+# "blocks" (:func:`solve_blocks`), "lanes" (:func:`solve_lanes`) or "" (the grouped XLA loop).
+# ``JAXFORCE_GPU_SIMPLEX`` sets it; off until measured on a GPU (experiments/solver_notes.md).
+GPU_KERNEL = os.environ.get("JAXFORCE_GPU_SIMPLEX", "")
+
+
+def _padded_shape(L):
+    """The tableau's ``(rows + 1, n_cols + 1)`` rounded up to powers of two (Triton's blocks)."""
+    return 1 << L.rows.bit_length(), 1 << L.n_cols.bit_length()
+
+
+def _block_first_min(values, axis):
+    """``(index, value)``: the first smallest along ``axis`` (a NaN never wins), by two plain
+    reductions."""
+    best = jnp.min(values, axis=axis, keepdims=True)
+    iota = jax.lax.broadcasted_iota(jnp.int32, values.shape, axis)
+    n = values.shape[axis]
+    index = jnp.min(jnp.where(values == best, iota, n), axis=axis)
+    return jnp.minimum(index, n - 1), jnp.squeeze(best, axis)
+
+
+def _block_pick(tableau, axis, index):
+    """Per LP of a block, the row (``axis=1``) or column (``axis=2``) ``index`` ``(B,)`` of the
+    ``(B, RP, CP)`` tableaus: a masked sum, exact (one nonzero term)."""
+    at = jax.lax.broadcasted_iota(jnp.int32, tableau.shape, axis) == index[:, None, None]
+    return jnp.sum(jnp.where(at, tableau, 0.0), axis=axis)
+
+
+def _block_entering(tableau, bland, L, optimal_tol):
+    """:func:`_entering` for each LP of a block."""
+    B, _, CP = tableau.shape
+    objective = _block_pick(tableau, 1, jnp.full((B,), L.rows, jnp.int32))
+    cols = jax.lax.broadcasted_iota(jnp.int32, (B, CP), 1)
+    reduced = jnp.where(cols < L.a, objective, jnp.inf)
+    key = jnp.where(bland[:, None], jnp.where(reduced < -optimal_tol, cols.astype(reduced.dtype), jnp.inf), reduced)
+    j, smallest = _block_first_min(key, 1)
+    return j, jnp.where(bland, smallest < jnp.inf, smallest < -optimal_tol)
+
+
+def _block_pivot(state, max_pivots, L, tols):
+    """:func:`_pivot` for each LP of a block: ``tableau (B, RP, CP)``, ``basis (B, RP)`` (the
+    padding rows' entries unused), the rest ``(B,)``."""
+    tableau, basis, j, improvable, blocked, stalled, k = state
+    optimal_tol, pivot_tol, tie = tols
+    B, RP, _ = tableau.shape
+    active = improvable & ~blocked & (k < max_pivots)
+    bland = stalled >= _STALL_PIVOTS
+    column = _block_pick(tableau, 2, j)  # (B, RP): constraint rows, the objective at L.rows, zeros
+    rhs = jnp.maximum(_block_pick(tableau, 2, jnp.full((B,), L.n_cols, jnp.int32)), 0.0)
+    row_index = jax.lax.broadcasted_iota(jnp.int32, (B, RP), 1)
+    artificial = basis >= L.a
+    blocks = (row_index < L.rows) & jnp.where(artificial, jnp.abs(column) > pivot_tol, column > pivot_tol)
+    ratio = jnp.where(blocks, jnp.where(artificial, 0.0, rhs) / jnp.where(blocks, column, 1.0), jnp.inf)
+    best = jnp.min(ratio, axis=1)
+    tied = ratio <= (best + tie * (1.0 + best))[:, None]
+    size = jnp.abs(column)
+    largest = size / (1.0 + size) + jnp.where(artificial, 2.0, 0.0)
+    smallest = -jnp.where(artificial, -1, basis).astype(tableau.dtype)
+    i, _ = _block_first_min(jnp.where(tied, -jnp.where(bland[:, None], smallest, largest), jnp.inf), 1)
+    blocked = blocked | (active & ~jnp.isfinite(best))
+    go = active & ~blocked
+    at_i = row_index == i[:, None]
+    pivot = jnp.sum(jnp.where(at_i, column, 0.0), axis=1)
+    row = _block_pick(tableau, 1, i) / jnp.where(go, pivot, 1.0)[:, None]
+    factor = jnp.where(go[:, None], column - jnp.where(at_i, 1.0, 0.0), 0.0)
+    tableau = tableau - factor[:, :, None] * row[:, None, :]
+    basis = jnp.where(go[:, None] & at_i, j[:, None], basis)
+    stalled = jnp.where(go, jnp.where(best * jnp.abs(pivot) <= tie, stalled + 1, 0), stalled)
+    j_next, improvable_next = _block_entering(tableau, stalled >= _STALL_PIVOTS, L, optimal_tol)
+    return (tableau, basis, jnp.where(go, j_next, j), jnp.where(go, improvable_next, improvable), blocked, stalled,
+            k + active.astype(jnp.int32))
+
+
+def _block_pivots(tableau, max_pivots, L, tols):
+    """The pivot loop of a block of padded starting tableaus ``(B, RP, CP)`` until all its LPs are
+    done: the final tableaus, the basis ``(B, RP)`` and ``improvable``, ``blocked``, ``pivots``
+    ``(B,)`` int32."""
+    B, RP, _ = tableau.shape
+    row_index = jax.lax.broadcasted_iota(jnp.int32, (B, RP), 1)
+    basis = jnp.zeros((B, RP), jnp.int32)
+    for r, col in enumerate(L.identity_columns()):  # no constant arrays inside a Triton kernel
+        basis = jnp.where(row_index == r, int(col), basis)
+    zero = jnp.zeros((B,), jnp.int32)
+    j, improvable = _block_entering(tableau, zero > 0, L, tols[0])
+    state = (tableau, basis, j, improvable, zero > 0, zero, zero)
+
+    def running(state):
+        _, _, _, improvable, blocked, _, k = state
+        return jnp.max((improvable & ~blocked & (k < max_pivots)).astype(jnp.int32)) > 0  # Triton: no bool max
+
+    tableau, basis, _, improvable, blocked, _, pivots = jax.lax.while_loop(
+        running, lambda st: _block_pivot(st, max_pivots, L, tols), state)
+    return tableau, basis, improvable.astype(jnp.int32), blocked.astype(jnp.int32), pivots
+
+
+@functools.partial(jax.jit, static_argnames=("L", "tols", "max_pivots", "block", "num_warps", "interpret"))
+def _pallas_blocks(padded, *, L, tols, max_pivots, block, num_warps, interpret):
+    """:func:`_block_pivots` as one Pallas call over blocks of ``padded (n, RP, CP)``; returns the
+    final tableaus, ``(n, RP)`` basis and ``(n,)`` improvable, blocked, pivots. ``interpret``:
+    Pallas's interpreter (XLA, any backend) instead of Triton, for tests on a CPU."""
+    from jax.experimental import pallas as pl
+
+    n, RP, CP = padded.shape
+
+    def kernel(tableau_ref, final_ref, basis_ref, improvable_ref, blocked_ref, pivots_ref):
+        tableau, basis, improvable, blocked, pivots = _block_pivots(tableau_ref[...], max_pivots, L, tols)
+        final_ref[...] = tableau
+        basis_ref[...] = basis
+        improvable_ref[...] = improvable
+        blocked_ref[...] = blocked
+        pivots_ref[...] = pivots
+
+    params = {}
+    if not interpret:
+        from jax.experimental.pallas import triton as pltriton
+
+        params["compiler_params"] = pltriton.CompilerParams(num_warps=num_warps, num_stages=1)
+    flag = jax.ShapeDtypeStruct((n,), jnp.int32)
+    flag_block = pl.BlockSpec((block,), lambda p: (p,))
+    return pl.pallas_call(
+        kernel,
+        out_shape=(jax.ShapeDtypeStruct((n, RP, CP), padded.dtype), jax.ShapeDtypeStruct((n, RP), jnp.int32),
+                   flag, flag, flag),
+        grid=(n // block,),
+        in_specs=[pl.BlockSpec((block, RP, CP), lambda p: (p, 0, 0))],
+        out_specs=(pl.BlockSpec((block, RP, CP), lambda p: (p, 0, 0)), pl.BlockSpec((block, RP), lambda p: (p, 0)),
+                   flag_block, flag_block, flag_block),
+        interpret=interpret,
+        **params,
+    )(padded)
+
+
+@functools.partial(jax.jit, static_argnames=("edges", "soft"))
+def _block_start(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft):
+    """The starting tableaus ``(n, rows + 1, n_cols + 1)``, the same padded to
+    :func:`_padded_shape`, and the scaled data, of one flat piece of LPs."""
+    start, data = _starts(points, normals, wrench, mu, fmax, torsion, H, h, s_max, edges=edges, soft=soft)
+    L, _ = _layout_and_tolerances(points, H, edges, soft)
+    RP, CP = _padded_shape(L)
+    return start, jnp.pad(start, ((0, 0), (0, RP - start.shape[1]), (0, CP - start.shape[2]))), data
+
+
+@functools.partial(jax.jit, static_argnames=("L",))
+def _block_certificate(start, final, basis, improvable, blocked, pivots, data, s_max, *, L):
+    final = final[:, :L.rows + 1, :L.n_cols + 1]
+    out = jax.vmap(lambda *a: _certificate(*a, s_max, L))(start, final, basis[:, :L.rows], improvable > 0,
+                                                           blocked > 0, data)
+    return out + (pivots,)
+
+
+def solve_blocks(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, n_iter, backend=None,
+                 block=BLOCK_LPS, num_warps=BLOCK_WARPS, piece=None):
+    """:func:`solve_batched`'s contract (``n_iter`` is the pivot budget), plus the pivots per LP
+    last, with the pivot loop in block form. ``backend``: "pallas" (the Triton kernel; GPUs, the
+    default there) or "interpret" (the same kernel in Pallas's interpreter: tests on a CPU). The
+    flattened batch runs in padded pieces of ``piece`` LPs, a multiple of ``block`` (default
+    :data:`LANE_PIECE` for the kernel, so one compilation serves every batch size; the batch,
+    rounded up to a whole block, for "interpret")."""
+    if backend is None:
+        backend = "pallas" if jax.default_backend() == "gpu" else "interpret"
+    if backend not in ("pallas", "interpret"):
+        raise ValueError(f"backend must be 'pallas', 'interpret' or None; got {backend!r}")
+    flat, lead = _flat_lps((points, normals, wrench, mu, fmax, torsion, H, h))
+    n_lps = math.prod(lead)
+    if piece is None:
+        piece = LANE_PIECE if backend == "pallas" else -(-max(n_lps, 1) // block) * block
+    if piece % block:
+        raise ValueError(f"block ({block}) must divide piece ({piece})")
+    L, tols = _layout_and_tolerances(points, H, edges, soft)
+    parts = []
+    for first in range(0, n_lps, piece):
+        idx = np.minimum(np.arange(first, first + piece), n_lps - 1)  # the last piece repeats its last LP
+        start, padded, data = _block_start(*(a[idx] for a in flat), s_max, edges=edges, soft=soft)
+        pivoted = _pallas_blocks(padded, L=L, tols=tols, max_pivots=int(n_iter), block=block, num_warps=num_warps,
+                                 interpret=backend == "interpret")
+        parts.append(_block_certificate(start, *pivoted, data, s_max, L=L))
+    out = [jnp.concatenate(p)[:n_lps] for p in zip(*parts)]
+    return tuple(o.reshape(lead + o.shape[1:]) for o in out)
 
 
 # --------------------------------------------------------------------------------------------
@@ -390,9 +588,6 @@ LANE_WARPS = 4
 # LPs per kernel call: a batch runs in padded pieces of exactly this many lanes, so one Triton
 # compilation (minutes for the fused IPM, see jaxforce.fused) serves every batch size.
 LANE_PIECE = 1 << 17
-# Whether :func:`solve_batched` sends GPU batches to the lane kernel. Off until it is measured
-# on a GPU (experiments/solver_notes.md); ``JAXFORCE_GPU_LANES=1`` turns it on.
-LANES_ON_GPU = os.environ.get("JAXFORCE_GPU_LANES", "0") == "1"
 
 
 def _lane_argmin(keys):

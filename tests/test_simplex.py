@@ -7,6 +7,8 @@ contacts, with and without H rows (28 of them in the last group), about half res
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import numpy as np
 import pytest
@@ -210,25 +212,65 @@ def test_lane_form_reports_a_short_budget():
         simplex.solve_lanes(*args, np.asarray(S_MAX, dtype), n_iter=2, backend="xla", **static)
 
 
-def test_gpu_batches_take_the_lane_kernel_only_when_switched_on(monkeypatch):
-    """``simplex.solve_batched`` routes a GPU batch of at least a lane block to ``solve_lanes``
-    with ``LANES_ON_GPU`` (``JAXFORCE_GPU_LANES=1``), and everything else to the grouped loop."""
+@pytest.mark.parametrize("which, n, block", [(0, 48, 4), (1, 64, 8)])
+def test_block_form_matches_highs_and_the_grouped_simplex(simplex_sets, which, n, block):
+    """The pivot loop in block form (the GPU kernel, here in Pallas's interpreter) on the hard
+    sets: 4 soft contacts, and 2 contacts, half near s = 1."""
+    P, ref, sol = simplex_sets[which]
+    with jax.enable_x64(True):
+        args, static, _, dtype = _prepared(P)
+        args = [a[:n] if a.shape[0] > 1 else a for a in args]
+        out = simplex.solve_blocks(*args, np.asarray(S_MAX, dtype), n_iter=simplex.MAX_PIVOTS, backend="interpret",
+                                   block=block, **static)
+    s, status, pivots = np.asarray(out[0]), np.asarray(out[1]), np.asarray(out[-1])
+    assert s.shape == (n,) and np.all(status == Status.CONVERGED)
+    assert relative_error(s, ref[:n]).max() <= F64_REL_TOL
+    np.testing.assert_allclose(s, np.asarray(sol.s)[:n], rtol=1e-12, atol=1e-14)
+    assert np.all(np.asarray(out[2]) < 1e-9) and 1 <= pivots.mean() <= 25
+    for field in out:
+        assert np.all(np.isfinite(np.asarray(field)))
+
+
+def test_block_form_reports_a_short_budget_and_pads_the_last_piece():
+    P = random_problems(np.random.default_rng(6), 21, 3, soft=True)
+    with jax.enable_x64(True):
+        args, static, _, dtype = _prepared(P)
+        solve = functools.partial(simplex.solve_blocks, *args, np.asarray(S_MAX, dtype), backend="interpret", block=4,
+                                  **static)
+        short = solve(n_iter=2, piece=8)  # 21 LPs in three pieces, the last one padded
+        full = solve(n_iter=simplex.MAX_PIVOTS)
+        grouped = simplex._solve_batched_jit(*args, np.asarray(S_MAX, dtype), np.int32(simplex.MAX_PIVOTS), **static)
+        with pytest.raises(ValueError, match="backend"):
+            solve(n_iter=2, backend="xla")
+        with pytest.raises(ValueError, match="divide"):
+            solve(n_iter=2, piece=6)
+    assert np.asarray(short[0]).shape == (21,)
+    assert np.all(np.asarray(short[-1]) <= 2) and np.mean(np.asarray(short[1]) != Status.CONVERGED) > 0.5
+    assert np.all(np.asarray(full[1]) == Status.CONVERGED)
+    np.testing.assert_allclose(np.asarray(full[0]), np.asarray(grouped[0]), rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("kernel", ["blocks", "lanes"])
+def test_gpu_batches_take_the_named_kernel_only(monkeypatch, kernel):
+    """``simplex.solve_batched`` routes a GPU batch of at least a lane block to the kernel that
+    ``GPU_KERNEL`` (``JAXFORCE_GPU_SIMPLEX``) names, and everything else to the grouped loop."""
     P = random_problems(np.random.default_rng(8), simplex.LANE_BLOCK, 3, soft=True)
     calls = []
     grouped = simplex._solve_batched_jit
 
-    def lanes(*a, n_iter, **k):  # the grouped loop's answer, plus pivots, and a record of the call
+    def stand_in(*a, n_iter, **k):  # the grouped loop's answer, plus pivots, and a record of the call
         calls.append(n_iter)
         return grouped(*a, np.int32(n_iter), **k)
 
-    monkeypatch.setattr(simplex, "solve_lanes", lanes)
+    monkeypatch.setattr(simplex, {"blocks": "solve_blocks", "lanes": "solve_lanes"}[kernel], stand_in)
     monkeypatch.setattr(simplex.jax, "default_backend", lambda: "gpu")
     with jax.enable_x64(True):
         args, static, _, dtype = _prepared(P)
         solve = lambda a: simplex.solve_batched(*a, np.asarray(S_MAX, dtype), n_iter=50, **static)
         small = [a[:8] if a.shape[0] > 1 else a for a in args]
+        monkeypatch.setattr(simplex, "GPU_KERNEL", "")
         off = solve(args)
-        monkeypatch.setattr(simplex, "LANES_ON_GPU", True)
+        monkeypatch.setattr(simplex, "GPU_KERNEL", kernel)
         solve(small)
         assert calls == []  # below a block: the grouped loop
         on = solve(args)
