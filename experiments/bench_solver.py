@@ -247,15 +247,17 @@ def bench_simplex(P, batch, repeats):
     return batch / time_best(run, repeats)
 
 
-def lanes_solve(P, idx, dtype):
-    """(s, status, pivots) of the simplex's lane-form pivot loop (jaxforce.simplex.solve_lanes:
-    the Pallas kernel on a GPU), the host-side preparation included."""
+def kernel_solve(P, idx, dtype, form):
+    """(s, status, pivots) of one of the simplex's Pallas kernels, ``form`` "blocks"
+    (jaxforce.simplex.solve_blocks) or "lanes" (solve_lanes), the host-side preparation included.
+    Off a GPU they run in their CPU stand-ins (Pallas's interpreter, or op by op)."""
     from jaxforce import simplex
 
+    solve = {"blocks": simplex.solve_blocks, "lanes": simplex.solve_lanes}[form]
     args, kw = jax_inputs(P, idx)
     with jax.enable_x64(True):
         prepared, static, _, dt = solver._prepare(*args, kw["mu"], kw["fmax"], EDGES, kw["torsion"], S_MAX, None, dtype)
-        out = simplex.solve_lanes(*prepared, jnp.asarray(S_MAX, dt), n_iter=simplex.MAX_PIVOTS, **static)
+        out = solve(*prepared, jnp.asarray(S_MAX, dt), n_iter=simplex.MAX_PIVOTS, **static)
         return np.asarray(out[0]), np.asarray(out[1]), np.asarray(out[-1])
 
 
@@ -327,8 +329,8 @@ def main(argv=None):
                     help="batch sizes of the fused kernel (default: the jaxforce batches)")
     ap.add_argument("--fused-dtypes", nargs="*", default=["float64", "float32"], choices=["float64", "float32"],
                     help="precisions of the fused kernel (float32 includes the fused mixed mode)")
-    ap.add_argument("--lanes", action=argparse.BooleanOptionalAction, default=None,
-                    help="the simplex's lane-form Pallas kernel (default: on a GPU only)")
+    ap.add_argument("--kernels", nargs="*", default=None, choices=["blocks", "lanes"],
+                    help="the simplex's Pallas kernels to time (default: both on a GPU, none elsewhere)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "bench_solver.json"))
     args = ap.parse_args(argv)
     batches = args.batch or ([1024] if args.quick else [4096, 32768])
@@ -397,22 +399,22 @@ def main(argv=None):
             t = time_best(lambda: np.asarray(solver.safety_factor_mixed(*a_b, **kw_b, method="fused")), repeats)
             rows.append(dict(method="fused mixed (f32 + f64 re-check)", batch=b, lps=b / t,
                              err=float(np.max(np.abs(mixed_f[0] - ref) / np.maximum(ref, 1e-3)))))
-    lanes_info = {}
-    if args.lanes or (args.lanes is None and jax.devices()[0].platform == "gpu"):
+    kernel_info = {}
+    on_gpu = jax.devices()[0].platform == "gpu"
+    for form in args.kernels if args.kernels is not None else (["blocks", "lanes"] if on_gpu else []):
         for name in ("float64", "float32"):
-            s_l, st_l, piv_l = lanes_solve(P, idx, np.dtype(name))
-            certified = st_l == 0
-            lanes_info[name] = dict(decision_mismatches_vs_float64=int(np.sum((s_l >= 1) != (s64 >= 1))),
-                                    certified_mismatches=int(np.sum(((s_l >= 1) != (s64 >= 1)) & certified)),
-                                    converged_share=float(np.mean(certified)), pivots_mean=float(piv_l.mean()),
-                                    pivots_max=int(piv_l.max()))
-            err_l = (float(np.max(np.abs(s_l - ref)[certified] / np.maximum(ref[certified], 1e-3)))
+            s_k, st_k, piv_k = kernel_solve(P, idx, np.dtype(name), form)
+            certified = st_k == 0
+            kernel_info[f"{form} {name}"] = dict(
+                decision_mismatches_vs_float64=int(np.sum((s_k >= 1) != (s64 >= 1))),
+                certified_mismatches=int(np.sum(((s_k >= 1) != (s64 >= 1)) & certified)),
+                converged_share=float(np.mean(certified)), pivots_mean=float(piv_k.mean()), pivots_max=int(piv_k.max()))
+            err_k = (float(np.max(np.abs(s_k - ref)[certified] / np.maximum(ref[certified], 1e-3)))
                      if certified.any() else float("nan"))
             for b in batches:
-                t = time_best(lambda: lanes_solve(P, slice(0, b), np.dtype(name)), repeats)
-                kind = "Pallas" if jax.devices()[0].platform == "gpu" else "eager, op by op"
-                rows.append(dict(method=f"simplex lanes {name} ({kind})", batch=b, lps=b / t, err=err_l,
-                                 mean_pivots=lanes_info[name]["pivots_mean"]))
+                t = time_best(lambda: kernel_solve(P, slice(0, b), np.dtype(name), form), repeats)
+                rows.append(dict(method=f"simplex {form} {name} ({'Pallas' if on_gpu else 'CPU stand-in'})", batch=b,
+                                 lps=b / t, err=err_k, mean_pivots=kernel_info[f"{form} {name}"]["pivots_mean"]))
     nb = batches[0] if jax.devices()[0].platform == "gpu" else min(batches[0], 4096)
     lps_naive, s_naive = bench_naive(P, nb, repeats)
     rows.append(dict(method="naive vmapped IPM (jnp.linalg.cholesky)", batch=nb, lps=lps_naive,
@@ -462,13 +464,13 @@ def main(argv=None):
     print("decision mismatches vs float64 (s >= 1):", decision_mismatch)
     if fused_info:
         print("fused kernel:", fused_info)
-    if lanes_info:
-        print("simplex lanes (error over CONVERGED LPs):", lanes_info)
+    if kernel_info:
+        print("simplex kernels (error over CONVERGED LPs):", kernel_info)
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
     with open(args.out, "w") as f:
         json.dump(dict(device=device, jax=jax.__version__, seed=args.seed, n_highs=n_highs, reference=reference,
                        n_iterations=solver.N_ITERATIONS, rows=rows, flops_per_lp=flops,
-                       decisions=decision_mismatch, fused=fused_info, lanes=lanes_info, floor_lps=FLOOR_LPS), f,
+                       decisions=decision_mismatch, fused=fused_info, kernels=kernel_info, floor_lps=FLOOR_LPS), f,
                   indent=2)
     print(f"wrote {args.out}")
 
