@@ -545,17 +545,20 @@ def solve_blocks(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edg
     """:func:`solve_batched`'s contract (``n_iter`` is the pivot budget), plus the pivots per LP
     last, with the pivot loop in block form. ``backend``: "pallas" (the Triton kernel; GPUs, the
     default there) or "interpret" (the same kernel in Pallas's interpreter: tests on a CPU). The
-    flattened batch runs in padded pieces of ``piece`` LPs, a multiple of ``block`` (default
-    :data:`LANE_PIECE` for the kernel, so one compilation serves every batch size; the batch,
-    rounded up to a whole block, for "interpret")."""
+    flattened batch runs in padded pieces of ``piece`` LPs, a multiple of ``block`` (default for
+    the kernel: the batch rounded up to a power of two, at most :data:`LANE_PIECE`; for
+    "interpret": the batch rounded up to a whole block)."""
     if backend is None:
         backend = "pallas" if jax.default_backend() == "gpu" else "interpret"
     if backend not in ("pallas", "interpret"):
         raise ValueError(f"backend must be 'pallas', 'interpret' or None; got {backend!r}")
     flat, lead = _flat_lps((points, normals, wrench, mu, fmax, torsion, H, h))
     n_lps = math.prod(lead)
-    if piece is None:
-        piece = LANE_PIECE if backend == "pallas" else -(-max(n_lps, 1) // block) * block
+    if piece is None and backend == "pallas":
+        # a power of two up to LANE_PIECE: few shapes, so few compilations, and little padding
+        piece = min(LANE_PIECE, 1 << (max(n_lps, block) - 1).bit_length())
+    elif piece is None:
+        piece = -(-max(n_lps, 1) // block) * block
     if piece % block:
         raise ValueError(f"block ({block}) must divide piece ({piece})")
     L, tols = _layout_and_tolerances(points, H, edges, soft)
