@@ -387,8 +387,9 @@ def solve_batched(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, ed
 # padding rows and columns are zero and can neither leave nor enter. Same pivot rule and update
 # as :func:`_pivot`, but for ties of the argmins (the exact first minimum here).
 
-# LPs per program and Triton's warps per program.
-BLOCK_LPS = 4
+# Tableau entries per program (4 LPs of two soft grippers, 16 x 64 padded; one LP with
+# joint-torque rows, 64 x 128, gets a program to itself) and Triton's warps per program.
+BLOCK_ENTRIES = 4096
 BLOCK_WARPS = 4
 # Which kernel :func:`solve_batched` sends concrete GPU batches of ``method="simplex"`` to:
 # "blocks" (:func:`solve_blocks`), "lanes" (:func:`solve_lanes`) or "" (the grouped XLA loop).
@@ -541,19 +542,23 @@ def _block_certificate(start, final, basis, improvable, blocked, pivots, data, s
 
 
 def solve_blocks(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, n_iter, backend=None,
-                 block=BLOCK_LPS, num_warps=BLOCK_WARPS, piece=None):
+                 block=None, num_warps=BLOCK_WARPS, piece=None):
     """:func:`solve_batched`'s contract (``n_iter`` is the pivot budget), plus the pivots per LP
     last, with the pivot loop in block form. ``backend``: "pallas" (the Triton kernel; GPUs, the
-    default there) or "interpret" (the same kernel in Pallas's interpreter: tests on a CPU). The
-    flattened batch runs in padded pieces of ``piece`` LPs, a multiple of ``block`` (default for
-    the kernel: the batch rounded up to a power of two, at most :data:`LANE_PIECE`; for
-    "interpret": the batch rounded up to a whole block)."""
+    default there) or "interpret" (the same kernel in Pallas's interpreter: tests on a CPU).
+    ``block``: LPs per program (default: as many padded tableaus as :data:`BLOCK_ENTRIES` hold,
+    at least one; a power of two). The flattened batch runs in padded pieces of ``piece`` LPs, a
+    multiple of ``block`` (default for the kernel: the batch rounded up to a power of two, at
+    most :data:`LANE_PIECE`; for "interpret": the batch rounded up to a whole block)."""
     if backend is None:
         backend = "pallas" if jax.default_backend() == "gpu" else "interpret"
     if backend not in ("pallas", "interpret"):
         raise ValueError(f"backend must be 'pallas', 'interpret' or None; got {backend!r}")
     flat, lead = _flat_lps((points, normals, wrench, mu, fmax, torsion, H, h))
     n_lps = math.prod(lead)
+    L, tols = _layout_and_tolerances(points, H, edges, soft)
+    if block is None:
+        block = max(1, BLOCK_ENTRIES // math.prod(_padded_shape(L)))
     if piece is None and backend == "pallas":
         # a power of two up to LANE_PIECE: few shapes, so few compilations, and little padding
         piece = min(LANE_PIECE, 1 << (max(n_lps, block) - 1).bit_length())
@@ -561,7 +566,6 @@ def solve_blocks(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edg
         piece = -(-max(n_lps, 1) // block) * block
     if piece % block:
         raise ValueError(f"block ({block}) must divide piece ({piece})")
-    L, tols = _layout_and_tolerances(points, H, edges, soft)
     parts = []
     for first in range(0, n_lps, piece):
         idx = np.minimum(np.arange(first, first + piece), n_lps - 1)  # the last piece repeats its last LP

@@ -212,10 +212,11 @@ def test_lane_form_reports_a_short_budget():
         simplex.solve_lanes(*args, np.asarray(S_MAX, dtype), n_iter=2, backend="xla", **static)
 
 
-@pytest.mark.parametrize("which, n, block", [(0, 48, 4), (1, 64, 8)])
+@pytest.mark.parametrize("which, n, block", [(0, 48, 4), (1, 64, 8), (4, 16, None)])
 def test_block_form_matches_highs_and_the_grouped_simplex(simplex_sets, which, n, block):
     """The pivot loop in block form (the GPU kernel, here in Pallas's interpreter) on the hard
-    sets: 4 soft contacts, and 2 contacts, half near s = 1."""
+    sets: 4 soft contacts; 2 contacts, half near s = 1; 4 soft contacts and 28 joint-torque rows
+    (a 64 x 128 padded tableau, one LP per program by default)."""
     P, ref, sol = simplex_sets[which]
     with jax.enable_x64(True):
         args, static, _, dtype = _prepared(P)
