@@ -541,6 +541,32 @@ def _block_certificate(start, final, basis, improvable, blocked, pivots, data, s
     return out + (pivots,)
 
 
+def _kernel_backend(backend, cpu_stand_in):
+    """A Pallas kernel's backend: "pallas" (Triton; the default on a GPU) or its CPU stand-in."""
+    if backend is None:
+        backend = "pallas" if jax.default_backend() == "gpu" else cpu_stand_in
+    if backend not in ("pallas", cpu_stand_in):
+        raise ValueError(f"backend must be 'pallas', {cpu_stand_in!r} or None; got {backend!r}")
+    return backend
+
+
+def _in_pieces(flat, lead, piece, block, solve_piece):
+    """``solve_piece`` (arrays of ``piece`` LPs -> a tuple of per-LP outputs) over a flat batch in
+    padded pieces (the last repeats its last LP), the outputs reshaped to the batch ``lead``.
+    ``piece``: a multiple of ``block``; ``None``, the whole batch rounded up to a whole block."""
+    n_lps = math.prod(lead)
+    if piece is None:
+        piece = -(-max(n_lps, 1) // block) * block
+    if piece % block:
+        raise ValueError(f"block ({block}) must divide piece ({piece})")
+    parts = []
+    for first in range(0, n_lps, piece):
+        idx = np.minimum(np.arange(first, first + piece), n_lps - 1)
+        parts.append(solve_piece([a[idx] for a in flat]))
+    out = [jnp.concatenate(p)[:n_lps] for p in zip(*parts)]
+    return tuple(o.reshape(lead + o.shape[1:]) for o in out)
+
+
 def solve_blocks(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, n_iter, backend=None,
                  block=None, num_warps=BLOCK_WARPS, piece=None):
     """:func:`solve_batched`'s contract (``n_iter`` is the pivot budget), plus the pivots per LP
@@ -550,10 +576,7 @@ def solve_blocks(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edg
     at least one; a power of two). The flattened batch runs in padded pieces of ``piece`` LPs, a
     multiple of ``block`` (default for the kernel: the batch rounded up to a power of two, at
     most :data:`LANE_PIECE`; for "interpret": the batch rounded up to a whole block)."""
-    if backend is None:
-        backend = "pallas" if jax.default_backend() == "gpu" else "interpret"
-    if backend not in ("pallas", "interpret"):
-        raise ValueError(f"backend must be 'pallas', 'interpret' or None; got {backend!r}")
+    backend = _kernel_backend(backend, "interpret")
     flat, lead = _flat_lps((points, normals, wrench, mu, fmax, torsion, H, h))
     n_lps = math.prod(lead)
     L, tols = _layout_and_tolerances(points, H, edges, soft)
@@ -562,19 +585,14 @@ def solve_blocks(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edg
     if piece is None and backend == "pallas":
         # a power of two up to LANE_PIECE: few shapes, so few compilations, and little padding
         piece = min(LANE_PIECE, 1 << (max(n_lps, block) - 1).bit_length())
-    elif piece is None:
-        piece = -(-max(n_lps, 1) // block) * block
-    if piece % block:
-        raise ValueError(f"block ({block}) must divide piece ({piece})")
-    parts = []
-    for first in range(0, n_lps, piece):
-        idx = np.minimum(np.arange(first, first + piece), n_lps - 1)  # the last piece repeats its last LP
-        start, padded, data = _block_start(*(a[idx] for a in flat), s_max, edges=edges, soft=soft)
+
+    def solve_piece(arrays):
+        start, padded, data = _block_start(*arrays, s_max, edges=edges, soft=soft)
         pivoted = _pallas_blocks(padded, L=L, tols=tols, max_pivots=int(n_iter), block=block, num_warps=num_warps,
                                  interpret=backend == "interpret")
-        parts.append(_block_certificate(start, *pivoted, data, s_max, L=L))
-    out = [jnp.concatenate(p)[:n_lps] for p in zip(*parts)]
-    return tuple(o.reshape(lead + o.shape[1:]) for o in out)
+        return _block_certificate(start, *pivoted, data, s_max, L=L)
+
+    return _in_pieces(flat, lead, piece, block, solve_piece)
 
 
 # --------------------------------------------------------------------------------------------
@@ -756,26 +774,17 @@ def solve_lanes(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edge
     runs in padded pieces of ``piece`` LPs, a multiple of ``block`` (default :data:`LANE_PIECE`
     for the kernel, so one compilation serves every batch size; the batch, rounded up to a whole
     block, for "eager")."""
-    if backend is None:
-        backend = "pallas" if jax.default_backend() == "gpu" else "eager"
-    if backend not in ("pallas", "eager"):
-        raise ValueError(f"backend must be 'pallas', 'eager' or None; got {backend!r}")
+    backend = _kernel_backend(backend, "eager")
     flat, lead = _flat_lps((points, normals, wrench, mu, fmax, torsion, H, h))
-    n_lps = math.prod(lead)
-    if piece is None:
-        piece = LANE_PIECE if backend == "pallas" else -(-max(n_lps, 1) // block) * block
-    if piece % block:
-        raise ValueError(f"block ({block}) must divide piece ({piece})")
     L, tols = _layout_and_tolerances(points, H, edges, soft)
-    parts = []
-    for first in range(0, n_lps, piece):
-        idx = np.minimum(np.arange(first, first + piece), n_lps - 1)  # the last piece repeats its last LP
-        start, rows, data = _lane_start(*(a[idx] for a in flat), s_max, edges=edges, soft=soft)
+
+    def solve_piece(arrays):
+        start, rows, data = _lane_start(*arrays, s_max, edges=edges, soft=soft)
         if backend == "pallas":
             pivoted = _pallas_pivots_jit(rows, L=L, tols=tols, max_pivots=int(n_iter), block=block,
                                          num_warps=num_warps)
         else:
             pivoted = _eager_pivots(rows, L=L, tols=tols, max_pivots=int(n_iter))
-        parts.append(_lane_certificate(start, *pivoted, data, s_max, L=L))
-    out = [jnp.concatenate(p)[:n_lps] for p in zip(*parts)]
-    return tuple(o.reshape(lead + o.shape[1:]) for o in out)
+        return _lane_certificate(start, *pivoted, data, s_max, L=L)
+
+    return _in_pieces(flat, lead, LANE_PIECE if piece is None and backend == "pallas" else piece, block, solve_piece)

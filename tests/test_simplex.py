@@ -183,25 +183,6 @@ def _prepared(P, dtype=None):
                            0.0 if P["torsion"] is None else P["torsion"], S_MAX, P["limits"], dtype)
 
 
-@pytest.mark.parametrize("which, n", [(0, 48), (1, 64)])
-def test_lane_form_matches_highs_and_the_grouped_simplex(simplex_sets, which, n):
-    """The pivot loop in lane form (the GPU kernel's code, here op by op on the CPU) on the hard
-    sets: 4 soft contacts, and 2 contacts, half near s = 1."""
-    P, ref, sol = simplex_sets[which]
-    with jax.enable_x64(True):
-        args, static, _, dtype = _prepared(P)
-        args = [a[:n] if a.shape[0] > 1 else a for a in args]
-        out = simplex.solve_lanes(*args, np.asarray(S_MAX, dtype), n_iter=simplex.MAX_PIVOTS, backend="eager",
-                                  block=32, **static)
-    s, status, pivots = np.asarray(out[0]), np.asarray(out[1]), np.asarray(out[-1])
-    assert s.shape == (n,) and np.all(status == Status.CONVERGED)
-    assert relative_error(s, ref[:n]).max() <= F64_REL_TOL
-    np.testing.assert_allclose(s, np.asarray(sol.s)[:n], rtol=1e-12, atol=1e-14)
-    assert np.all(np.asarray(out[2]) < 1e-9) and 1 <= pivots.mean() <= 25
-    for field in out:
-        assert np.all(np.isfinite(np.asarray(field)))
-
-
 def test_lane_form_reports_a_short_budget():
     P = random_problems(np.random.default_rng(6), 20, 3, soft=True)
     with jax.enable_x64(True):
@@ -212,17 +193,23 @@ def test_lane_form_reports_a_short_budget():
         simplex.solve_lanes(*args, np.asarray(S_MAX, dtype), n_iter=2, backend="xla", **static)
 
 
-@pytest.mark.parametrize("which, n, block", [(0, 48, 4), (1, 64, 8), (4, 16, None)])
-def test_block_form_matches_highs_and_the_grouped_simplex(simplex_sets, which, n, block):
-    """The pivot loop in block form (the GPU kernel, here in Pallas's interpreter) on the hard
-    sets: 4 soft contacts; 2 contacts, half near s = 1; 4 soft contacts and 28 joint-torque rows
-    (a 64 x 128 padded tableau, one LP per program by default)."""
+# The CPU stand-ins of the two Pallas kernels: the block form in Pallas's interpreter, the lane
+# form op by op.
+KERNEL_FORMS = {"blocks": (simplex.solve_blocks, "interpret"), "lanes": (simplex.solve_lanes, "eager")}
+
+
+@pytest.mark.parametrize("form, which, n, block", [("blocks", 0, 48, 4), ("blocks", 1, 64, 8), ("blocks", 4, 16, None),
+                                                   ("lanes", 0, 48, 32), ("lanes", 1, 64, 32)])
+def test_kernel_forms_match_highs_and_the_grouped_simplex(simplex_sets, form, which, n, block):
+    """The GPU kernels' pivot loops, in their CPU stand-ins, on the hard sets: 4 soft contacts;
+    2 contacts, half near s = 1; 4 soft contacts and 28 joint-torque rows (a 64 x 128 padded
+    tableau, one LP per block by default)."""
     P, ref, sol = simplex_sets[which]
+    solve, backend = KERNEL_FORMS[form]
     with jax.enable_x64(True):
         args, static, _, dtype = _prepared(P)
         args = [a[:n] if a.shape[0] > 1 else a for a in args]
-        out = simplex.solve_blocks(*args, np.asarray(S_MAX, dtype), n_iter=simplex.MAX_PIVOTS, backend="interpret",
-                                   block=block, **static)
+        out = solve(*args, np.asarray(S_MAX, dtype), n_iter=simplex.MAX_PIVOTS, backend=backend, block=block, **static)
     s, status, pivots = np.asarray(out[0]), np.asarray(out[1]), np.asarray(out[-1])
     assert s.shape == (n,) and np.all(status == Status.CONVERGED)
     assert relative_error(s, ref[:n]).max() <= F64_REL_TOL
