@@ -405,6 +405,7 @@ def _padded_shape(L):
 def _block_first_min(values, axis):
     """``(index, value)``: the first smallest along ``axis`` (a NaN never wins), by two plain
     reductions."""
+    values = jnp.where(jnp.isnan(values), jnp.inf, values)  # XLA's min would return the NaN
     best = jnp.min(values, axis=axis, keepdims=True)
     iota = jax.lax.broadcasted_iota(jnp.int32, values.shape, axis)
     n = values.shape[axis]

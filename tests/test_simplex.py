@@ -266,6 +266,18 @@ def test_gpu_batches_take_the_named_kernel_only(monkeypatch, kernel):
     np.testing.assert_array_equal(np.asarray(on[0]), np.asarray(off[0]))
 
 
+def test_block_argmin_is_the_first_smallest_and_skips_nans():
+    rng = np.random.default_rng(3)
+    values = rng.integers(0, 4, size=(64, 16)).astype(float)  # many ties
+    values[rng.random(values.shape) < 0.2] = np.nan
+    values[0] = np.nan
+    index, best = (np.asarray(o) for o in simplex._block_first_min(values, 1))
+    finite = np.where(np.isnan(values), np.inf, values)
+    np.testing.assert_array_equal(index, np.argmin(finite, axis=1))  # NumPy's argmin: the first
+    np.testing.assert_array_equal(best, finite.min(axis=1))
+    assert index[0] == 0 and best[0] == np.inf
+
+
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
 def test_packed_argmin_is_numpys_argmin(dtype):
     """The pivot loop's argmin (order-preserving integer images with the index in the low bits):
