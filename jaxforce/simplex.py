@@ -342,35 +342,55 @@ def _solve_group(points, normals, wrench, mu, fmax, torsion, H, h, s_max, max_pi
 
 
 @functools.partial(jax.jit, static_argnames=("edges", "soft", "group"))
-def _solve_batched_jit(points, normals, wrench, mu, fmax, torsion, H, h, s_max, max_pivots, *, edges, soft,
-                       group=None):
+def _solve_batched_jit(points, normals, wrench, mu, fmax, torsion, H, h, s_max, max_pivots, n_real=None, *, edges,
+                       soft, group=None):
     """:func:`_solve_group` over broadcasting leading axes (``solver._lp_kernel``'s arguments).
 
     ``group``: solve the flattened batch in consecutive groups of this many LPs, one after
     another (``lax.map``); each group's pivot loop stops with its own slowest LP. On a CPU that
     wastes fewer pivots than one loop over the whole batch, while one call still carries many
     LPs (a call costs tens of microseconds of dispatch). ``None``: one loop over the batch (a GPU).
+
+    ``n_real`` (traced): only the first ``n_real`` flat LPs are wanted; groups wholly past them
+    are skipped and their outputs are zeros. One compiled shape then serves every batch up to its
+    size for the price of the LPs actually in it (a compile costs more than a thousand LPs on 2
+    cores).
     """
     flat, lead = _flat_lps((points, normals, wrench, mu, fmax, torsion, H, h))
     n_lps = math.prod(lead)
     if group is None or n_lps % group or n_lps <= group:
         group = n_lps
     solve = functools.partial(_solve_group, s_max=s_max, max_pivots=max_pivots, edges=edges, soft=soft)
-    out = jax.lax.map(lambda a: solve(*a), [a.reshape((n_lps // group, group) + a.shape[1:]) for a in flat])
+    groups = [a.reshape((n_lps // group, group) + a.shape[1:]) for a in flat]
+    if n_real is None:
+        out = jax.lax.map(lambda a: solve(*a), groups)
+    else:
+        shapes = jax.eval_shape(solve, *(g[0] for g in groups))
+
+        def live_group(args):
+            first, arrays = args
+            return jax.lax.cond(first < n_real, lambda a: solve(*a),
+                                lambda a: tuple(jnp.zeros(o.shape, o.dtype) for o in shapes), arrays)
+
+        out = jax.lax.map(live_group, (jnp.arange(0, n_lps, group, dtype=jnp.int32), groups))
     return tuple(o.reshape(lead + o.shape[2:]) for o in out)
 
 
-def solve_batched(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, n_iter, group=None):
-    """``solver._solve_batched``'s contract (``n_iter`` is the pivot budget), by the simplex. On a
-    GPU, concrete batches of at least :data:`LANE_BLOCK` LPs take the Pallas kernel that
-    :data:`GPU_KERNEL` names (:func:`solve_blocks` or :func:`solve_lanes`), if any."""
+def solve_batched(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, n_iter, group=None,
+                  n_real=None):
+    """``solver._solve_batched``'s contract (``n_iter`` is the pivot budget), by the simplex; with
+    ``n_real``, only the first ``n_real`` flat LPs are solved (see :func:`_solve_batched_jit`: the
+    CPU pieces' padding). On a GPU, other concrete batches of at least :data:`LANE_BLOCK` LPs take
+    the Pallas kernel that :data:`GPU_KERNEL` names (:func:`solve_blocks` or :func:`solve_lanes`),
+    if any."""
     arrays = (points, normals, wrench, mu, fmax, torsion, H, h)
     kernel = {"blocks": solve_blocks, "lanes": solve_lanes}.get(GPU_KERNEL)
-    if kernel and jax.default_backend() == "gpu" and all(solver._is_concrete(a) for a in arrays):
+    if kernel and n_real is None and jax.default_backend() == "gpu" and all(solver._is_concrete(a) for a in arrays):
         if math.prod(_batch_shape(arrays)) >= LANE_BLOCK:
             return kernel(*arrays, s_max, edges=edges, soft=soft, n_iter=n_iter)[:7]
-    return _solve_batched_jit(points, normals, wrench, mu, fmax, torsion, H, h, s_max, np.int32(n_iter), edges=edges,
-                              soft=soft, group=group)[:7]
+    n_real = None if n_real is None else np.int32(n_real)
+    return _solve_batched_jit(points, normals, wrench, mu, fmax, torsion, H, h, s_max, np.int32(n_iter), n_real,
+                              edges=edges, soft=soft, group=group)[:7]
 
 
 # --------------------------------------------------------------------------------------------

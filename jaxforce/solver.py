@@ -523,10 +523,9 @@ CPU_CHUNK_LPS = 64
 # bench LPs: 1.0e5 / 1.2e5 / 1.3-1.46e5 / 1.49e5 LP/s with 128 / 256 / 512 / 1024-LP pieces.
 SIMPLEX_PIECE_LPS = 512
 SIMPLEX_GROUP_LPS = 16
-# A batch's last (or only) simplex piece is padded to a power of two times this: 4 call shapes in
-# all (4 compiles per LP variant, 1-2 s each on 2 cores), and a tiny batch pays for at most 64 LPs
-# (under a millisecond).
-SIMPLEX_SMALLEST_PIECE = 64
+# A short simplex piece (a batch's last or only one) keeps the full piece shape, padded, and its
+# call skips the groups past its real LPs (simplex.solve_batched's n_real): one compile per LP
+# variant (1.3 s each on 2 cores, whatever the piece size), and a tiny batch pays for one group.
 # Iterations every CPU piece gets before the LPs not yet frozen are re-solved with the full budget
 # (see _solve_chunked; 99.4% of grasp LPs freeze within 16).
 CPU_FIRST_SEGMENT = 16
@@ -551,18 +550,13 @@ def host_device_for(n_lps: int):
         return None
 
 
-def _padded_pieces(indices, size, smallest=None):
+def _padded_pieces(indices, size):
     """``(idx, padded)`` for consecutive pieces of ``indices``: ``padded`` has exactly ``size``
     entries, the piece followed by copies of its last index, so every piece has one shape (one
-    compilation) and a padded slot solves a real LP (no degenerate filler). With ``smallest``, a
-    short last piece is padded only to the next power of two times ``smallest`` (a few more
-    shapes, much less padding for small batches)."""
+    compilation) and a padded slot solves a real LP (no degenerate filler)."""
     for start in range(0, len(indices), size):
         idx = indices[start:start + size]
-        n = size
-        if smallest is not None:
-            n = min(size, smallest << max(0, math.ceil(math.log2(len(idx) / smallest))))
-        yield idx, np.concatenate([idx, np.full(n - len(idx), idx[-1])])
+        yield idx, np.concatenate([idx, np.full(size - len(idx), idx[-1])])
 
 
 def _batched_solver(method, group=None):
@@ -627,7 +621,7 @@ def _solve_pieces(batch, *args, edges, soft, n_iter, method="structured", output
     wanted = tuple(outputs)
     # the residual decides which LPs the second segment solves again
     outputs = wanted + (2,) if first < n_iter and 2 not in wanted else wanted
-    piece_lps, smallest = (SIMPLEX_PIECE_LPS, SIMPLEX_SMALLEST_PIECE) if method == "simplex" else (CPU_CHUNK_LPS, None)
+    piece_lps = SIMPLEX_PIECE_LPS if method == "simplex" else CPU_CHUNK_LPS
     arrays = args[:8]
     n_lps = math.prod(batch)
     shape = batch
@@ -635,20 +629,22 @@ def _solve_pieces(batch, *args, edges, soft, n_iter, method="structured", output
     if not batch:  # one LP: a batch of one, so it too runs in the piece shape
         batch, host = (1,), [a[None] for a in host]
 
-    def solve(flat, budget):
-        """Outputs ``(CPU_CHUNK_LPS, ...)`` of the LPs at flat batch indices ``flat``."""
+    def solve(flat, n_real, budget):
+        """Outputs ``(piece_lps, ...)`` of the LPs at flat batch indices ``flat``, of which the
+        first ``n_real`` are wanted (the simplex skips the groups past them)."""
         multi = np.unravel_index(flat, batch)
         sub = []
         for a, n_core in zip(host, _CORE_NDIM):
             lead = a.shape[:a.ndim - n_core]  # as many axes as batch (see _prepare), each full or 1
             sub.append(a[tuple(m if d > 1 else np.zeros_like(m) for m, d in zip(multi, lead))])
-        out = kernel(*sub, np.asarray(args[8]), edges=edges, soft=soft, n_iter=budget)
+        real = {"n_real": n_real} if method == "simplex" else {}
+        out = kernel(*sub, np.asarray(args[8]), edges=edges, soft=soft, n_iter=budget, **real)
         return [np.asarray(out[k]) for k in outputs]
 
     def run(indices, budget):
         """Yields ``(idx, outputs)`` for the pieces of ``indices``, solved by the worker threads."""
-        return map_on_cpu_workers(lambda piece: (piece[0], solve(piece[1], budget)),
-                                  list(_padded_pieces(indices, piece_lps, smallest)))
+        return map_on_cpu_workers(lambda piece: (piece[0], solve(piece[1], len(piece[0]), budget)),
+                                  list(_padded_pieces(indices, piece_lps)))
 
     outs = None
     for idx, res in run(np.arange(n_lps), first):

@@ -94,19 +94,24 @@ def test_groups_and_piece_mates_change_only_round_off():
         args, static, _, dtype = solver._prepare(P["points"], P["normals"], P["wrench"], P["mu"], P["fmax"], P["edges"],
                                                  P["torsion"], S_MAX, P["limits"], None)
 
-        def solve(arrays, group):
+        def solve(arrays, group, n_real=None):
             out = simplex.solve_batched(*arrays, np.asarray(S_MAX, dtype), n_iter=simplex.MAX_PIVOTS, group=group,
-                                        **static)
+                                        n_real=n_real, **static)
             return [np.asarray(o) for o in out]
 
         base = solve(args, 16)
         flipped = [o[::-1] for o in solve([a[::-1] for a in args], 16)]
         others = [solve(args, g) for g in (None, 8)]
+        first_two_groups = solve(args, 16, n_real=20)  # LPs 0-19 wanted: groups 0 and 1 solved, group 2 skipped
     for a, b in zip(base, flipped):
         np.testing.assert_array_equal(a, b)
     for other in others:
         np.testing.assert_allclose(other[0], base[0], rtol=1e-12, atol=1e-14)
         np.testing.assert_array_equal(other[1], base[1])
+    np.testing.assert_allclose(first_two_groups[0][:32], base[0][:32], rtol=1e-12, atol=1e-14)
+    np.testing.assert_array_equal(first_two_groups[1][:32], base[1][:32])
+    for out in first_two_groups:
+        assert not np.any(out[32:])
 
 
 def test_batched_equals_loop_of_singles():
@@ -160,6 +165,9 @@ def test_second_call_with_same_shapes_compiles_nothing():
     solve_jax(P1, S_MAX, method="simplex")
     before = simplex._solve_batched_jit._cache_size()
     solve_jax(P2, 3.0, method="simplex")
+    assert simplex._solve_batched_jit._cache_size() == before
+    # another batch size of the same LP variant runs in the same padded piece
+    solve_jax(random_problems(rng, 70, 2, soft=True), S_MAX, method="simplex")
     assert simplex._solve_batched_jit._cache_size() == before
 
 
