@@ -8,6 +8,7 @@ jaxforce solves them batched. A naive baseline (a vmapped IPM on the dense KKT n
 with ``jnp.linalg.cholesky``; it lives here, not in the library) shows what the structure buys.
 
     .venv/bin/python experiments/bench_solver.py [--quick] [--seed 0] [--batch 4096 65536] [--out ...]
+        [--kernels blocks lanes] [--block-sizes 4:4 8:4 1:1]   # the simplex's Pallas kernels
 
 Prints a table (device, batch, LP/s, ratio to highspy, max error vs HiGHS) and writes JSON.
 """
@@ -247,17 +248,18 @@ def bench_simplex(P, batch, repeats):
     return batch / time_best(run, repeats)
 
 
-def kernel_solve(P, idx, dtype, form):
+def kernel_solve(P, idx, dtype, form, **options):
     """(s, status, pivots) of one of the simplex's Pallas kernels, ``form`` "blocks"
-    (jaxforce.simplex.solve_blocks) or "lanes" (solve_lanes), the host-side preparation included.
-    Off a GPU they run in their CPU stand-ins (Pallas's interpreter, or op by op)."""
+    (jaxforce.simplex.solve_blocks) or "lanes" (solve_lanes), the host-side preparation included;
+    ``options`` go to the kernel (``block``, ``num_warps``). Off a GPU they run in their CPU
+    stand-ins (Pallas's interpreter, or op by op)."""
     from jaxforce import simplex
 
     solve = {"blocks": simplex.solve_blocks, "lanes": simplex.solve_lanes}[form]
     args, kw = jax_inputs(P, idx)
     with jax.enable_x64(True):
         prepared, static, _, dt = solver._prepare(*args, kw["mu"], kw["fmax"], EDGES, kw["torsion"], S_MAX, None, dtype)
-        out = solve(*prepared, jnp.asarray(S_MAX, dt), n_iter=simplex.MAX_PIVOTS, **static)
+        out = solve(*prepared, jnp.asarray(S_MAX, dt), n_iter=simplex.MAX_PIVOTS, **static, **options)
         return np.asarray(out[0]), np.asarray(out[1]), np.asarray(out[-1])
 
 
@@ -331,6 +333,9 @@ def main(argv=None):
                     help="precisions of the fused kernel (float32 includes the fused mixed mode)")
     ap.add_argument("--kernels", nargs="*", default=None, choices=["blocks", "lanes"],
                     help="the simplex's Pallas kernels to time (default: both on a GPU, none elsewhere)")
+    ap.add_argument("--block-sizes", nargs="*", default=None, metavar="B:WARPS",
+                    help="(LPs per program, warps) settings of the block kernel to time "
+                         "(default: its own, simplex.BLOCK_ENTRIES and BLOCK_WARPS)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "bench_solver.json"))
     args = ap.parse_args(argv)
     batches = args.batch or ([1024] if args.quick else [4096, 32768])
@@ -401,20 +406,28 @@ def main(argv=None):
                              err=float(np.max(np.abs(mixed_f[0] - ref) / np.maximum(ref, 1e-3)))))
     kernel_info = {}
     on_gpu = jax.devices()[0].platform == "gpu"
+    settings = []  # (label, form, kernel options)
     for form in args.kernels if args.kernels is not None else (["blocks", "lanes"] if on_gpu else []):
+        if form == "blocks" and args.block_sizes:
+            for bw in args.block_sizes:
+                B, warps = (int(x) for x in bw.split(":"))
+                settings.append((f"blocks B={B} w={warps}", form, dict(block=B, num_warps=warps)))
+        else:
+            settings.append((form, form, {}))
+    for label, form, options in settings:
         for name in ("float64", "float32"):
-            s_k, st_k, piv_k = kernel_solve(P, idx, np.dtype(name), form)
+            s_k, st_k, piv_k = kernel_solve(P, idx, np.dtype(name), form, **options)
             certified = st_k == 0
-            kernel_info[f"{form} {name}"] = dict(
+            kernel_info[f"{label} {name}"] = dict(
                 decision_mismatches_vs_float64=int(np.sum((s_k >= 1) != (s64 >= 1))),
                 certified_mismatches=int(np.sum(((s_k >= 1) != (s64 >= 1)) & certified)),
                 converged_share=float(np.mean(certified)), pivots_mean=float(piv_k.mean()), pivots_max=int(piv_k.max()))
             err_k = (float(np.max(np.abs(s_k - ref)[certified] / np.maximum(ref[certified], 1e-3)))
                      if certified.any() else float("nan"))
             for b in batches:
-                t = time_best(lambda: kernel_solve(P, slice(0, b), np.dtype(name), form), repeats)
-                rows.append(dict(method=f"simplex {form} {name} ({'Pallas' if on_gpu else 'CPU stand-in'})", batch=b,
-                                 lps=b / t, err=err_k, mean_pivots=kernel_info[f"{form} {name}"]["pivots_mean"]))
+                t = time_best(lambda: kernel_solve(P, slice(0, b), np.dtype(name), form, **options), repeats)
+                rows.append(dict(method=f"simplex {label} {name} ({'Pallas' if on_gpu else 'CPU stand-in'})", batch=b,
+                                 lps=b / t, err=err_k, mean_pivots=kernel_info[f"{label} {name}"]["pivots_mean"]))
     nb = batches[0] if jax.devices()[0].platform == "gpu" else min(batches[0], 4096)
     lps_naive, s_naive = bench_naive(P, nb, repeats)
     rows.append(dict(method="naive vmapped IPM (jnp.linalg.cholesky)", batch=nb, lps=lps_naive,
