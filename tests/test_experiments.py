@@ -161,6 +161,29 @@ def test_bench_scaling_quick_and_merge(tmp_path):
     _assert_pngs(merged["figures"])
 
 
+def test_bench_streaming_counts_what_highs_counts(tmp_path):
+    import bench_solver
+    import jax
+    import bench_streaming as script
+
+    out = tmp_path / "stream.json"
+    script.main(["--quick", "--no-progress", "--n", "1500", "--chunk", "512", "--out", str(out)])
+    data = _load(out)
+    assert [r["lps"] for r in data["records"]] == [512, 512, 476] and data["records"][-1]["lps_done"] == 1500
+    # the stream's chunks again, each from its own seed, solved one at a time by HiGHS
+    chunks = [bench_solver.random_lps(np.random.default_rng([0, k]), r["lps"]) for k, r in enumerate(data["records"])]
+    P = {key: np.concatenate([c[key] for c in chunks]) for key in chunks[0]}
+    reference, _ = bench_solver.bench_highspy(P, np.arange(1500))
+    totals = data["totals"]
+    assert totals["stable"] == int(np.sum(reference >= 1.0)) and 0 < totals["stable"] < 1500
+    assert sum(totals["histogram"]) == 1500
+    assert abs(totals["s_min"] - reference.min()) <= 1e-6 * max(1.0, reference.min())
+    summary = data["summary"]
+    assert all(rate > 0 for rate in summary["lp_per_s"].values())
+    assert (summary["device_mib_peak"] is None) == (jax.default_backend() == "cpu")  # JAX reports no CPU memory
+    _assert_pngs(data["figures"])
+
+
 def test_bench_iterations_quick(tmp_path):
     import bench_iterations as script
 

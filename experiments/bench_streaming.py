@@ -1,0 +1,147 @@
+"""Streaming: a stream of LPs far larger than memory, solved chunk by chunk, with steady throughput
+and flat memory.
+
+Each chunk of bench_solver's LPs (4 soft fingers, 8-edge pyramids, 40 generator columns) is drawn
+on the fly from its own seed, solved by ``solver.certified_safety_factor`` (the stability stage's
+call: every value from a CONVERGED solve) and reduced to running counts (stable, the smallest
+``s``, a histogram), so nothing grows with the stream. Per chunk it records the solve time, the
+process's resident memory and, on a GPU, the device's bytes in use. It prints the throughput of
+the first, middle and last tenth of the stream and the memory growth after the first tenth, and
+draws both against LPs solved.
+
+    python experiments/bench_streaming.py [--n 4194304] [--chunk 65536] [--quick] [--out PATH.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import common  # noqa: E402
+from bench_solver import jax_inputs, random_lps  # noqa: E402
+
+SCRIPT = "bench_streaming"
+HISTOGRAM_EDGES = np.linspace(0.0, 10.0, 41)  # s is capped at s_max = 10
+
+
+def resident_mib() -> float:
+    """This process's resident memory now (Linux ``/proc/self/statm``), in MiB."""
+    with open("/proc/self/statm") as f:
+        pages = int(f.read().split()[1])
+    return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def device_mib():
+    """Bytes in use on the default device (a GPU), in MiB; ``None`` where JAX does not say (a CPU)."""
+    import jax
+
+    in_use = (jax.devices()[0].memory_stats() or {}).get("bytes_in_use")
+    return None if in_use is None else in_use / 2**20
+
+
+def stream(n_lps, chunk, seed, progress=True):
+    """Solve ``n_lps`` LPs in chunks of ``chunk``; returns the per-chunk records and the totals."""
+    from tqdm.auto import tqdm
+
+    from jaxforce import solver
+
+    records, stable, s_min = [], 0, np.inf
+    histogram = np.zeros(len(HISTOGRAM_EDGES) - 1, np.int64)
+    bar = tqdm(total=n_lps, desc="LPs", unit="LP", unit_scale=True, disable=not progress)
+    for k, first in enumerate(range(0, n_lps, chunk)):
+        size = min(chunk, n_lps - first)
+        start = time.perf_counter()
+        args, kw = jax_inputs(random_lps(np.random.default_rng([seed, k]), size))
+        drawn = time.perf_counter()
+        s = solver.certified_safety_factor(*args, **kw)
+        solved = time.perf_counter()
+        stable += int(np.sum(s >= 1.0))
+        s_min = min(s_min, float(s.min()))
+        histogram += np.histogram(s, HISTOGRAM_EDGES)[0]
+        records.append({"lps_done": first + size, "lps": size, "draw_s": drawn - start, "solve_s": solved - drawn,
+                        "lp_per_s": size / (solved - drawn), "resident_mib": resident_mib(),
+                        "device_mib": device_mib()})
+        bar.update(size)
+    bar.close()
+    return records, {"stable": stable, "s_min": s_min, "histogram": histogram}
+
+
+def summarize(records):
+    """Throughput of the first, middle and last tenth of the stream, and memory growth after the
+    first tenth (the first chunks compile and warm caches)."""
+    tenth = max(1, len(records) // 10)
+    parts = {"first": records[:tenth], "middle": records[len(records) // 2 - tenth // 2:][:tenth],
+             "last": records[-tenth:]}
+    rate = {name: sum(r["lps"] for r in part) / sum(r["solve_s"] for r in part) for name, part in parts.items()}
+    after_warm_up = records[tenth - 1]
+    return {"lp_per_s": rate, "last_over_middle": rate["last"] / rate["middle"],
+            "resident_mib_after_first_tenth": after_warm_up["resident_mib"],
+            "resident_mib_peak": max(r["resident_mib"] for r in records),
+            "resident_growth_mib": max(r["resident_mib"] for r in records[tenth - 1:]) - after_warm_up["resident_mib"],
+            "device_mib_peak": None if records[0]["device_mib"] is None else max(r["device_mib"] for r in records)}
+
+
+def plot(records, summary, device, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    done = np.array([r["lps_done"] for r in records])
+    fig, (ax_rate, ax_mem) = plt.subplots(1, 2, figsize=(10, 3.6))
+    ax_rate.plot(done, [r["lp_per_s"] for r in records], ".", ms=3)
+    ax_rate.axhline(summary["lp_per_s"]["middle"], color="0.5", lw=0.8, ls="--", label="middle tenth")
+    ax_rate.set(xlabel="LPs solved", ylabel="LP/s (per chunk)", title="throughput", ylim=(0, None))
+    ax_rate.legend(frameon=False)
+    ax_mem.plot(done, [r["resident_mib"] for r in records], label="host resident")
+    if summary["device_mib_peak"] is not None:
+        ax_mem.plot(done, [r["device_mib"] for r in records], label="device in use")
+    ax_mem.set(xlabel="LPs solved", ylabel="MiB", title="memory", ylim=(0, None))
+    ax_mem.legend(frameon=False)
+    fig.suptitle(f"{done[-1]:,} LPs in chunks of {records[0]['lps']:,}: {device}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def main(argv=None):
+    parser = common.add_common_arguments(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
+    parser.add_argument("--n", type=int, help="LPs in the stream (default 4,194,304; quick 65,536)")
+    parser.add_argument("--chunk", type=int, help="LPs per solve (default: stability.DEFAULT_CHUNK_LPS; quick 4,096)")
+    args = parser.parse_args(argv)
+    from jaxforce import stability
+
+    n_lps = args.n or (1 << 16 if args.quick else 1 << 22)
+    chunk = args.chunk or (1 << 12 if args.quick else stability.DEFAULT_CHUNK_LPS)
+    if n_lps <= 0 or chunk <= 0:
+        parser.error("--n and --chunk must be positive")
+    out = common.outputs(SCRIPT, args)
+    device = common.device_string()
+    records, totals = stream(n_lps, chunk, args.seed, progress=not args.no_progress)
+    summary = summarize(records)
+    rate = summary["lp_per_s"]
+    print(f"device: {device}")
+    print(f"{n_lps:,} LPs in {len(records)} chunks of {chunk:,}: LP/s first tenth {rate['first']:.4g}, middle "
+          f"{rate['middle']:.4g}, last {rate['last']:.4g} (last / middle {summary['last_over_middle']:.3f})")
+    device_peak = summary["device_mib_peak"]
+    print(f"resident memory {summary['resident_mib_after_first_tenth']:.0f} MiB after the first tenth, peak "
+          f"{summary['resident_mib_peak']:.0f} MiB (growth {summary['resident_growth_mib']:+.0f} MiB)"
+          + ("" if device_peak is None else f"; device peak {device_peak:.0f} MiB"))
+    print(f"stable (s >= 1): {totals['stable']:,} of {n_lps:,}; smallest s {totals['s_min']:.3g}")
+    plot(records, summary, device, out.figure(SCRIPT))
+    common.write_json(out.json, {"script": SCRIPT, "device": device, "quick": bool(args.quick), "n": n_lps,
+                                 "chunk": chunk, "seed": args.seed, "summary": summary, "totals": totals,
+                                 "records": records, "figures": [out.figure(SCRIPT)]})
+    print(f"wrote {out.json} and {out.figure(SCRIPT)}")
+    return summary
+
+
+if __name__ == "__main__":
+    main()
