@@ -353,8 +353,8 @@ def _solve_batched_jit(points, normals, wrench, mu, fmax, torsion, H, h, s_max, 
 
     ``n_real`` (traced): only the first ``n_real`` flat LPs are wanted; groups wholly past them
     are skipped and their outputs are zeros. One compiled shape then serves every batch up to its
-    size for the price of the LPs actually in it (a compile costs more than a thousand LPs on 2
-    cores).
+    size for the price of the LPs actually in it (on 2 cores a compile, about 1.3 s, costs as
+    much as solving 1e5 LPs).
     """
     flat, lead = _flat_lps((points, normals, wrench, mu, fmax, torsion, H, h))
     n_lps = math.prod(lead)

@@ -162,8 +162,9 @@ def test_bench_scaling_quick_and_merge(tmp_path):
 
 
 def test_bench_streaming_counts_what_highs_counts(tmp_path):
-    import bench_solver
     import jax
+
+    import bench_solver
     import bench_streaming as script
 
     out = tmp_path / "stream.json"
