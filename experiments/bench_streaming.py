@@ -2,19 +2,23 @@
 and flat memory.
 
 Each chunk of bench_solver's LPs (4 soft fingers, 8-edge pyramids, 40 generator columns) is drawn
-on the fly from its own seed, solved by ``solver.certified_safety_factor`` (the stability stage's
-call: every value from a CONVERGED solve) and reduced to running counts (stable, the smallest
-``s``, a histogram), so nothing grows with the stream. Per chunk it records the solve time, the
-process's resident memory and, on a GPU, the device's bytes in use. It prints the throughput of
-the first, middle and last tenth of the stream and the memory growth after the first tenth, and
-draws both against LPs solved.
+on the fly from its own seed: in NumPy on the host, or (``--draw device``) by ``jax.random`` where
+the solve runs, since on a GPU the host's NumPy draw (about 2 us per LP) would bound the stream.
+It is solved by ``solver.certified_safety_factor`` (the stability stage's call: every value from a
+CONVERGED solve) and reduced to running counts (stable, the smallest ``s``, a histogram), so
+nothing grows with the stream. Per chunk it records the solve time, the process's resident memory
+and, on a GPU, the device's bytes in use. It prints the throughput of the first, middle and last
+tenth of the stream and the memory growth after the first tenth, and draws both against LPs
+solved.
 
-    python experiments/bench_streaming.py [--n 4194304] [--chunk 65536] [--quick] [--out PATH.json]
+    python experiments/bench_streaming.py [--n 4194304] [--chunk 65536] [--draw host|device] [--quick]
+        [--out PATH.json]
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import sys
 import time
@@ -25,7 +29,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import common  # noqa: E402
-from bench_solver import jax_inputs, random_lps  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+from bench_solver import N_CONTACTS, jax_inputs, random_lps  # noqa: E402
 
 SCRIPT = "bench_streaming"
 HISTOGRAM_EDGES = np.linspace(0.0, 10.0, 41)  # s is capped at s_max = 10
@@ -46,8 +52,38 @@ def device_mib():
     return None if in_use is None else in_use / 2**20
 
 
-def stream(n_lps, chunk, seed, progress=True):
-    """Solve ``n_lps`` LPs in chunks of ``chunk``; returns the per-chunk records and the totals."""
+@functools.partial(jax.jit, static_argnums=1)
+def random_lps_on_device(key, n):
+    """bench_solver.random_lps's distribution, drawn by ``jax.random`` on the default device."""
+    k_radius, k_p, k_normal, k_mu, k_dir, k_mag, k_tau, k_tau_mag = jax.random.split(key, 8)
+    dtype = jnp.float64  # as the host draw: traced under enable_x64 (draw_chunk)
+    radius = jax.random.uniform(k_radius, (n, 1, 1), dtype, 0.03, 0.10)
+    p = jax.random.normal(k_p, (n, N_CONTACTS, 3), dtype)
+    p /= jnp.linalg.norm(p, axis=-1, keepdims=True)
+    normals = -p + 0.3 * jax.random.normal(k_normal, p.shape, dtype)
+    normals /= jnp.linalg.norm(normals, axis=-1, keepdims=True)
+    f = jax.random.normal(k_dir, (n, 3), dtype)
+    f *= jax.random.uniform(k_mag, (n, 1), dtype, 5, 60) / jnp.linalg.norm(f, axis=-1, keepdims=True)
+    tau = jax.random.normal(k_tau, (n, 3), dtype) * jax.random.uniform(k_tau_mag, (n, 1), dtype, 0, 2)
+    return dict(points=p * radius, normals=normals, mu=jax.random.uniform(k_mu, (n, N_CONTACTS), dtype, 0.3, 0.8),
+                fmax=jnp.full((n, N_CONTACTS), 70.0, dtype), torsion=jnp.full((n, N_CONTACTS), 0.005, dtype),
+                wrench=jnp.concatenate([f, tau], -1))
+
+
+def draw_chunk(draw, seed, k, size):
+    """Chunk ``k``'s LPs: from NumPy seed ``[seed, k]`` on the host, or on the device from
+    ``fold_in(PRNGKey(seed), k)``; each chunk's LPs are the same whatever the chunk count."""
+    if draw == "host":
+        return random_lps(np.random.default_rng([seed, k]), size)
+    with jax.enable_x64(True):
+        P = random_lps_on_device(jax.random.fold_in(jax.random.PRNGKey(seed), k), size)
+    jax.block_until_ready(P)  # so that the draw's time is not counted as the solve's
+    return P
+
+
+def stream(n_lps, chunk, seed, progress=True, draw="host"):
+    """Solve ``n_lps`` LPs in chunks of ``chunk`` drawn by ``draw`` (see :func:`draw_chunk`);
+    returns the per-chunk records and the totals."""
     from tqdm.auto import tqdm
 
     from jaxforce import solver
@@ -58,7 +94,7 @@ def stream(n_lps, chunk, seed, progress=True):
     for k, first in enumerate(range(0, n_lps, chunk)):
         size = min(chunk, n_lps - first)
         start = time.perf_counter()
-        args, kw = jax_inputs(random_lps(np.random.default_rng([seed, k]), size))
+        args, kw = jax_inputs(draw_chunk(draw, seed, k, size))
         drawn = time.perf_counter()
         s = solver.certified_safety_factor(*args, **kw)
         solved = time.perf_counter()
@@ -115,6 +151,8 @@ def main(argv=None):
     parser = common.add_common_arguments(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     parser.add_argument("--n", type=int, help="LPs in the stream (default 4,194,304; quick 65,536)")
     parser.add_argument("--chunk", type=int, help="LPs per solve (default: stability.DEFAULT_CHUNK_LPS; quick 4,096)")
+    parser.add_argument("--draw", choices=("host", "device"),
+                        help="where chunks are drawn (default: host on a CPU, device on an accelerator)")
     args = parser.parse_args(argv)
     from jaxforce import stability
 
@@ -124,12 +162,14 @@ def main(argv=None):
         parser.error("--n and --chunk must be positive")
     out = common.outputs(SCRIPT, args)
     device = common.device_string()
-    records, totals = stream(n_lps, chunk, args.seed, progress=not args.no_progress)
+    draw = args.draw or ("host" if jax.default_backend() == "cpu" else "device")
+    records, totals = stream(n_lps, chunk, args.seed, progress=not args.no_progress, draw=draw)
     summary = summarize(records)
     rate = summary["lp_per_s"]
     print(f"device: {device}")
-    print(f"{n_lps:,} LPs in {len(records)} chunks of {chunk:,}: LP/s first tenth {rate['first']:.4g}, middle "
-          f"{rate['middle']:.4g}, last {rate['last']:.4g} (last / middle {summary['last_over_middle']:.3f})")
+    print(f"{n_lps:,} LPs in {len(records)} chunks of {chunk:,} drawn on the {draw}: LP/s first tenth "
+          f"{rate['first']:.4g}, middle {rate['middle']:.4g}, last {rate['last']:.4g} "
+          f"(last / middle {summary['last_over_middle']:.3f})")
     device_peak = summary["device_mib_peak"]
     print(f"resident memory {summary['resident_mib_after_first_tenth']:.0f} MiB after the first tenth, peak "
           f"{summary['resident_mib_peak']:.0f} MiB (growth {summary['resident_growth_mib']:+.0f} MiB)"
@@ -137,7 +177,7 @@ def main(argv=None):
     print(f"stable (s >= 1): {totals['stable']:,} of {n_lps:,}; smallest s {totals['s_min']:.3g}")
     plot(records, summary, device, out.figure(SCRIPT))
     common.write_json(out.json, {"script": SCRIPT, "device": device, "quick": bool(args.quick), "n": n_lps,
-                                 "chunk": chunk, "seed": args.seed, "summary": summary, "totals": totals,
+                                 "chunk": chunk, "seed": args.seed, "draw": draw, "summary": summary, "totals": totals,
                                  "records": records, "figures": [out.figure(SCRIPT)]})
     print(f"wrote {out.json} and {out.figure(SCRIPT)}")
     return summary

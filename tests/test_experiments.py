@@ -161,19 +161,20 @@ def test_bench_scaling_quick_and_merge(tmp_path):
     _assert_pngs(merged["figures"])
 
 
-def test_bench_streaming_counts_what_highs_counts(tmp_path):
+@pytest.mark.parametrize("draw", ["host", "device"])
+def test_bench_streaming_counts_what_highs_counts(tmp_path, draw):
     import jax
 
     import bench_solver
     import bench_streaming as script
 
     out = tmp_path / "stream.json"
-    script.main(["--quick", "--no-progress", "--n", "1500", "--chunk", "512", "--out", str(out)])
+    script.main(["--quick", "--no-progress", "--n", "1500", "--chunk", "512", "--draw", draw, "--out", str(out)])
     data = _load(out)
     assert [r["lps"] for r in data["records"]] == [512, 512, 476] and data["records"][-1]["lps_done"] == 1500
     # the stream's chunks again, each from its own seed, solved one at a time by HiGHS
-    chunks = [bench_solver.random_lps(np.random.default_rng([0, k]), r["lps"]) for k, r in enumerate(data["records"])]
-    P = {key: np.concatenate([c[key] for c in chunks]) for key in chunks[0]}
+    chunks = [script.draw_chunk(draw, 0, k, r["lps"]) for k, r in enumerate(data["records"])]
+    P = {key: np.concatenate([np.asarray(c[key], np.float64) for c in chunks]) for key in chunks[0]}
     reference, _ = bench_solver.bench_highspy(P, np.arange(1500))
     totals = data["totals"]
     assert totals["stable"] == int(np.sum(reference >= 1.0)) and 0 < totals["stable"] < 1500
