@@ -954,12 +954,40 @@ def _highs_safety_factor(points, normals, wrench, mu, fmax, torsion, H, h, s_max
     A_ub = np.hstack([A_ub, np.zeros((len(b_ub), 1))])  # s takes part in no inequality row
     cost = np.zeros(C * K + 1)
     cost[-1] = -1.0
-    res = linprog(cost, A_ub=A_ub, b_ub=b_ub, A_eq=np.hstack([G, wrench[:, None]]), b_eq=np.zeros(6),
-                  bounds=[(0, None)] * (C * K) + [(0, s_max)], method="highs",
-                  options=dict(primal_feasibility_tolerance=1e-9, dual_feasibility_tolerance=1e-9))
-    if res.status != 0:  # cannot happen for a feasible, bounded LP; never return a guess
-        raise RuntimeError(f"HiGHS failed on a safety-factor LP: {res.message}")
-    return min(max(-res.fun, 0.0), float(s_max))
+    A_eq = np.hstack([G, wrench[:, None]])
+
+    def solve(options):
+        return linprog(cost, A_ub=A_ub, b_ub=b_ub, A_eq=A_eq, b_eq=np.zeros(6),
+                       bounds=[(0, None)] * (C * K) + [(0, s_max)], method="highs", options=options)
+
+    res = solve(dict(primal_feasibility_tolerance=1e-9, dual_feasibility_tolerance=1e-9))
+    if res.status == 0:
+        return min(max(-res.fun, 0.0), float(s_max))
+    # About one LP in 5e7 of bench_streaming's stalls HiGHS at those tight tolerances ("model
+    # status Unknown"), and solves at its defaults (1e-7). Such an answer is kept only where its own
+    # equality multipliers certify it: by weak duality they bound s* from above (see dual_bound),
+    # and that bound must meet the primal value.
+    loose = solve({})
+    if loose.status == 0:
+        s = -loose.fun
+        bound = _support_bound(G, wrench, fmax, loose.eqlin.marginals, C)
+        if abs(bound - s) <= 1e-6 * max(1.0, s):
+            return min(max(min(s, bound), 0.0), float(s_max))
+    raise RuntimeError(f"HiGHS failed on a safety-factor LP: {res.message}; at HiGHS's default tolerances: "
+                       f"{loose.message}" + ("" if loose.status else f" (s = {-loose.fun:.9g}, dual bound {bound:.9g})"))
+
+
+def _support_bound(G, wrench, fmax, y, C):
+    """Weak duality's upper bound on ``s*`` from multipliers ``y`` of ``G lam + s w = 0``, either
+    sign (what :func:`dual_bound` computes without the generators): the grasp's support in a
+    direction over the load's component along it; ``inf`` where the load has none."""
+    bounds = [np.inf]
+    for direction in (y, -y):
+        along = -wrench @ direction
+        if along > 0:
+            reach = (G.T @ direction).reshape(C, -1).max(axis=1)
+            bounds.append(fmax @ np.maximum(reach, 0.0) / along)
+    return min(bounds)
 
 
 def _resolve_float64(idx, batch, points, normals, wrench, mu, fmax, edges, torsion, s_max, limits):

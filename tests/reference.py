@@ -27,8 +27,9 @@ def reference_generators(points, normals, mu, edges, torsion):
     return np.array(cols).T
 
 
-def reference_safety_factor(points, normals, wrench, mu, fmax, edges, torsion, s_max, H=None, h=None):
-    """s* of one LP by HiGHS; variables [lam (n), s]."""
+def reference_safety_factor(points, normals, wrench, mu, fmax, edges, torsion, s_max, H=None, h=None, tol=HIGHS_TOL):
+    """s* of one LP by HiGHS; variables [lam (n), s]. ``tol``: HiGHS's primal and dual feasibility
+    tolerances (``None``: HiGHS's defaults)."""
     C = len(points)
     G = reference_generators(points, normals, mu, edges, torsion)
     n = G.shape[1]
@@ -45,6 +46,6 @@ def reference_safety_factor(points, normals, wrench, mu, fmax, edges, torsion, s
         b_ub = np.concatenate([b_ub, h])
     res = linprog(c, A_ub=A_ub, b_ub=b_ub, A_eq=A_eq, b_eq=np.zeros(6),
                   bounds=[(0, None)] * n + [(0, s_max)], method="highs",
-                  options=dict(primal_feasibility_tolerance=HIGHS_TOL, dual_feasibility_tolerance=HIGHS_TOL))
+                  options={} if tol is None else dict(primal_feasibility_tolerance=tol, dual_feasibility_tolerance=tol))
     assert res.status == 0, res.message
     return -res.fun

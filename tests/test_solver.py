@@ -277,6 +277,45 @@ def test_tiny_loads_are_never_certified_wrong(dtype):
     np.testing.assert_allclose(solver.safety_factor_mixed(points, normals, wrench, **kw), expected, atol=1e-9)
 
 
+# bench_streaming's 47,065,419th LP (device draw, seed 0, chunk 179 of 262,144, LP 11,330): the
+# simplex and the interior-point method both leave it INACCURATE, and HiGHS at 1e-9 tolerances
+# stalls ("model status Unknown", scipy 1.17.1), so certified_safety_factor used to raise on it.
+STALLING_LP = dict(
+    points=[[-0.017465409190553033, -0.06805957370426656, -0.016724882221780788],
+            [0.024310662470642484, 0.05905819642131125, -0.03373409109539932],
+            [-0.06713049777419126, -0.0011779466101413678, 0.026626612377569654],
+            [-0.01964061521152915, 0.04438738663534816, -0.05348713787565336]],
+    normals=[[0.08620599215114765, 0.9876090130382513, 0.13113719641218277],
+             [0.024648020407613675, -0.6531484338659773, 0.7568286453540237],
+             [0.9113732671690239, -0.08343794931633108, -0.4030345847486843],
+             [-0.04081445564166442, -0.16606390168658547, 0.985269993842958]],
+    wrench=[-5.591668530017828, 13.598836321187765, -13.704108988773042, -2.8287742325367486, -2.8639984273798356,
+            -0.499504868390839],
+    mu=[0.5415781273600551, 0.6265967788356881, 0.5522715571379022, 0.6766304039615931])
+
+
+def test_an_lp_that_stalls_tight_highs_is_still_certified():
+    """certified_safety_factor's last resort, HiGHS, falls back to its default tolerances where
+    the tight ones stall, and keeps that answer only where weak duality confirms it."""
+    P = {k: np.asarray(v) for k, v in STALLING_LP.items()}
+    kw = dict(mu=P["mu"], fmax=np.full(4, 70.0), torsion=np.full(4, 0.005), s_max=S_MAX)
+    ref = reference_safety_factor(P["points"], P["normals"], P["wrench"], kw["mu"], kw["fmax"], 8, kw["torsion"],
+                                  S_MAX, tol=None)
+    for method in ("simplex", "structured"):
+        s, y = solver.certified_safety_factor(P["points"][None], P["normals"][None], P["wrench"][None], method=method,
+                                              return_dual=True, **kw)
+        assert abs(s[0] - ref) <= F64_REL_TOL * ref and 0.1 < ref < 0.2
+    assert np.isnan(y).all()  # the case is what it claims to be: the first solve was not trusted
+    # the fallback's certificate is dual_bound's
+    G = np.asarray(solver.contact_generators(P["points"], P["normals"], kw["mu"], edges=8, torsion=kw["torsion"]))
+    contacts = dict(mu=kw["mu"], fmax=kw["fmax"], torsion=kw["torsion"])
+    for direction in np.random.default_rng(0).normal(size=(5, 6)):
+        expected = min(solver.dual_bound(P["points"], P["normals"], P["wrench"], sign * direction, **contacts)
+                       for sign in (1, -1))
+        got = solver._support_bound(G.reshape(-1, 6).T, P["wrench"], kw["fmax"], direction, 4)
+        assert got == pytest.approx(expected, rel=1e-12)
+
+
 @PROPERTY_SETTINGS
 @given(seed=st.integers(0, 2**31 - 1))
 def test_adding_a_contact_never_lowers_s(seed):
