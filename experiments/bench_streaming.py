@@ -110,8 +110,10 @@ def stream(n_lps, chunk, seed, progress=True, draw="host"):
 
 
 def summarize(records):
-    """Throughput of the first, middle and last tenth of the stream, and memory growth after the
-    first tenth (the first chunks compile and warm caches)."""
+    """Throughput and peak resident memory of the first, middle and last tenth of the stream, and
+    memory growth after the first tenth (the first chunks compile and warm caches). Resident
+    memory steps up and down by about a chunk's inputs as the allocator reuses or returns them,
+    so the tenths' peaks show a trend better than the growth from one chunk's value."""
     tenth = max(1, len(records) // 10)
     parts = {"first": records[:tenth], "middle": records[len(records) // 2 - tenth // 2:][:tenth],
              "last": records[-tenth:]}
@@ -120,6 +122,7 @@ def summarize(records):
     return {"lp_per_s": rate, "last_over_middle": rate["last"] / rate["middle"],
             "resident_mib_after_first_tenth": after_warm_up["resident_mib"],
             "resident_mib_peak": max(r["resident_mib"] for r in records),
+            "resident_mib_peak_by_tenth": {name: max(r["resident_mib"] for r in part) for name, part in parts.items()},
             "resident_growth_mib": max(r["resident_mib"] for r in records[tenth - 1:]) - after_warm_up["resident_mib"],
             "device_mib_peak": None if records[0]["device_mib"] is None else max(r["device_mib"] for r in records)}
 
@@ -174,6 +177,9 @@ def main(argv=None):
     print(f"resident memory {summary['resident_mib_after_first_tenth']:.0f} MiB after the first tenth, peak "
           f"{summary['resident_mib_peak']:.0f} MiB (growth {summary['resident_growth_mib']:+.0f} MiB)"
           + ("" if device_peak is None else f"; device peak {device_peak:.0f} MiB"))
+    peaks = summary["resident_mib_peak_by_tenth"]
+    print(f"peak resident memory by tenth: first {peaks['first']:.0f}, middle {peaks['middle']:.0f}, "
+          f"last {peaks['last']:.0f} MiB")
     print(f"stable (s >= 1): {totals['stable']:,} of {n_lps:,}; smallest s {totals['s_min']:.3g}")
     plot(records, summary, device, out.figure(SCRIPT))
     common.write_json(out.json, {"script": SCRIPT, "device": device, "quick": bool(args.quick), "n": n_lps,

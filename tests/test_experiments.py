@@ -182,6 +182,8 @@ def test_bench_streaming_counts_what_highs_counts(tmp_path, draw):
     assert abs(totals["s_min"] - reference.min()) <= 1e-6 * max(1.0, reference.min())
     summary = data["summary"]
     assert all(rate > 0 for rate in summary["lp_per_s"].values())
+    peaks = summary["resident_mib_peak_by_tenth"]
+    assert 0 < peaks["first"] <= summary["resident_mib_peak"] and max(peaks.values()) <= summary["resident_mib_peak"]
     assert (summary["device_mib_peak"] is None) == (jax.default_backend() == "cpu")  # JAX reports no CPU memory
     _assert_pngs(data["figures"])
 
