@@ -3,7 +3,7 @@ and flat memory.
 
 Each chunk of bench_solver's LPs (4 soft fingers, 8-edge pyramids, 40 generator columns) is drawn
 on the fly from its own seed: in NumPy on the host, or (``--draw device``) by ``jax.random`` where
-the solve runs, since on a GPU the host's NumPy draw (about 2 us per LP) would bound the stream.
+the solve runs, since on a GPU the host's NumPy draw (1-2 us per LP) would bound the stream.
 It is solved by ``solver.certified_safety_factor`` (the stability stage's call: every value from a
 CONVERGED solve) and reduced to running counts (stable, the smallest ``s``, a histogram), so
 nothing grows with the stream. Per chunk it records the solve time, the process's resident memory
