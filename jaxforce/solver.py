@@ -963,18 +963,19 @@ def _highs_safety_factor(points, normals, wrench, mu, fmax, torsion, H, h, s_max
     res = solve(dict(primal_feasibility_tolerance=1e-9, dual_feasibility_tolerance=1e-9))
     if res.status == 0:
         return min(max(-res.fun, 0.0), float(s_max))
-    # About one LP in 5e7 of bench_streaming's stalls HiGHS at those tight tolerances ("model
-    # status Unknown"), and solves at its defaults (1e-7). Such an answer is kept only where its own
-    # equality multipliers certify it: by weak duality they bound s* from above (see dual_bound),
-    # and that bound must meet the primal value.
+    # One of the first 4.7e7 LPs of experiments/bench_streaming.py stalled HiGHS at those tight
+    # tolerances ("model status Unknown") and solved at its defaults (1e-7). Such an answer is kept
+    # only where its own equality multipliers certify it: by weak duality they bound s* from above
+    # (see dual_bound), and that bound must meet the primal value.
     loose = solve({})
     if loose.status == 0:
         s = -loose.fun
         bound = _support_bound(G, wrench, fmax, loose.eqlin.marginals, C)
         if abs(bound - s) <= 1e-6 * max(1.0, s):
             return min(max(min(s, bound), 0.0), float(s_max))
+    uncertified = "" if loose.status else f" (s = {-loose.fun:.9g}, but its dual bound is {bound:.9g})"
     raise RuntimeError(f"HiGHS failed on a safety-factor LP: {res.message}; at HiGHS's default tolerances: "
-                       f"{loose.message}" + ("" if loose.status else f" (s = {-loose.fun:.9g}, dual bound {bound:.9g})"))
+                       f"{loose.message}{uncertified}")
 
 
 def _support_bound(G, wrench, fmax, y, C):

@@ -19,6 +19,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from jaxforce import solver
+from jaxforce.contacts import contact_generators
 from jaxforce.solver import Status, safety_factor, solve_safety_factor
 from reference import reference_generators, reference_safety_factor
 
@@ -307,13 +308,35 @@ def test_an_lp_that_stalls_tight_highs_is_still_certified():
         assert abs(s[0] - ref) <= F64_REL_TOL * ref and 0.1 < ref < 0.2
     assert np.isnan(y).all()  # the case is what it claims to be: the first solve was not trusted
     # the fallback's certificate is dual_bound's
-    G = np.asarray(solver.contact_generators(P["points"], P["normals"], kw["mu"], edges=8, torsion=kw["torsion"]))
+    G = np.asarray(contact_generators(P["points"], P["normals"], kw["mu"], edges=8, torsion=kw["torsion"]))
     contacts = dict(mu=kw["mu"], fmax=kw["fmax"], torsion=kw["torsion"])
     for direction in np.random.default_rng(0).normal(size=(5, 6)):
         expected = min(solver.dual_bound(P["points"], P["normals"], P["wrench"], sign * direction, **contacts)
                        for sign in (1, -1))
         got = solver._support_bound(G.reshape(-1, 6).T, P["wrench"], kw["fmax"], direction, 4)
         assert got == pytest.approx(expected, rel=1e-12)
+
+
+def test_an_uncertified_highs_answer_is_an_error_not_a_guess(monkeypatch):
+    """Where HiGHS stalls at tight tolerances and its answer at the defaults is not met by the
+    bound from its own multipliers, the last resort raises, naming both attempts."""
+    import types
+
+    import scipy.optimize
+
+    def fake_linprog(*args, options, **kwargs):
+        if options:  # the tight attempt
+            return types.SimpleNamespace(status=4, message="stalled")
+        return types.SimpleNamespace(status=0, fun=-0.5, message="optimal", eqlin=types.SimpleNamespace(
+            marginals=np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])))
+
+    monkeypatch.setattr(scipy.optimize, "linprog", fake_linprog)
+    P = {k: np.asarray(v) for k, v in STALLING_LP.items()}
+    with jax.enable_x64(True):
+        args, static, _, _ = solver._prepare(P["points"], P["normals"], P["wrench"], P["mu"], 70.0, 8, 0.005, S_MAX,
+                                             None, np.float64)
+    with pytest.raises(RuntimeError, match=r"stalled; at HiGHS's default tolerances: optimal \(s = 0.5, but its dual"):
+        solver._highs_safety_factor(*(np.asarray(a) for a in args), S_MAX, **static)
 
 
 @PROPERTY_SETTINGS
