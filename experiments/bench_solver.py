@@ -19,6 +19,7 @@ import argparse
 import json
 import os
 import platform
+import re
 import sys
 import time
 
@@ -338,6 +339,9 @@ def main(argv=None):
                          "(default: its own, simplex.BLOCK_ENTRIES and BLOCK_WARPS)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "bench_solver.json"))
     args = ap.parse_args(argv)
+    for bw in args.block_sizes or ():
+        if not re.fullmatch(r"[1-9]\d*:[1-9]\d*", bw):
+            ap.error(f"--block-sizes takes B:WARPS pairs of positive integers, e.g. 4:4; got {bw!r}")
     batches = args.batch or ([1024] if args.quick else [4096, 32768])
     n_highs = args.n_highs or (200 if args.quick else 1000)
     repeats = 2 if args.quick else 3

@@ -970,25 +970,14 @@ def _highs_safety_factor(points, normals, wrench, mu, fmax, torsion, H, h, s_max
     loose = solve({})
     if loose.status == 0:
         s = -loose.fun
-        bound = _support_bound(G, wrench, fmax, loose.eqlin.marginals, C)
+        y = loose.eqlin.marginals
+        contacts = dict(mu=mu, fmax=fmax, edges=edges, torsion=torsion if soft else 0.0)
+        bound = float(min(dual_bound(points, normals, wrench, sign * y, **contacts) for sign in (1, -1)))
         if abs(bound - s) <= 1e-6 * max(1.0, s):
             return min(max(min(s, bound), 0.0), float(s_max))
     uncertified = "" if loose.status else f" (s = {-loose.fun:.9g}, but its dual bound is {bound:.9g})"
     raise RuntimeError(f"HiGHS failed on a safety-factor LP: {res.message}; at HiGHS's default tolerances: "
                        f"{loose.message}{uncertified}")
-
-
-def _support_bound(G, wrench, fmax, y, C):
-    """Weak duality's upper bound on ``s*`` from multipliers ``y`` of ``G lam + s w = 0``, either
-    sign (what :func:`dual_bound` computes without the generators): the grasp's support in a
-    direction over the load's component along it; ``inf`` where the load has none."""
-    bounds = [np.inf]
-    for direction in (y, -y):
-        along = -wrench @ direction
-        if along > 0:
-            reach = (G.T @ direction).reshape(C, -1).max(axis=1)
-            bounds.append(fmax @ np.maximum(reach, 0.0) / along)
-    return min(bounds)
 
 
 def _resolve_float64(idx, batch, points, normals, wrench, mu, fmax, edges, torsion, s_max, limits):

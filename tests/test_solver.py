@@ -19,7 +19,6 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from jaxforce import solver
-from jaxforce.contacts import contact_generators
 from jaxforce.solver import Status, safety_factor, solve_safety_factor
 from reference import reference_generators, reference_safety_factor
 
@@ -307,14 +306,6 @@ def test_an_lp_that_stalls_tight_highs_is_still_certified():
                                               return_dual=True, **kw)
         assert abs(s[0] - ref) <= F64_REL_TOL * ref and 0.1 < ref < 0.2
     assert np.isnan(y).all()  # the case is what it claims to be: the first solve was not trusted
-    # the fallback's certificate is dual_bound's
-    G = np.asarray(contact_generators(P["points"], P["normals"], kw["mu"], edges=8, torsion=kw["torsion"]))
-    contacts = dict(mu=kw["mu"], fmax=kw["fmax"], torsion=kw["torsion"])
-    for direction in np.random.default_rng(0).normal(size=(5, 6)):
-        expected = min(solver.dual_bound(P["points"], P["normals"], P["wrench"], sign * direction, **contacts)
-                       for sign in (1, -1))
-        got = solver._support_bound(G.reshape(-1, 6).T, P["wrench"], kw["fmax"], direction, 4)
-        assert got == pytest.approx(expected, rel=1e-12)
 
 
 def test_an_uncertified_highs_answer_is_an_error_not_a_guess(monkeypatch):
