@@ -89,6 +89,8 @@ def stream(n_lps, chunk, seed, progress=True, draw="host"):
     from jaxforce import solver
 
     records, stable, s_min = [], 0, np.inf
+    fallbacks = solver.fallback_counts(reset=True)  # zeroed: each chunk reports its own
+    fallbacks = dict.fromkeys(fallbacks, 0)
     histogram = np.zeros(len(HISTOGRAM_EDGES) - 1, np.int64)
     bar = tqdm(total=n_lps, desc="LPs", unit="LP", unit_scale=True, disable=not progress)
     for k, first in enumerate(range(0, n_lps, chunk)):
@@ -98,15 +100,17 @@ def stream(n_lps, chunk, seed, progress=True, draw="host"):
         drawn = time.perf_counter()
         s = solver.certified_safety_factor(*args, **kw)
         solved = time.perf_counter()
+        resolved = solver.fallback_counts(reset=True)
+        fallbacks = {kind: fallbacks[kind] + n for kind, n in resolved.items()}
         stable += int(np.sum(s >= 1.0))
         s_min = min(s_min, float(s.min()))
         histogram += np.histogram(s, HISTOGRAM_EDGES)[0]
         records.append({"lps_done": first + size, "lps": size, "draw_s": drawn - start, "solve_s": solved - drawn,
                         "lp_per_s": size / (solved - drawn), "resident_mib": resident_mib(),
-                        "device_mib": device_mib()})
+                        "device_mib": device_mib(), "fallbacks": resolved})
         bar.update(size)
     bar.close()
-    return records, {"stable": stable, "s_min": s_min, "histogram": histogram}
+    return records, {"stable": stable, "s_min": s_min, "histogram": histogram, "fallbacks": fallbacks}
 
 
 def summarize(records):
@@ -181,6 +185,9 @@ def main(argv=None):
     print(f"peak resident memory by tenth: first {peaks['first']:.0f}, middle {peaks['middle']:.0f}, "
           f"last {peaks['last']:.0f} MiB")
     print(f"stable (s >= 1): {totals['stable']:,} of {n_lps:,}; smallest s {totals['s_min']:.3g}")
+    resolved = totals["fallbacks"]
+    print(f"solved again: {resolved['float64']:,} in float64, {resolved['highs']:,} of them by HiGHS "
+          f"({resolved['highs_default_tolerances']:,} only at its default tolerances)")
     plot(records, summary, device, out.figure(SCRIPT))
     common.write_json(out.json, {"script": SCRIPT, "device": device, "quick": bool(args.quick), "n": n_lps,
                                  "chunk": chunk, "seed": args.seed, "draw": draw, "summary": summary, "totals": totals,

@@ -34,10 +34,12 @@ status, residual, primal ``lam`` and the 6-vector equality multiplier ``dual``).
 
 from __future__ import annotations
 
+import collections
 import functools
 import math
 import numbers
 import os
+import threading
 from typing import NamedTuple
 
 import jax
@@ -54,6 +56,7 @@ __all__ = [
     "Status",
     "certified_safety_factor",
     "dual_bound",
+    "fallback_counts",
     "host_device_for",
     "safety_factor",
     "safety_factor_mixed",
@@ -932,6 +935,31 @@ MIXED_BAND = 0.05
 MIXED_RESIDUAL = 1e-5
 
 
+# LPs the certified paths handed on, since the process started or the last reset: to the float64
+# interior-point re-solve, to HiGHS, and of those, the ones HiGHS solved only at its default
+# tolerances (_highs_safety_factor). Long streams report them per chunk.
+_FALLBACKS = collections.Counter()
+_FALLBACKS_LOCK = threading.Lock()  # the stability stages solve from worker threads
+
+
+def _count_fallback(kind, n=1):
+    with _FALLBACKS_LOCK:
+        _FALLBACKS[kind] += int(n)
+
+
+def fallback_counts(reset=False):
+    """How many LPs :func:`certified_safety_factor` and :func:`safety_factor_mixed` solved again,
+    as ``{"float64": ..., "highs": ..., "highs_default_tolerances": ...}``: re-solved by the
+    float64 interior-point method, then by HiGHS, and of those, solved by HiGHS only at its
+    default tolerances and certified by weak duality. Counted since the process started, or
+    since the last call with ``reset=True`` (which zeroes them after reading)."""
+    with _FALLBACKS_LOCK:
+        counts = {kind: _FALLBACKS[kind] for kind in ("float64", "highs", "highs_default_tolerances")}
+        if reset:
+            _FALLBACKS.clear()
+    return counts
+
+
 def _highs_safety_factor(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft):
     """``s*`` of one LP by HiGHS (``scipy.optimize.linprog``), from the library's generators: the
     last resort for an LP the interior-point method leaves INACCURATE."""
@@ -974,6 +1002,7 @@ def _highs_safety_factor(points, normals, wrench, mu, fmax, torsion, H, h, s_max
         contacts = dict(mu=mu, fmax=fmax, edges=edges, torsion=torsion if soft else 0.0)
         bound = float(min(dual_bound(points, normals, wrench, sign * y, **contacts) for sign in (1, -1)))
         if abs(bound - s) <= 1e-6 * max(1.0, s):
+            _count_fallback("highs_default_tolerances")
             return min(max(min(s, bound), 0.0), float(s_max))
     uncertified = "" if loose.status else f" (s = {-loose.fun:.9g}, but its dual bound is {bound:.9g})"
     raise RuntimeError(f"HiGHS failed on a safety-factor LP: {res.message}; at HiGHS's default tolerances: "
@@ -1001,6 +1030,8 @@ def _resolve_float64(idx, batch, points, normals, wrench, mu, fmax, edges, torsi
                            s_max, sub["limits"], None, "structured", 3 * N_ITERATIONS, outputs=(0, 1))
     s = s[: idx.size].copy()
     stuck = np.flatnonzero(status[: idx.size] != Status.CONVERGED)
+    _count_fallback("float64", idx.size)
+    _count_fallback("highs", stuck.size)
     if stuck.size:
         with jax.enable_x64(True):
             args, static, _, _ = _prepare(sub["points"], sub["normals"], sub["wrench"], sub["mu"], sub["fmax"], edges,

@@ -180,6 +180,9 @@ def test_bench_streaming_counts_what_highs_counts(tmp_path, draw):
     assert totals["stable"] == int(np.sum(reference >= 1.0)) and 0 < totals["stable"] < 1500
     assert sum(totals["histogram"]) == 1500
     assert abs(totals["s_min"] - reference.min()) <= 1e-6 * max(1.0, reference.min())
+    fallbacks = totals["fallbacks"]
+    assert fallbacks == {kind: sum(r["fallbacks"][kind] for r in data["records"]) for kind in fallbacks}
+    assert fallbacks["highs_default_tolerances"] <= fallbacks["highs"] <= fallbacks["float64"] <= 1500
     summary = data["summary"]
     assert all(rate > 0 for rate in summary["lp_per_s"].values())
     peaks = summary["resident_mib_peak_by_tenth"]

@@ -302,9 +302,12 @@ def test_an_lp_that_stalls_tight_highs_is_still_certified():
     ref = reference_safety_factor(P["points"], P["normals"], P["wrench"], kw["mu"], kw["fmax"], 8, kw["torsion"],
                                   S_MAX, tol=None)
     for method in ("simplex", "structured"):
+        solver.fallback_counts(reset=True)
         s, y = solver.certified_safety_factor(P["points"][None], P["normals"][None], P["wrench"][None], method=method,
                                               return_dual=True, **kw)
         assert abs(s[0] - ref) <= F64_REL_TOL * ref and 0.1 < ref < 0.2
+        # the path it took, as counted: float64 re-solve, HiGHS, HiGHS at its default tolerances
+        assert solver.fallback_counts() == {"float64": 1, "highs": 1, "highs_default_tolerances": 1}
     assert np.isnan(y).all()  # the case is what it claims to be: the first solve was not trusted
 
 
