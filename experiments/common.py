@@ -62,6 +62,8 @@ class Outputs:
     figure_dir: Path
 
     def figure(self, name: str) -> Path:
+        # created here: a run may plot before it writes its JSON (which creates its own folder)
+        self.figure_dir.mkdir(parents=True, exist_ok=True)
         return self.figure_dir / f"{name}.png"
 
 

@@ -168,7 +168,7 @@ def test_bench_streaming_counts_what_highs_counts(tmp_path, draw):
     import bench_solver
     import bench_streaming as script
 
-    out = tmp_path / "stream.json"
+    out = tmp_path / "not-yet" / "stream.json"  # a folder the run must create
     script.main(["--quick", "--no-progress", "--n", "1500", "--chunk", "512", "--draw", draw, "--out", str(out)])
     data = _load(out)
     assert [r["lps"] for r in data["records"]] == [512, 512, 476] and data["records"][-1]["lps_done"] == 1500
