@@ -12,7 +12,7 @@ tenth of the stream and the memory growth after the first tenth, and draws both 
 solved.
 
     python experiments/bench_streaming.py [--n 4194304] [--chunk 65536] [--draw host|device] [--quick]
-        [--out PATH.json]
+        [--max-seconds S] [--out PATH.json]
 """
 
 from __future__ import annotations
@@ -81,9 +81,10 @@ def draw_chunk(draw, seed, k, size):
     return P
 
 
-def stream(n_lps, chunk, seed, progress=True, draw="host"):
-    """Solve ``n_lps`` LPs in chunks of ``chunk`` drawn by ``draw`` (see :func:`draw_chunk`);
-    returns the per-chunk records and the totals."""
+def stream(n_lps, chunk, seed, progress=True, draw="host", max_seconds=None):
+    """Solve ``n_lps`` LPs in chunks of ``chunk`` drawn by ``draw`` (see :func:`draw_chunk`),
+    or fewer: the stream stops after the first chunk that ends past ``max_seconds``. Returns the
+    per-chunk records and the totals."""
     from tqdm.auto import tqdm
 
     from jaxforce import solver
@@ -93,7 +94,10 @@ def stream(n_lps, chunk, seed, progress=True, draw="host"):
     fallbacks = dict.fromkeys(fallbacks, 0)
     histogram = np.zeros(len(HISTOGRAM_EDGES) - 1, np.int64)
     bar = tqdm(total=n_lps, desc="LPs", unit="LP", unit_scale=True, disable=not progress)
+    began = time.perf_counter()
     for k, first in enumerate(range(0, n_lps, chunk)):
+        if max_seconds is not None and records and time.perf_counter() - began > max_seconds:
+            break
         size = min(chunk, n_lps - first)
         start = time.perf_counter()
         args, kw = jax_inputs(draw_chunk(draw, seed, k, size))
@@ -158,6 +162,8 @@ def main(argv=None):
     parser = common.add_common_arguments(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     parser.add_argument("--n", type=int, help="LPs in the stream (default 4,194,304; quick 65,536)")
     parser.add_argument("--chunk", type=int, help="LPs per solve (default: stability.DEFAULT_CHUNK_LPS; quick 4,096)")
+    parser.add_argument("--max-seconds", type=float,
+                        help="stop after the chunk that ends past this many seconds (and report what was done)")
     parser.add_argument("--draw", choices=("host", "device"),
                         help="where chunks are drawn (default: host on a CPU, device on an accelerator)")
     args = parser.parse_args(argv)
@@ -170,10 +176,15 @@ def main(argv=None):
     out = common.outputs(SCRIPT, args)
     device = common.device_string()
     draw = args.draw or ("host" if jax.default_backend() == "cpu" else "device")
-    records, totals = stream(n_lps, chunk, args.seed, progress=not args.no_progress, draw=draw)
+    records, totals = stream(n_lps, chunk, args.seed, progress=not args.no_progress, draw=draw,
+                             max_seconds=args.max_seconds)
     summary = summarize(records)
     rate = summary["lp_per_s"]
+    done = records[-1]["lps_done"]
     print(f"device: {device}")
+    requested, n_lps = n_lps, done
+    if done < requested:
+        print(f"stopped after {args.max_seconds:g} s (--max-seconds): {done:,} of the {requested:,} LPs solved")
     print(f"{n_lps:,} LPs in {len(records)} chunks of {chunk:,} drawn on the {draw}: LP/s first tenth "
           f"{rate['first']:.4g}, middle {rate['middle']:.4g}, last {rate['last']:.4g} "
           f"(last / middle {summary['last_over_middle']:.3f})")
@@ -190,6 +201,7 @@ def main(argv=None):
           f"({resolved['highs_default_tolerances']:,} only at its default tolerances)")
     plot(records, summary, device, out.figure(SCRIPT))
     common.write_json(out.json, {"script": SCRIPT, "device": device, "quick": bool(args.quick), "n": n_lps,
+                                 "n_requested": requested, "max_seconds": args.max_seconds,
                                  "chunk": chunk, "seed": args.seed, "draw": draw, "summary": summary, "totals": totals,
                                  "records": records, "figures": [out.figure(SCRIPT)]})
     print(f"wrote {out.json} and {out.figure(SCRIPT)}")

@@ -191,6 +191,18 @@ def test_bench_streaming_counts_what_highs_counts(tmp_path, draw):
     _assert_pngs(data["figures"])
 
 
+def test_bench_streaming_stops_at_its_time_limit_and_says_so(tmp_path):
+    import bench_streaming as script
+
+    out = tmp_path / "stream.json"
+    script.main(["--quick", "--no-progress", "--n", "3000", "--chunk", "500", "--max-seconds", "0", "--out", str(out)])
+    data = _load(out)
+    # the first chunk always runs; the limit is checked before each further one
+    assert [r["lps"] for r in data["records"]] == [500]
+    assert (data["n"], data["n_requested"], data["max_seconds"]) == (500, 3000, 0.0)
+    assert sum(data["totals"]["histogram"]) == 500
+
+
 def test_bench_iterations_quick(tmp_path):
     import bench_iterations as script
 

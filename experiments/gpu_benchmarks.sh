@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# The GPU measurements of the performance issue, in stages that each fit a 10-minute slot:
+#
+#   bash experiments/gpu_benchmarks.sh OUT_DIR [sweep] [plan] [stream]   (default: all three)
+#
+#   sweep   bench_solver.py at 1,048,576 LPs: the naive vmapped IPM, the structured IPM (float64,
+#           float32, mixed), the XLA simplex and the simplex's block kernel (Pallas) at two
+#           (LPs per program, warps) settings. A --quick run of the kernel first: if Triton
+#           cannot compile it here, the table is made without it.
+#   plan    profile_plan.py 1000 (the circular cut, 1,000 grasps per arm; cold, then warm, in one
+#           process) with the simplex's block kernel first, then with the defaults.
+#   stream  bench_streaming.py: $N LPs (default 1e9) in chunks of $CHUNK (default 4,194,304),
+#           drawn on the device, with $JAXFORCE_SOLVER's first solve; it stops after the chunk
+#           that ends past $LIMIT s (default 420) and reports what was done.
+#
+# Each stage writes its JSON and a log into OUT_DIR. Needs the package importable (pip install -e .);
+# $PYTHON (default python3) runs the scripts.
+set -uo pipefail
+out=${1:?usage: gpu_benchmarks.sh OUT_DIR [sweep] [plan] [stream]}
+shift
+stages=${*:-sweep plan stream}
+here=$(dirname "$0")
+python=${PYTHON:-python3}
+mkdir -p "$out"
+export PYTHONUNBUFFERED=1
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null || true
+for stage in $stages; do
+  case $stage in
+    sweep)
+      kernels="--kernels blocks --block-sizes 4:4 8:4"
+      timeout 150 "$python" "$here/bench_solver.py" --quick --no-fused --kernels blocks --out "$out/smoke.json" \
+        >"$out/smoke.log" 2>&1 || { kernels="--kernels"; echo "block kernel failed (see smoke.log): timed without it"; }
+      timeout 300 "$python" "$here/bench_solver.py" --no-fused --batch 1048576 $kernels \
+        --out "$out/bench_solver.json" 2>&1 | tee "$out/sweep.log" ;;
+    plan)
+      JAXFORCE_SOLVER=simplex JAXFORCE_GPU_SIMPLEX=blocks timeout 270 "$python" "$here/profile_plan.py" 1000 \
+        "$out/profile_plan_blocks.json" --cache "${TMPDIR:-/tmp}/jaxforce-gpu-cache-blocks" 2>&1 | tail -60 | tee "$out/plan_blocks.log"
+      timeout 230 "$python" "$here/profile_plan.py" 1000 "$out/profile_plan_default.json" --cache "${TMPDIR:-/tmp}/jaxforce-gpu-cache-default" \
+        2>&1 | tail -60 | tee "$out/plan_default.log" ;;
+    stream)
+      "$python" "$here/bench_streaming.py" --n "${N:-1000000000}" --chunk "${CHUNK:-4194304}" \
+        --max-seconds "${LIMIT:-420}" --draw device --no-progress --out "$out/bench_streaming.json" 2>&1 | tee "$out/stream.log" ;;
+    *) echo "unknown stage: $stage (sweep, plan or stream)"; exit 2 ;;
+  esac
+done
