@@ -18,6 +18,7 @@ solved.
 from __future__ import annotations
 
 import argparse
+import collections
 import functools
 import os
 import sys
@@ -90,8 +91,8 @@ def stream(n_lps, chunk, seed, progress=True, draw="host", max_seconds=None):
     from jaxforce import solver
 
     records, stable, s_min = [], 0, np.inf
-    fallbacks = solver.fallback_counts(reset=True)  # zeroed: each chunk reports its own
-    fallbacks = dict.fromkeys(fallbacks, 0)
+    solver.fallback_counts(reset=True)  # zeroed, so that each chunk reports its own
+    fallbacks = collections.Counter()
     histogram = np.zeros(len(HISTOGRAM_EDGES) - 1, np.int64)
     bar = tqdm(total=n_lps, desc="LPs", unit="LP", unit_scale=True, disable=not progress)
     began = time.perf_counter()
@@ -105,7 +106,7 @@ def stream(n_lps, chunk, seed, progress=True, draw="host", max_seconds=None):
         s = solver.certified_safety_factor(*args, **kw)
         solved = time.perf_counter()
         resolved = solver.fallback_counts(reset=True)
-        fallbacks = {kind: fallbacks[kind] + n for kind, n in resolved.items()}
+        fallbacks.update(resolved)
         stable += int(np.sum(s >= 1.0))
         s_min = min(s_min, float(s.min()))
         histogram += np.histogram(s, HISTOGRAM_EDGES)[0]
@@ -114,7 +115,7 @@ def stream(n_lps, chunk, seed, progress=True, draw="host", max_seconds=None):
                         "device_mib": device_mib(), "fallbacks": resolved})
         bar.update(size)
     bar.close()
-    return records, {"stable": stable, "s_min": s_min, "histogram": histogram, "fallbacks": fallbacks}
+    return records, {"stable": stable, "s_min": s_min, "histogram": histogram, "fallbacks": dict(fallbacks)}
 
 
 def summarize(records):
