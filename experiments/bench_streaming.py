@@ -6,8 +6,9 @@ on the fly from its own seed: in NumPy on the host, or (``--draw device``) by ``
 the solve runs, since on a GPU the host's NumPy draw (1-2 us per LP) would bound the stream.
 It is solved by ``solver.certified_safety_factor`` (the stability stage's call: every value from a
 CONVERGED solve) and reduced to running counts (stable, the smallest ``s``, a histogram), so
-nothing grows with the stream. Per chunk it records the solve time, the process's resident memory
-and, on a GPU, the device's bytes in use. It prints the throughput of the first, middle and last
+nothing grows with the stream. Per chunk it records the solve time, the process's resident memory,
+on a GPU the device's bytes in use, and how many LPs the certified path solved again
+(``solver.fallback_counts``). It prints the throughput of the first, middle and last
 tenth of the stream and the memory growth after the first tenth, and draws both against LPs
 solved.
 
@@ -181,11 +182,10 @@ def main(argv=None):
                              max_seconds=args.max_seconds)
     summary = summarize(records)
     rate = summary["lp_per_s"]
-    done = records[-1]["lps_done"]
+    requested, n_lps = n_lps, records[-1]["lps_done"]  # fewer where --max-seconds stopped the stream
     print(f"device: {device}")
-    requested, n_lps = n_lps, done
-    if done < requested:
-        print(f"stopped after {args.max_seconds:g} s (--max-seconds): {done:,} of the {requested:,} LPs solved")
+    if n_lps < requested:
+        print(f"stopped after {args.max_seconds:g} s (--max-seconds): {n_lps:,} of the {requested:,} LPs solved")
     print(f"{n_lps:,} LPs in {len(records)} chunks of {chunk:,} drawn on the {draw}: LP/s first tenth "
           f"{rate['first']:.4g}, middle {rate['middle']:.4g}, last {rate['last']:.4g} "
           f"(last / middle {summary['last_over_middle']:.3f})")
