@@ -420,7 +420,13 @@ def main(argv=None):
             settings.append((form, form, {}))
     for label, form, options in settings:
         for name in ("float64", "float32"):
-            s_k, st_k, piv_k = kernel_solve(P, idx, np.dtype(name), form, **options)
+            try:
+                s_k, st_k, piv_k = kernel_solve(P, idx, np.dtype(name), form, **options)
+            except Exception as e:  # a kernel Triton cannot build here must not cost the rest of the table
+                kernel_info[f"{label} {name}"] = dict(error=f"{type(e).__name__}: {str(e)[:500]}")
+                print(f"simplex {label} {name}: failed ({type(e).__name__}: {str(e)[:200]}); timed without it",
+                      flush=True)
+                continue
             certified = st_k == 0
             kernel_info[f"{label} {name}"] = dict(
                 decision_mismatches_vs_float64=int(np.sum((s_k >= 1) != (s64 >= 1))),
