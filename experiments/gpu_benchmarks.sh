@@ -1,12 +1,17 @@
 #!/usr/bin/env bash
 # The GPU measurements of the performance issue, in stages that each fit a 10-minute slot:
 #
-#   bash experiments/gpu_benchmarks.sh OUT_DIR [sweep] [plan] [stream]   (default: all three)
+#   bash experiments/gpu_benchmarks.sh OUT_DIR [probe] [sweep] [plan] [stream]
+#                                                          (default: sweep plan stream)
 #
+#   probe   gpu_probe.py: LP/s of the block kernel, the XLA simplex and the structured IPM at
+#           1,048,576 LPs, a line per method as it is measured, within $PROBE_LIMIT s (default
+#           150). For a call with little device time left, or to learn first whether Triton
+#           builds the kernel at all.
 #   sweep   bench_solver.py at 1,048,576 LPs: the naive vmapped IPM, the structured IPM (float64,
 #           float32, mixed), the XLA simplex and the simplex's block kernel (Pallas) at two
 #           (LPs per program, warps) settings. A --quick run of the kernel first: if Triton
-#           cannot compile it here, the table is made without it.
+#           cannot compile it here, or takes over 150 s to, the table is made without it.
 #   plan    profile_plan.py 1000 (the circular cut, 1,000 grasps per arm; cold, then warm, in one
 #           process) with the simplex's block kernel first, then with the defaults.
 #   stream  bench_streaming.py: $N LPs (default 1e9) in chunks of $CHUNK (default 4,194,304),
@@ -16,7 +21,7 @@
 # Each stage writes its JSON and a log into OUT_DIR. Needs the package importable (pip install -e .);
 # $PYTHON (default python3) runs the scripts.
 set -uo pipefail
-out=${1:?usage: gpu_benchmarks.sh OUT_DIR [sweep] [plan] [stream]}
+out=${1:?usage: gpu_benchmarks.sh OUT_DIR [probe] [sweep] [plan] [stream]}
 shift
 stages=${*:-sweep plan stream}
 here=$(dirname "$0")
@@ -26,6 +31,8 @@ export PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null || true
 for stage in $stages; do
   case $stage in
+    probe)
+      timeout "${PROBE_LIMIT:-150}" "$python" "$here/gpu_probe.py" --out "$out/gpu_probe.json" 2>&1 | tee "$out/probe.log" ;;
     sweep)
       kernels="--kernels blocks --block-sizes 4:4 8:4"
       timeout 150 "$python" "$here/bench_solver.py" --quick --no-fused --kernels blocks --out "$out/smoke.json" \
@@ -40,6 +47,6 @@ for stage in $stages; do
     stream)
       "$python" "$here/bench_streaming.py" --n "${N:-1000000000}" --chunk "${CHUNK:-4194304}" \
         --max-seconds "${LIMIT:-420}" --draw device --no-progress --out "$out/bench_streaming.json" 2>&1 | tee "$out/stream.log" ;;
-    *) echo "unknown stage: $stage (sweep, plan or stream)"; exit 2 ;;
+    *) echo "unknown stage: $stage (probe, sweep, plan or stream)"; exit 2 ;;
   esac
 done

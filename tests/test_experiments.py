@@ -215,3 +215,22 @@ def test_bench_iterations_quick(tmp_path):
     assert rows["float64", 8]["converged"] < 0.9 and rows["float64", 8]["max_abs_diff_vs_float64_40"] > 1e-4
     shares = [rows["float64", k]["converged"] for k in script.BUDGETS]
     assert shares == sorted(shares)
+
+
+def test_gpu_probe_checks_decisions_and_survives_a_failing_method(tmp_path, monkeypatch):
+    import gpu_probe as script
+
+    def no_triton(P, idx):
+        raise RuntimeError("Triton cannot build this")
+
+    monkeypatch.setitem(script.METHODS, "blocks-f64", no_triton)
+    out = tmp_path / "probe" / "probe.json"
+    result = script.main(["--n", "96", "--check", "64", "--repeats", "1", "--out", str(out),
+                          "--methods", "blocks-f64", "blocks-f32", "simplex-f64"])
+    assert json.loads(out.read_text()) == result and result["n"] == 96
+    failed, *measured = result["rows"]
+    assert failed == {"method": "blocks-f64", "error": "RuntimeError: Triton cannot build this"}
+    assert [r["method"] for r in measured] == ["blocks-f32", "simplex-f64"]
+    for row in measured:
+        assert row["decision_mismatches"] == 0 and row["checked"] == 64 and row["lps"] > 0
+        assert 0 < row["stable"] < 64  # both decisions occur: the check can fail

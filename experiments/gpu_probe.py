@@ -1,0 +1,101 @@
+"""A short GPU probe, for a device call of two or three minutes: LP/s of the simplex's block
+kernel, the XLA simplex and the structured IPM at one batch, each line printed as soon as it is
+measured, so a call stopped at its time limit still returns what it finished.
+
+    python experiments/gpu_probe.py [--n 1048576] [--methods blocks-f32 ...] [--out probe.json]
+
+Decisions (``s >= 1``) of each method's first ``--check`` LPs are compared with the structured
+IPM in float64; a method that fails (say, a kernel Triton cannot build) is recorded and skipped.
+The LPs are bench_solver.py's (4 soft contacts, 8-edge pyramids); the full comparison, HiGHS and
+the naive baseline included, is bench_solver.py's. Off a GPU the kernels run in their CPU
+stand-ins (Pallas's interpreter), which only checks that the probe works.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import bench_solver as bench  # noqa: E402  (also puts the package on the path)
+import jax  # noqa: E402
+
+from jaxforce import solver  # noqa: E402
+
+
+def _blocks(dtype):
+    return lambda P, idx: bench.kernel_solve(P, idx, np.dtype(dtype), "blocks")[0]
+
+
+def _library(dtype=None, method=None):
+    def solve(P, idx):
+        args, kw = bench.jax_inputs(P, idx)
+        if method is not None:
+            return np.asarray(solver.solve_safety_factor(*args, **kw, method=method, dtype=dtype).s)
+        return np.asarray(solver.safety_factor(*args, **kw, dtype=dtype))
+    return solve
+
+
+def _mixed(P, idx):
+    args, kw = bench.jax_inputs(P, idx)
+    return np.asarray(solver.safety_factor_mixed(*args, **kw))
+
+
+# In the order they run: the issue's target first.
+METHODS = {
+    "blocks-f32": _blocks("float32"),
+    "blocks-f64": _blocks("float64"),
+    "simplex-f64": _library(method="simplex"),
+    "mixed": _mixed,
+    "structured-f64": _library(),
+    "structured-f32": _library(np.float32),
+}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--n", type=int, default=1 << 20, help="LPs per timed call")
+    ap.add_argument("--check", type=int, default=4096, help="LPs whose decisions are compared with float64")
+    ap.add_argument("--methods", nargs="*", default=list(METHODS), choices=list(METHODS))
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--out", type=Path, default=None, help="JSON of the rows (default: none written)")
+    args = ap.parse_args(argv)
+    if args.n < 1 or args.check < 1:
+        ap.error("--n and --check must be positive")
+    P = bench.random_lps(np.random.default_rng(0), max(args.n, args.check))
+    device = jax.devices()[0]
+    result = dict(device=f"{device.platform}:{device.device_kind}", jax=jax.__version__, n=args.n, rows=[])
+    print(result["device"], "jax", jax.__version__, flush=True)
+    check = slice(0, args.check)
+    s64 = _library()(P, check)
+    for name in args.methods:
+        solve = METHODS[name]
+        try:
+            t0 = time.perf_counter()
+            s = solve(P, check)  # compiles too
+            first = time.perf_counter() - t0
+            seconds = bench.time_best(lambda: solve(P, slice(0, args.n)), args.repeats)
+        except Exception as e:  # recorded, and the probe goes on with the next method
+            row = dict(method=name, error=f"{type(e).__name__}: {str(e)[:500]}")
+            print(f"{name:15s} failed: {row['error'][:300]}", flush=True)
+        else:
+            row = dict(method=name, lps=args.n / seconds, first_call_s=first,
+                       decision_mismatches=int(np.sum((s >= 1) != (s64 >= 1))), checked=args.check,
+                       stable=int(np.sum(s >= 1)))
+            print(f"{name:15s} {row['lps']:11.4g} LP/s at {args.n}; first call {first:.1f} s; "
+                  f"{row['decision_mismatches']} of {args.check} decisions differ from float64", flush=True)
+        result["rows"].append(row)
+        if args.out:  # after every method: a run killed later keeps what it measured
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            args.out.write_text(json.dumps(result, indent=2))
+    return result
+
+
+if __name__ == "__main__":
+    main()
