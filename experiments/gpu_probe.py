@@ -78,7 +78,7 @@ def main(argv=None):
         solve = METHODS[name]
         try:
             t0 = time.perf_counter()
-            s = solve(P, check)  # compiles too
+            s = solve(P, check)  # compiles too (structured-f64: already compiled for the reference)
             first = time.perf_counter() - t0
             seconds = bench.time_best(lambda: solve(P, slice(0, args.n)), args.repeats)
         except Exception as e:  # recorded, and the probe goes on with the next method
