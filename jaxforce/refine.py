@@ -614,6 +614,7 @@ def optimize_hold_pose(
     robot=None,
     grasp_poses=None,
     arm: str = "left",
+    inactive_limit_rows: int = 0,
 ) -> HoldPoses:
     """Turn the object so that the holding contacts resist gravity (module docstring).
 
@@ -630,6 +631,10 @@ def optimize_hold_pose(
       robot, grasp_poses, arm: with a ``kinematics.Robot``, ``grasp_poses (n, 4, 4)`` (the holding
         gripper frames in the object frame) must be reachable by ``arm`` at the new pose, and the
         verification uses that arm's joint-torque limits there.
+      inactive_limit_rows: without a robot, the verification LP gets this many rows that never
+        bind (0 <= 1), so that it reuses the compilation of a check with that many joint-torque
+        rows (a planner's single-gripper check: twice the arm's joint count). Decisions do not
+        change.
 
     Returns:
       :class:`HoldPoses`; where ``found`` is False the caller falls back to a sampled search.
@@ -649,6 +654,8 @@ def optimize_hold_pose(
         raise ValueError("give both robot and grasp_poses (reachability check) or neither")
     if use_limits and contacts.limits is None:
         raise ValueError("use_limits needs contacts with limits")
+    if int(inactive_limit_rows) != inactive_limit_rows or inactive_limit_rows < 0:
+        raise ValueError(f"inactive_limit_rows must be an integer >= 0, got {inactive_limit_rows!r}")
     soft = contacts.torsion is not None
     R0 = T0[:, :3, :3]
     key = (int(edges), soft, float(s_max), float(obj.mass), bool(use_limits), float(goal), int(steps),
@@ -676,6 +683,9 @@ def optimize_hold_pose(
     reachable = np.ones(n, dtype=bool)
     if robot is not None:
         limits, reachable = _limits_at(robot, poses, np.asarray(grasp_poses, dtype=float), contacts, arm, edges, soft)
+    elif inactive_limit_rows:
+        rows = int(inactive_limit_rows)
+        limits = (np.zeros((n, rows, contacts.points.shape[1] * K)), np.ones((n, rows)))
     s_new = np.asarray(solver.certified_safety_factor(
         contacts.points - obj.com, contacts.normals, gravity_wrench(obj.mass, rot), mu=contacts.mu,
         fmax=contacts.fmax, edges=edges, torsion=contacts.torsion, s_max=s_max, limits=limits))

@@ -345,7 +345,11 @@ class TransitionPlanner:
             cs = ContactSet.create(g.points[hold][None], g.normals[hold][None], mu=self.gripper.mu,
                                    fmax=self.gripper.fmax,
                                    torsion=self.gripper.torsion() if self.contact_kw["soft"] else None)
-            hp = optimize_hold_pose(cs, self.obj, self.poses[p][None], edges=self.edges)
+            # the verification gets the inactive joint-torque rows of _friction_hold: one
+            # compilation fewer on a cold run
+            rows = 2 * len(self.reach.tau_max_left) if self.contact_kw["joint_limits"] else 0
+            hp = optimize_hold_pose(cs, self.obj, self.poses[p][None], edges=self.edges,
+                                    inactive_limit_rows=rows)
             self._optax_poses[key] = (np.asarray(hp.poses), float(hp.angle[0])) if bool(hp.found[0]) else None
         return self._optax_poses[key]
 

@@ -120,6 +120,10 @@ def test_hold_pose_is_verified_by_a_fresh_solve():
         np.testing.assert_allclose(r.poses[i, :3, :3] @ obj.com + r.poses[i, :3, 3], T0[:3, :3] @ obj.com + T0[:3, 3],
                                    atol=1e-12)
         assert r.angle[i] <= math.pi + 1e-9
+    # rows that never bind (a planner's way to share a compilation) change nothing
+    padded = optimize_hold_pose(cs, obj, T0, steps=40, learning_rate=0.08, inactive_limit_rows=14)
+    np.testing.assert_allclose(padded.margin, r.margin, rtol=MARGIN_TOL, atol=MARGIN_TOL)
+    np.testing.assert_array_equal(padded.found, r.found)
 
 
 def test_bad_input_raises(board_setup):
@@ -133,6 +137,8 @@ def test_bad_input_raises(board_setup):
     cs = ContactSet.create(grasps.points, grasps.normals, mu=gripper.mu, fmax=gripper.fmax)
     with pytest.raises(ValueError, match="start_poses"):
         optimize_hold_pose(cs, obj, np.eye(3))
+    with pytest.raises(ValueError, match="inactive_limit_rows"):
+        optimize_hold_pose(cs, obj, np.eye(4), inactive_limit_rows=-2)
 
 
 def test_refinement_and_hold_steps_compile_once(refined):
