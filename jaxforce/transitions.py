@@ -345,11 +345,9 @@ class TransitionPlanner:
             cs = ContactSet.create(g.points[hold][None], g.normals[hold][None], mu=self.gripper.mu,
                                    fmax=self.gripper.fmax,
                                    torsion=self.gripper.torsion() if self.contact_kw["soft"] else None)
-            # the verification gets the inactive joint-torque rows of _friction_hold: one
-            # compilation fewer on a cold run
-            rows = 2 * len(self.reach.tau_max_left) if self.contact_kw["joint_limits"] else 0
+            # the verification gets the inactive rows of _friction_hold: one compilation fewer
             hp = optimize_hold_pose(cs, self.obj, self.poses[p][None], edges=self.edges,
-                                    inactive_limit_rows=rows)
+                                    inactive_limit_rows=self._inactive_limit_rows())
             self._optax_poses[key] = (np.asarray(hp.poses), float(hp.angle[0])) if bool(hp.found[0]) else None
         return self._optax_poses[key]
 
@@ -410,17 +408,21 @@ class TransitionPlanner:
         return Reachability(object_poses=ring, tau_max_left=self.reach.tau_max_left,
                             tau_max_right=self.reach.tau_max_right, **fields)
 
+    def _inactive_limit_rows(self):
+        """How many rows that never bind (0 <= 1) the checks without arm limits get: as many as
+        the arm's joint-torque limits (two per joint), so that the solver reuses the compilation
+        of the real single-gripper check; 0 where the plan has no joint limits."""
+        return 2 * len(self.reach.tau_max_left) if self.contact_kw["joint_limits"] else 0
+
     def _friction_hold(self, grasp, rotations):
         """Gravity safety factors ``(n,)`` of one gripper at ``grasp`` without arm limits."""
         g = self.grasps
         n = len(rotations)
         limits = None
-        if self.contact_kw["joint_limits"]:
-            # Inactive rows (0 <= 1) of the same shape as the arm's torque limits: the solver
-            # reuses the compilation of the real single-gripper check.
-            dof = len(getattr(self.reach, "tau_max_left"))
+        rows = self._inactive_limit_rows()
+        if rows:
             K = generators_per_contact(self.edges, self.contact_kw["soft"])
-            limits = (np.zeros((n, 2 * dof, 2 * K)), np.ones((n, 2 * dof)))
+            limits = (np.zeros((n, rows, 2 * K)), np.ones((n, rows)))
         cs = ContactSet.create(np.broadcast_to(g.points[grasp], (n, 2, 3)), np.broadcast_to(g.normals[grasp], (n, 2, 3)),
                                mu=self.gripper.mu, fmax=self.gripper.fmax,
                                torsion=self.gripper.torsion() if self.contact_kw["soft"] else None, limits=limits)
