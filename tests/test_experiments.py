@@ -36,14 +36,18 @@ def _assert_pngs(paths):
         assert Path(p).read_bytes()[:8] == PNG_MAGIC, p
 
 
-def test_common_outputs_never_overwrite_results(tmp_path):
+def test_common_outputs_never_overwrite_results(tmp_path, monkeypatch):
     import argparse
+    import tempfile
 
     import common
 
+    # the --quick folder is a fresh temporary one; keep it under tmp_path so the test leaves none behind
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     args = common.add_common_arguments(argparse.ArgumentParser()).parse_args(["--quick"])
     out = common.outputs("x", args)
     assert common.RESULTS not in out.json.parents and common.FIGURES != out.figure_dir
+    assert tmp_path in out.json.parents
     args = common.add_common_arguments(argparse.ArgumentParser()).parse_args(["--out", str(tmp_path / "r.json")])
     assert common.outputs("x", args).figure("f") == tmp_path / "f.png"
     with pytest.raises(ValueError, match="non-finite"):
