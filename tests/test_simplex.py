@@ -221,8 +221,8 @@ def test_kernel_forms_match_highs_and_the_grouped_simplex(simplex_sets, form, wh
     s, status, residual, pivots = np.asarray(out[0]), np.asarray(out[1]), np.asarray(out[2]), np.asarray(out[-1])
     # One lane may end INACCURATE by round-off alone: a load just outside the cone (s* = 0) is
     # certified by duals ~1e6 in scaled units, and the dual check's own rounding then straddles
-    # the absolute 1e-9 (1.2e-9 on an AVX2 CPU, 1e-10 on others). The certified paths re-solve
-    # such a lane; a wrong pivot sequence would show far above 1e-8.
+    # the absolute 1e-9 (1.2e-9 on an AVX2 EPYC, below 1e-9 on the machines before it). The
+    # certified paths re-solve such a lane (experiments/solver_notes.md, thirty-first session).
     converged = status == Status.CONVERGED
     assert s.shape == (n,) and np.sum(~converged) <= 1 and np.all(residual < 1e-8)
     assert relative_error(s[converged], ref[:n][converged]).max() <= F64_REL_TOL
