@@ -225,7 +225,9 @@ def test_kernel_forms_match_highs_and_the_grouped_simplex(simplex_sets, form, wh
     # certified paths re-solve such a lane (experiments/solver_notes.md, thirty-first session).
     converged = status == Status.CONVERGED
     assert s.shape == (n,) and np.sum(~converged) <= 1 and np.all(residual < 1e-8)
-    assert relative_error(s[converged], ref[:n][converged]).max() <= F64_REL_TOL
+    dual = np.abs(np.asarray(out[4])).max(axis=-1)
+    assert np.all(dual[~converged] > 1e4 * np.median(dual))  # only such a lane, and still right:
+    assert relative_error(s, ref[:n]).max() <= F64_REL_TOL
     np.testing.assert_allclose(s[converged], np.asarray(sol.s)[:n][converged], rtol=1e-12, atol=1e-14)
     assert 1 <= pivots.mean() <= 25
     for field in out:
