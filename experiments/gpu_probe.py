@@ -1,6 +1,7 @@
 """A short GPU probe, for a device call of two or three minutes: LP/s of the simplex's block
-kernel, the XLA simplex and the structured IPM at one batch, each line printed as soon as it is
-measured, so a call stopped at its time limit still returns what it finished.
+kernel, the XLA simplex, the structured IPM and the simplex's lane kernel at one batch, each
+line printed as soon as it is measured, so a call stopped at its time limit still returns what
+it finished.
 
     python experiments/gpu_probe.py [--n 1048576] [--methods blocks-f32 ...] [--out probe.json]
 
@@ -29,8 +30,8 @@ import jax  # noqa: E402
 from jaxforce import solver  # noqa: E402
 
 
-def _blocks(dtype):
-    return lambda P, idx: bench.kernel_solve(P, idx, np.dtype(dtype), "blocks")[0]
+def _kernel(form, dtype):
+    return lambda P, idx: bench.kernel_solve(P, idx, np.dtype(dtype), form)[0]
 
 
 def _library(dtype=None, method=None):
@@ -49,12 +50,14 @@ def _mixed(P, idx):
 
 # In the order they run: the issue's target first.
 METHODS = {
-    "blocks-f32": _blocks("float32"),
-    "blocks-f64": _blocks("float64"),
+    "blocks-f32": _kernel("blocks", "float32"),
+    "blocks-f64": _kernel("blocks", "float64"),
     "simplex-f64": _library(method="simplex"),
     "mixed": _mixed,
     "structured-f64": _library(),
     "structured-f32": _library(np.float32),
+    "lanes-f32": _kernel("lanes", "float32"),
+    "lanes-f64": _kernel("lanes", "float64"),
 }
 
 

@@ -384,7 +384,10 @@ def solve_batched(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, ed
     the Pallas kernel that :data:`GPU_KERNEL` names (:func:`solve_blocks` or :func:`solve_lanes`),
     if any."""
     arrays = (points, normals, wrench, mu, fmax, torsion, H, h)
-    kernel = {"blocks": solve_blocks, "lanes": solve_lanes}.get(GPU_KERNEL)
+    kernels = {"blocks": solve_blocks, "lanes": solve_lanes, "xla": None, "": None}
+    if GPU_KERNEL not in kernels:
+        raise ValueError(f"JAXFORCE_GPU_SIMPLEX must be 'blocks', 'lanes' or 'xla'; got {GPU_KERNEL!r}")
+    kernel = kernels[GPU_KERNEL]
     if kernel and n_real is None and jax.default_backend() == "gpu" and all(solver._is_concrete(a) for a in arrays):
         if math.prod(_batch_shape(arrays)) >= LANE_BLOCK:
             return kernel(*arrays, s_max, edges=edges, soft=soft, n_iter=n_iter)[:7]
@@ -412,9 +415,11 @@ def solve_batched(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, ed
 BLOCK_ENTRIES = 4096
 BLOCK_WARPS = 4
 # Which kernel :func:`solve_batched` sends concrete GPU batches of ``method="simplex"`` to:
-# "blocks" (:func:`solve_blocks`), "lanes" (:func:`solve_lanes`) or "" (the grouped XLA loop).
-# ``JAXFORCE_GPU_SIMPLEX`` sets it; off until measured on a GPU (experiments/solver_notes.md).
-GPU_KERNEL = os.environ.get("JAXFORCE_GPU_SIMPLEX", "")
+# "blocks" (:func:`solve_blocks`), "lanes" (:func:`solve_lanes`) or "xla" (the grouped XLA loop;
+# "" too). ``JAXFORCE_GPU_SIMPLEX`` sets it. "blocks" by measurement: on an H200 at 1,048,576
+# LPs it ran 2.3e6 LP/s in float64 and 2.8e6 in float32 against the XLA loop's 2.1e6, and the
+# 1,000-grasp plan warm in 6.0 s against 7.1 s (experiments/solver_notes.md).
+GPU_KERNEL = os.environ.get("JAXFORCE_GPU_SIMPLEX", "blocks")
 
 
 def _padded_shape(L):

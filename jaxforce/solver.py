@@ -1049,13 +1049,11 @@ def _resolve_float64(idx, batch, points, normals, wrench, mu, fmax, edges, torsi
 METHODS = ("structured", "fused", "simplex")
 
 
-def _default_method(n_lps=None):
-    """``$JAXFORCE_SOLVER``, else the simplex wherever the solve runs on a CPU (5-6x faster there
-    than the interior-point method, experiments/solver_notes.md: the default backend, or a batch
-    of ``n_lps`` small enough for the host, see :func:`host_device_for`), else "structured" (the
-    simplex's one loop per batch is not yet measured on accelerators)."""
-    on_cpu = jax.default_backend() == "cpu" or (n_lps is not None and host_device_for(n_lps) is not None)
-    method = os.environ.get("JAXFORCE_SOLVER", "simplex" if on_cpu else "structured")
+def _default_method():
+    """``$JAXFORCE_SOLVER``, else the simplex: on a CPU 5-6x faster than the interior-point
+    method, and on a GPU (its block kernel, :data:`jaxforce.simplex.GPU_KERNEL`) 2.0-2.5x at
+    1,048,576 LPs on an H200 (experiments/solver_notes.md)."""
+    method = os.environ.get("JAXFORCE_SOLVER", "simplex")
     if method not in METHODS:
         raise ValueError(f"JAXFORCE_SOLVER must be one of {METHODS}; got {method!r}")
     return method
@@ -1067,11 +1065,7 @@ def _first_solve(points, normals, wrench, mu, fmax, edges, torsion, s_max, limit
     (H rows; the fused kernel has none) take the structured kernel, and a batch small enough for
     the host CPU (:func:`host_device_for`) the simplex."""
     if method is None:
-        try:
-            n_lps = math.prod(np.broadcast_shapes(np.shape(points)[:-2], np.shape(normals)[:-2], np.shape(wrench)[:-1]))
-        except ValueError:  # bad shapes: _prepare names the culprit below
-            n_lps = None
-        method = _default_method(n_lps)
+        method = _default_method()
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS} or None; got {method!r}")
     kernel = method
@@ -1100,8 +1094,7 @@ def certified_safety_factor(points, normals, wrench, *, mu, fmax, edges=8, torsi
     is solved in ``dtype``; those not CONVERGED (see :class:`Status`) are solved again in float64
     with three times the iterations, and any still not CONVERGED by HiGHS. The stability
     functions use this, so that no decision rests on an inaccurate solve. ``method`` picks the
-    first solve's kernel (:data:`METHODS`; default ``$JAXFORCE_SOLVER``, else ``"simplex"`` on a
-    CPU and ``"structured"`` on an accelerator).
+    first solve's kernel (:data:`METHODS`; default ``$JAXFORCE_SOLVER``, else ``"simplex"``).
     Returns float64 NumPy; with ``return_dual`` also ``y (..., 6)``, the first solve's multipliers
     of the equality rows, for :func:`dual_bound` (NaN for the LPs solved again). Any ``y`` gives
     a valid bound; this one is near-optimal.

@@ -271,12 +271,15 @@ def test_gpu_batches_take_the_named_kernel_only(monkeypatch, kernel):
         args, static, _, dtype = _prepared(P)
         solve = lambda a: simplex.solve_batched(*a, np.asarray(S_MAX, dtype), n_iter=50, **static)
         small = [a[:8] if a.shape[0] > 1 else a for a in args]
-        monkeypatch.setattr(simplex, "GPU_KERNEL", "")
+        monkeypatch.setattr(simplex, "GPU_KERNEL", "xla")
         off = solve(args)
         monkeypatch.setattr(simplex, "GPU_KERNEL", kernel)
         solve(small)
         assert calls == []  # below a block: the grouped loop
         on = solve(args)
+        monkeypatch.setattr(simplex, "GPU_KERNEL", "block")  # a misspelt $JAXFORCE_GPU_SIMPLEX
+        with pytest.raises(ValueError, match="JAXFORCE_GPU_SIMPLEX.*'block'"):
+            solve(args)
     assert calls == [50] and len(on) == len(off) == 7
     np.testing.assert_array_equal(np.asarray(on[0]), np.asarray(off[0]))
 
