@@ -4,7 +4,7 @@
 #   bash experiments/gpu_benchmarks.sh OUT_DIR [probe] [sweep] [plan] [stream]
 #                                                          (default: sweep plan stream)
 #
-#   probe   gpu_probe.py: LP/s of the block kernel, the XLA simplex and the structured IPM at
+#   probe   gpu_probe.py: LP/s of the block kernel, the XLA simplex, the structured IPM and the lane kernel at
 #           1,048,576 LPs, a line per method as it is measured, within $PROBE_LIMIT s (default
 #           150). For a call with little device time left, or to learn first whether Triton
 #           builds the kernel at all.
@@ -13,7 +13,7 @@
 #           (LPs per program, warps) settings. A --quick run of the kernel first: if Triton
 #           cannot compile it here, or takes over 150 s to, the table is made without it.
 #   plan    profile_plan.py 1000 (the circular cut, 1,000 grasps per arm; cold, then warm, in one
-#           process) with the simplex's block kernel first, then with the defaults.
+#           process) with the defaults (the simplex's block kernel), then with the structured IPM.
 #   stream  bench_streaming.py: $N LPs (default 1e9) in chunks of $CHUNK (default 4,194,304),
 #           drawn on the device, with $JAXFORCE_SOLVER's first solve; it stops after the chunk
 #           that ends past $LIMIT s (default 420) and reports what was done.
@@ -40,10 +40,10 @@ for stage in $stages; do
       timeout 300 "$python" "$here/bench_solver.py" --no-fused --batch 1048576 $kernels \
         --out "$out/bench_solver.json" 2>&1 | tee "$out/sweep.log" ;;
     plan)
-      JAXFORCE_SOLVER=simplex JAXFORCE_GPU_SIMPLEX=blocks timeout 270 "$python" "$here/profile_plan.py" 1000 \
-        "$out/profile_plan_blocks.json" --cache "${TMPDIR:-/tmp}/jaxforce-gpu-cache-blocks" 2>&1 | tail -60 | tee "$out/plan_blocks.log"
-      timeout 230 "$python" "$here/profile_plan.py" 1000 "$out/profile_plan_default.json" --cache "${TMPDIR:-/tmp}/jaxforce-gpu-cache-default" \
-        2>&1 | tail -60 | tee "$out/plan_default.log" ;;
+      timeout 270 "$python" "$here/profile_plan.py" 1000 "$out/profile_plan_blocks.json" \
+        --cache "${TMPDIR:-/tmp}/jaxforce-gpu-cache-blocks" 2>&1 | tail -60 | tee "$out/plan_blocks.log"
+      JAXFORCE_SOLVER=structured timeout 230 "$python" "$here/profile_plan.py" 1000 "$out/profile_plan_structured.json" \
+        --cache "${TMPDIR:-/tmp}/jaxforce-gpu-cache-structured" 2>&1 | tail -60 | tee "$out/plan_structured.log" ;;
     stream)
       "$python" "$here/bench_streaming.py" --n "${N:-1000000000}" --chunk "${CHUNK:-4194304}" \
         --max-seconds "${LIMIT:-420}" --draw device --no-progress --out "$out/bench_streaming.json" 2>&1 | tee "$out/stream.log" ;;

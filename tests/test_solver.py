@@ -502,6 +502,31 @@ def test_bad_input_raises_value_error_naming_it(change, culprit):
         safety_factor(kw.pop("points"), kw.pop("normals"), kw.pop("wrench"), **kw)
 
 
+@pytest.mark.parametrize("on_device", [False, True])
+def test_input_checks_name_the_first_bad_entry_for_host_and_device_arrays(monkeypatch, on_device):
+    """NaN/inf and unit-normal checks run on the device for large accelerator arrays (here forced
+    for every jax.Array) and in NumPy by squared norms otherwise; both name the same first
+    culprit, and the unit test keeps its bound: a normal 0.9 tolerances off 1 passes, 1.1 fails."""
+    put = jax.numpy.asarray if on_device else np.asarray
+    monkeypatch.setattr(solver, "_check_on_device", lambda x: isinstance(x, jax.Array))
+    normals = np.tile(GOOD["normals"], (5, 1, 1))
+    points = np.tile(GOOD["points"], (5, 1, 1))
+    wrench = np.tile(GOOD["wrench"], (5, 1))
+    kw = dict(mu=0.5, fmax=20.0)
+    with jax.enable_x64(True):
+        near = normals.copy()
+        near[3, 1] *= 1 + 0.9 * solver._UNIT_TOL
+        assert np.all(np.isfinite(safety_factor(put(points), put(near), put(wrench), **kw)))
+        near[3, 1] = normals[3, 1] * (1 + 1.1 * solver._UNIT_TOL)
+        with pytest.raises(ValueError, match=r"normals\(3, 1\) has norm"):
+            safety_factor(put(points), put(near), put(wrench), **kw)
+        bad = points.copy()
+        bad[2, 0, 1] = np.nan
+        bad[4, 1, 2] = np.inf
+        with pytest.raises(ValueError, match=r"points contains NaN or inf \(first at index \(2, 0, 1\)\)"):
+            safety_factor(put(bad), put(normals), put(wrench), **kw)
+
+
 
 
 # ------------------------------------------------------------------------------------------------
