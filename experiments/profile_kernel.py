@@ -48,7 +48,7 @@ def profile(P, n, dtype, block, num_warps, repeats, interpret):
         def prepare():
             prepared, static, _, dt = solver._prepare(*args, kw["mu"], kw["fmax"], bench.EDGES, kw["torsion"],
                                                       bench.S_MAX, None, dtype)
-            flat, _ = simplex._flat_lps([jnp.asarray(a) for a in prepared])  # H, h broadcast per LP
+            flat, _ = simplex._flat_lps(prepared)  # H, h broadcast per LP, as solve_blocks does
             return flat, static, dt
 
         t_prepare = _best_seconds(lambda: prepare()[0], repeats)
