@@ -527,8 +527,6 @@ def test_input_checks_name_the_first_bad_entry_for_host_and_device_arrays(monkey
             safety_factor(put(bad), put(normals), put(wrench), **kw)
 
 
-
-
 # ------------------------------------------------------------------------------------------------
 # Mixed precision and gradients
 # ------------------------------------------------------------------------------------------------
