@@ -219,6 +219,13 @@ def jax_inputs(P, idx=slice(None)):
         mu=P["mu"][idx], fmax=P["fmax"][idx], torsion=P["torsion"][idx], edges=EDGES, s_max=S_MAX)
 
 
+def on_device(P):
+    """``P``'s arrays copied to the default device in float64, so that a timing excludes the copy
+    from the host (a pipeline that builds its LPs on the device never pays it)."""
+    with jax.enable_x64(True):
+        return {k: jax.block_until_ready(jax.device_put(v)) for k, v in P.items()}
+
+
 def time_best(fn, repeats, warm_up=True):
     if warm_up:
         fn()  # compile / warm up
@@ -336,7 +343,7 @@ def main(argv=None):
                     help="the simplex's Pallas kernels to time (default: both on a GPU, none elsewhere)")
     ap.add_argument("--block-sizes", nargs="*", default=None, metavar="B:WARPS",
                     help="(LPs per program, warps) settings of the block kernel to time "
-                         "(default: its own, simplex.BLOCK_ENTRIES and BLOCK_WARPS)")
+                         "(default: its own, simplex.BLOCK_ENTRIES and simplex._block_warps)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "bench_solver.json"))
     args = ap.parse_args(argv)
     for bw in args.block_sizes or ():
@@ -383,7 +390,7 @@ def main(argv=None):
             a_b, kw_b = jax_inputs(P, slice(0, b))
             t = time_best(lambda: np.asarray(solver.safety_factor_mixed(*a_b, **kw_b)), repeats)
             # the float32 solve takes the default method: the simplex on a CPU
-            rows.append(dict(method=f"jaxforce mixed ({solver._default_method(b)} f32 + f64 re-check)", batch=b, lps=b / t,
+            rows.append(dict(method=f"jaxforce mixed ({solver._default_method()} f32 + f64 re-check)", batch=b, lps=b / t,
                              err=float(np.max(np.abs(mixed[0] - ref) / np.maximum(ref, 1e-3)))))
     fused_info = {}
     if not args.no_fused:
@@ -491,8 +498,8 @@ def main(argv=None):
         print("simplex kernels (error over CONVERGED LPs):", kernel_info)
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
     with open(args.out, "w") as f:
-        json.dump(dict(device=device, jax=jax.__version__, seed=args.seed, n_highs=n_highs, reference=reference,
-                       n_iterations=solver.N_ITERATIONS, rows=rows, flops_per_lp=flops,
+        json.dump(dict(device=device, jax=jax.__version__, quick=args.quick, seed=args.seed, n_highs=n_highs,
+                       reference=reference, n_iterations=solver.N_ITERATIONS, rows=rows, flops_per_lp=flops,
                        decisions=decision_mismatch, fused=fused_info, kernels=kernel_info, floor_lps=FLOOR_LPS), f,
                   indent=2)
     print(f"wrote {args.out}")

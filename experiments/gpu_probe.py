@@ -1,7 +1,7 @@
 """A short GPU probe, for a device call of two or three minutes: LP/s of the simplex's block
-kernel, the XLA simplex, the structured IPM and the simplex's lane kernel at one batch, each
-line printed as soon as it is measured, so a call stopped at its time limit still returns what
-it finished.
+kernel (its LPs in host memory or already on the device), the XLA simplex, the structured IPM
+and the simplex's lane kernel at one batch, each line printed as soon as it is measured, so a
+call stopped at its time limit still returns what it finished.
 
     python experiments/gpu_probe.py [--n 1048576] [--methods blocks-f32 ...] [--out probe.json]
 
@@ -48,9 +48,12 @@ def _mixed(P, idx):
     return np.asarray(solver.safety_factor_mixed(*args, **kw))
 
 
-# In the order they run: the issue's target first.
+# In the order they run: the issue's target first. A "-device" method is timed on LPs already
+# on the device (bench_solver.on_device), the others on LPs in host memory, copied in each call.
 METHODS = {
+    "blocks-f32-device": _kernel("blocks", "float32"),
     "blocks-f32": _kernel("blocks", "float32"),
+    "blocks-f64-device": _kernel("blocks", "float64"),
     "blocks-f64": _kernel("blocks", "float64"),
     "simplex-f64": _library(method="simplex"),
     "mixed": _mixed,
@@ -72,6 +75,7 @@ def main(argv=None):
     if args.n < 1 or args.check < 1:
         ap.error("--n and --check must be positive")
     P = bench.random_lps(np.random.default_rng(0), max(args.n, args.check))
+    P_device = bench.on_device(P) if any(m.endswith("-device") for m in args.methods) else None
     device = jax.devices()[0]
     result = dict(device=f"{device.platform}:{device.device_kind}", jax=jax.__version__, n=args.n, rows=[])
     print(result["device"], "jax", jax.__version__, flush=True)
@@ -79,19 +83,20 @@ def main(argv=None):
     s64 = _library()(P, check)
     for name in args.methods:
         solve = METHODS[name]
+        lps = P_device if name.endswith("-device") else P
         try:
             t0 = time.perf_counter()
-            s = solve(P, check)  # compiles too (structured-f64: already compiled for the reference)
+            s = solve(lps, check)  # compiles too (structured-f64: already compiled for the reference)
             first = time.perf_counter() - t0
-            seconds = bench.time_best(lambda: solve(P, slice(0, args.n)), args.repeats)
+            seconds = bench.time_best(lambda: solve(lps, slice(0, args.n)), args.repeats)
         except Exception as e:  # recorded, and the probe goes on with the next method
             row = dict(method=name, error=f"{type(e).__name__}: {str(e)[:500]}")
-            print(f"{name:15s} failed: {row['error'][:300]}", flush=True)
+            print(f"{name:18s} failed: {row['error'][:300]}", flush=True)
         else:
             row = dict(method=name, lps=args.n / seconds, first_call_s=first,
                        decision_mismatches=int(np.sum((s >= 1) != (s64 >= 1))), checked=args.check,
                        stable=int(np.sum(s >= 1)))
-            print(f"{name:15s} {row['lps']:11.4g} LP/s at {args.n}; first call {first:.1f} s; "
+            print(f"{name:18s} {row['lps']:11.4g} LP/s at {args.n}; first call {first:.1f} s; "
                   f"{row['decision_mismatches']} of {args.check} decisions differ from float64", flush=True)
         result["rows"].append(row)
         if args.out:  # after every method: a run killed later keeps what it measured

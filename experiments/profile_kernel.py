@@ -1,9 +1,11 @@
 """Where the simplex's block kernel spends its time: each stage of ``simplex.solve_blocks`` timed
 on its own over one piece of LPs, already on the device, with ``block_until_ready``.
 
-    python experiments/profile_kernel.py [--piece 131072] [--settings 4:4 1:1 ...] [--out F.json]
+    python experiments/profile_kernel.py [--piece 131072] [--settings 1:1 4:4 ...] [--inputs host device]
+        [--out F.json]
 
-Stages: the host-side preparation (``solver._prepare`` and the copy to the device), the XLA
+Stages: the preparation (``solver._prepare``: the input checks, and the copy to the device
+where ``--inputs host``; with ``--inputs device`` the LPs are on the device already), the XLA
 start (``_block_start``: the starting tableaus, padded), the Pallas pivot loop
 (``_pallas_blocks``) and the XLA certificate (``_block_certificate``). For the pivot loop it
 prints the bytes each LP's padded tableau moves (read once, written once) and the HBM bandwidth
@@ -15,6 +17,7 @@ Pallas's interpreter, which only checks that the script works.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import sys
@@ -42,7 +45,9 @@ def _best_seconds(fn, repeats):
     return best
 
 
-def profile(P, n, dtype, block, num_warps, repeats, interpret):
+def profile(P, n, dtype, block, num_warps, repeats, interpret, inputs):
+    """One row: the stages' best seconds over ``repeats`` of the ``n`` LPs ``P`` (on the host for
+    ``inputs`` "host", on the device for "device")."""
     args, kw = bench.jax_inputs(P, slice(0, n))
     with jax.enable_x64(True):
         def prepare():
@@ -77,7 +82,7 @@ def profile(P, n, dtype, block, num_warps, repeats, interpret):
     stages = dict(prepare=t_prepare, start=t_start, pivots=t_pivots, certificate=t_cert)
     total = sum(stages.values())
     return dict(
-        dtype=np.dtype(dtype).name, block=block, num_warps=num_warps, n=n, padded_shape=[RP, CP],
+        dtype=np.dtype(dtype).name, block=block, num_warps=num_warps, inputs=inputs, n=n, padded_shape=[RP, CP],
         seconds=stages, share={k: v / total for k, v in stages.items()}, lps_all_stages=n / total,
         lps_pivot_loop=n / t_pivots, pivots_mean=float(counts.mean()), pivots_block_slowest_mean=float(slowest.mean()),
         pivot_loop_gb_per_s=n * tableau_bytes / t_pivots / 1e9,
@@ -88,37 +93,41 @@ def profile(P, n, dtype, block, num_warps, repeats, interpret):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--piece", type=int, default=simplex.LANE_PIECE, help="LPs timed in one call of each stage")
-    ap.add_argument("--settings", nargs="*", default=["4:4", "1:1", "2:2", "4:1", "4:8", "8:8"],
-                    help="kernel settings B:W (LPs per program : warps per program)")
+    ap.add_argument("--settings", nargs="*", default=["1:1", "4:4", "2:2", "4:1", "4:8", "8:8"],
+                    help="kernel settings B:W (LPs per program : warps per program; 1:1 is the default's)")
     ap.add_argument("--dtypes", nargs="*", default=["float32", "float64"])
+    ap.add_argument("--inputs", nargs="*", default=["device", "host"], choices=["device", "host"],
+                    help="where the LPs start: on the device, or in host memory (copied in the preparation)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)
     interpret = jax.default_backend() != "gpu"
-    P = bench.random_lps(np.random.default_rng(0), args.piece)
+    host = bench.random_lps(np.random.default_rng(0), args.piece)
+    lps = dict(host=host, device=bench.on_device(host) if "device" in args.inputs else None)
     device = jax.devices()[0]
     result = dict(device=f"{device.platform}:{device.device_kind}", jax=jax.__version__, rows=[])
     print(result["device"], "jax", jax.__version__, "(Pallas interpreter)" if interpret else "", flush=True)
-    for dtype in args.dtypes:
-        for setting in args.settings:
-            block, warps = (int(v) for v in setting.split(":"))
-            try:
-                row = profile(P, args.piece, np.dtype(dtype), block, warps, args.repeats, interpret)
-            except Exception as e:  # a setting Triton cannot build is recorded; the next one runs
-                row = dict(dtype=dtype, block=block, num_warps=warps, error=f"{type(e).__name__}: {str(e)[:400]}")
-                print(f"{dtype} B={block} w={warps}: failed: {row['error'][:200]}", flush=True)
-            else:
-                sec = row["seconds"]
-                print(f"{dtype} B={block} w={warps}: {row['lps_all_stages']:.3g} LP/s all stages, "
-                      f"pivot loop {row['lps_pivot_loop']:.3g} LP/s "
-                      f"({row['pivot_loop_gb_per_s']:.0f} GB/s, {row['pivot_loop_gops_per_s']:.0f} Gop/s); "
-                      "ms: " + ", ".join(f"{k} {1e3 * v:.1f}" for k, v in sec.items())
-                      + f"; pivots {row['pivots_mean']:.1f} (block's slowest {row['pivots_block_slowest_mean']:.1f})",
-                      flush=True)
-            result["rows"].append(row)
-            if args.out:
-                args.out.parent.mkdir(parents=True, exist_ok=True)
-                args.out.write_text(json.dumps(result, indent=2))
+    for inputs, dtype, setting in itertools.product(args.inputs, args.dtypes, args.settings):
+        block, warps = (int(v) for v in setting.split(":"))
+        label = f"{dtype} B={block} w={warps} inputs on {inputs}"
+        try:
+            row = profile(lps[inputs], args.piece, np.dtype(dtype), block, warps, args.repeats, interpret, inputs)
+        except Exception as e:  # a setting Triton cannot build is recorded; the next one runs
+            row = dict(dtype=dtype, block=block, num_warps=warps, inputs=inputs,
+                       error=f"{type(e).__name__}: {str(e)[:400]}")
+            print(f"{label}: failed: {row['error'][:200]}", flush=True)
+        else:
+            sec = row["seconds"]
+            print(f"{label}: {row['lps_all_stages']:.3g} LP/s all stages, "
+                  f"pivot loop {row['lps_pivot_loop']:.3g} LP/s "
+                  f"({row['pivot_loop_gb_per_s']:.0f} GB/s, {row['pivot_loop_gops_per_s']:.0f} Gop/s); "
+                  "ms: " + ", ".join(f"{k} {1e3 * v:.1f}" for k, v in sec.items())
+                  + f"; pivots {row['pivots_mean']:.1f} (block's slowest {row['pivots_block_slowest_mean']:.1f})",
+                  flush=True)
+        result["rows"].append(row)
+        if args.out:
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            args.out.write_text(json.dumps(result, indent=2))
     return result
 
 

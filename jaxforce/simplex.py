@@ -404,16 +404,22 @@ def solve_batched(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, ed
 # 636-entry tableau (far beyond its registers) and the program waits for the slowest of 128 LPs.
 # Here a program holds a block of a few LPs as one (B, RP, CP) array, the tableaus padded to
 # powers of two (16 x 64 for two soft grippers). Triton spreads each tableau over the program's
-# threads (32 entries a thread for B = 4 at 4 warps), so it stays in registers, and the entering
-# column, the leaving row and the objective row are masked sums along an axis (warp shuffles),
-# the argmins two plain reductions. The traced kernel is ~30x smaller than the lane form's. The
+# threads (32 entries a thread: one 16 x 64 tableau on one warp), so it stays in registers, and
+# the entering column, the leaving row and the objective row are masked sums along an axis (warp
+# shuffles), the argmins two plain reductions. The traced kernel is ~30x smaller than the lane form's. The
 # padding rows and columns are zero and can neither leave nor enter. Same pivot rule and update
 # as :func:`_pivot`, but for ties of the argmins (the exact first minimum here).
 
-# Tableau entries per program (4 LPs of two soft grippers, 16 x 64 padded; one LP with
-# joint-torque rows, 64 x 128, gets a program to itself) and Triton's warps per program.
-BLOCK_ENTRIES = 4096
-BLOCK_WARPS = 4
+# Tableau entries per program, and per warp of a program. One LP of two soft grippers (16 x 64
+# padded) gets a program and one warp to itself: on an H200 (float32, 131,072 LPs,
+# experiments/profile_kernel.py) its pivot loop ran 6.6e7 LP/s, against 3.1e7 for four LPs
+# at one warp, 4.3e7 for two at two and 2.3e7 for four at four (the old default); float64 ranked
+# the same (9.0e6 against 5.4e6 for the old). Fewer LPs a program mean fewer pivots waited for
+# (a program stops with its block's slowest LP: 11.3 on average for one, 15.3 the slowest of
+# four). One LP with joint-torque rows (64 x 128, unmeasured) keeps its four warps.
+BLOCK_ENTRIES = 1024
+BLOCK_ENTRIES_PER_WARP = 1024
+MAX_BLOCK_WARPS = 4
 # Which kernel :func:`solve_batched` sends concrete GPU batches of ``method="simplex"`` to:
 # "blocks" (:func:`solve_blocks`), "lanes" (:func:`solve_lanes`) or "xla" (the grouped XLA loop;
 # "" too). ``JAXFORCE_GPU_SIMPLEX`` sets it. "blocks" by measurement: on an H200 at 1,048,576
@@ -425,6 +431,15 @@ GPU_KERNEL = os.environ.get("JAXFORCE_GPU_SIMPLEX", "blocks")
 def _padded_shape(L):
     """The tableau's ``(rows + 1, n_cols + 1)`` rounded up to powers of two (Triton's blocks)."""
     return 1 << L.rows.bit_length(), 1 << L.n_cols.bit_length()
+
+
+def _block_warps(entries):
+    """Triton's warps for a program of ``entries`` padded tableau entries: one per
+    :data:`BLOCK_ENTRIES_PER_WARP`, from 1 to :data:`MAX_BLOCK_WARPS` (a power of two)."""
+    warps = 1
+    while warps < MAX_BLOCK_WARPS and warps * BLOCK_ENTRIES_PER_WARP < entries:
+        warps *= 2
+    return warps
 
 
 def _block_first_min(values, axis):
@@ -587,19 +602,23 @@ def _in_pieces(flat, lead, piece, block, solve_piece):
         raise ValueError(f"block ({block}) must divide piece ({piece})")
     parts = []
     for first in range(0, n_lps, piece):
-        idx = np.minimum(np.arange(first, first + piece), n_lps - 1)
-        parts.append(solve_piece([a[idx] for a in flat]))
+        if first + piece <= n_lps:  # a slice: no index array sent to the device
+            parts.append(solve_piece([a[first:first + piece] for a in flat]))
+        else:
+            idx = np.minimum(np.arange(first, first + piece), n_lps - 1)
+            parts.append(solve_piece([a[idx] for a in flat]))
     out = [jnp.concatenate(p)[:n_lps] for p in zip(*parts)]
     return tuple(o.reshape(lead + o.shape[1:]) for o in out)
 
 
 def solve_blocks(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, n_iter, backend=None,
-                 block=None, num_warps=BLOCK_WARPS, piece=None):
+                 block=None, num_warps=None, piece=None):
     """:func:`solve_batched`'s contract (``n_iter`` is the pivot budget), plus the pivots per LP
     last, with the pivot loop in block form. ``backend``: "pallas" (the Triton kernel; GPUs, the
     default there) or "interpret" (the same kernel in Pallas's interpreter: tests on a CPU).
     ``block``: LPs per program (default: as many padded tableaus as :data:`BLOCK_ENTRIES` hold,
-    at least one; a power of two). The flattened batch runs in padded pieces of ``piece`` LPs, a
+    at least one; a power of two); ``num_warps``: Triton's warps per program (default
+    :func:`_block_warps` of the program's entries). The flattened batch runs in padded pieces of ``piece`` LPs, a
     multiple of ``block`` (default for the kernel: the batch rounded up to a power of two, at
     most :data:`LANE_PIECE`; for "interpret": the batch rounded up to a whole block)."""
     backend = _kernel_backend(backend, "interpret")
@@ -608,6 +627,8 @@ def solve_blocks(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edg
     L, tols = _layout_and_tolerances(points, H, edges, soft)
     if block is None:
         block = max(1, BLOCK_ENTRIES // math.prod(_padded_shape(L)))
+    if num_warps is None:
+        num_warps = _block_warps(block * math.prod(_padded_shape(L)))
     if piece is None and backend == "pallas":
         # a power of two up to LANE_PIECE: few shapes, so few compilations, and little padding
         piece = min(LANE_PIECE, 1 << (max(n_lps, block) - 1).bit_length())
@@ -631,7 +652,9 @@ def solve_blocks(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edg
 # keeps a block of LPs' tableaus on chip for all its pivots and stops with its block's slowest
 # LP. Gathers become select chains (the entering column, the leaving row), argmins running
 # strict minima. The set-up and the certificate stay XLA (:func:`_start`, :func:`_certificate`,
-# vmapped), so every result is certified exactly as above.
+# vmapped), so every result is certified exactly as above. Its cost is the compilation: on an
+# H200 (jax 0.11.2) Triton had not built the float32 kernel for the bench LP after 380 s, so it
+# was never timed there, and it is not a default.
 
 # LPs per Pallas program (one per thread at 4 warps) and Triton's warps per program.
 LANE_BLOCK = 128

@@ -734,6 +734,11 @@ def _all_finite_on_device(x):
 
 
 @jax.jit
+def _min_on_device(x):
+    return jnp.min(x)
+
+
+@jax.jit
 def _squared_norm_range_on_device(v):
     squared = jnp.sum(v * v, axis=-1)
     return jnp.min(squared), jnp.max(squared)
@@ -782,12 +787,12 @@ def _per_contact(name, value, C, *, positive=True):
     if arr.shape[-1] not in (1, C):
         raise ValueError(f"{name} must be a scalar or (..., C={C}); got shape {arr.shape}")
     _check_finite(name, arr)
-    if _is_concrete(arr):
-        a = np.asarray(arr)
-        if positive and np.any(a <= 0):
-            raise ValueError(f"{name} must be > 0; got min {a.min():.6g}")
-        if not positive and np.any(a < 0):
-            raise ValueError(f"{name} must be >= 0; got min {a.min():.6g}")
+    if _is_concrete(arr) and np.size(arr):
+        smallest = float(_min_on_device(arr)) if _check_on_device(arr) else float(np.min(arr))
+        if positive and smallest <= 0:
+            raise ValueError(f"{name} must be > 0; got min {smallest:.6g}")
+        if not positive and smallest < 0:
+            raise ValueError(f"{name} must be >= 0; got min {smallest:.6g}")
     return arr
 
 

@@ -221,6 +221,39 @@ def test_bench_iterations_quick(tmp_path):
     assert shares == sorted(shares)
 
 
+def test_bench_solver_quick_runs_every_row_and_agrees_with_highs(tmp_path):
+    """The benchmark's own main (its mixed row once broke on a changed private signature)."""
+    import bench_solver as script
+
+    out = tmp_path / "bench.json"
+    script.main(["--quick", "--no-fused", "--batch", "256", "--out", str(out)])
+    data = _load(out)
+    methods = [r["method"] for r in data["rows"]]
+    assert methods[:2] == ["linprog(highs), one at a time", "highspy, one reused model"]
+    assert any(m.startswith("jaxforce mixed") for m in methods) and methods[-1].startswith("naive vmapped IPM")
+    assert all(r["lps"] > 0 for r in data["rows"])
+    decisions = data["decisions"]
+    assert decisions["float64_vs_highs"] == decisions["simplex_vs_highs"] == decisions["mixed"] == 0
+
+
+def test_profile_kernel_times_every_stage_from_host_and_device_inputs(tmp_path):
+    import profile_kernel as script
+
+    out = tmp_path / "profile.json"
+    result = script.main(["--piece", "64", "--settings", "1:1", "2:1", "--dtypes", "float32", "--repeats", "1",
+                          "--out", str(out)])
+    assert json.loads(out.read_text()) == result
+    rows = {(r["inputs"], r["block"]): r for r in result["rows"]}
+    assert set(rows) == {(i, b) for i in ("device", "host") for b in (1, 2)}
+    for row in rows.values():
+        assert set(row["seconds"]) == {"prepare", "start", "pivots", "certificate"}
+        assert all(t > 0 for t in row["seconds"].values()) and abs(sum(row["share"].values()) - 1) < 1e-9
+        assert row["padded_shape"] == [16, 64] and 1 <= row["pivots_mean"] <= row["pivots_block_slowest_mean"]
+    # the same LPs pivot alike wherever they start; two a program wait for the slower of each pair
+    assert rows["device", 1]["pivots_mean"] == rows["host", 1]["pivots_mean"] == rows["host", 2]["pivots_mean"]
+    assert rows["host", 1]["pivots_block_slowest_mean"] < rows["host", 2]["pivots_block_slowest_mean"]
+
+
 def test_gpu_probe_checks_decisions_and_survives_a_failing_method(tmp_path, monkeypatch):
     import gpu_probe as script
 
@@ -230,11 +263,11 @@ def test_gpu_probe_checks_decisions_and_survives_a_failing_method(tmp_path, monk
     monkeypatch.setitem(script.METHODS, "blocks-f64", no_triton)
     out = tmp_path / "probe" / "probe.json"
     result = script.main(["--n", "96", "--check", "64", "--repeats", "1", "--out", str(out),
-                          "--methods", "blocks-f64", "blocks-f32", "simplex-f64"])
+                          "--methods", "blocks-f64", "blocks-f32", "blocks-f32-device", "simplex-f64"])
     assert json.loads(out.read_text()) == result and result["n"] == 96
     failed, *measured = result["rows"]
     assert failed == {"method": "blocks-f64", "error": "RuntimeError: Triton cannot build this"}
-    assert [r["method"] for r in measured] == ["blocks-f32", "simplex-f64"]
+    assert [r["method"] for r in measured] == ["blocks-f32", "blocks-f32-device", "simplex-f64"]
     for row in measured:
         assert row["decision_mismatches"] == 0 and row["checked"] == 64 and row["lps"] > 0
         assert 0 < row["stable"] < 64  # both decisions occur: the check can fail

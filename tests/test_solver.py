@@ -504,8 +504,8 @@ def test_bad_input_raises_value_error_naming_it(change, culprit):
 
 @pytest.mark.parametrize("on_device", [False, True])
 def test_input_checks_name_the_first_bad_entry_for_host_and_device_arrays(monkeypatch, on_device):
-    """NaN/inf and unit-normal checks run on the device for large accelerator arrays (here forced
-    for every jax.Array) and in NumPy by squared norms otherwise; both name the same first
+    """NaN/inf, unit-normal and sign checks run on the device for large accelerator arrays (here
+    forced for every jax.Array) and in NumPy otherwise (norms squared); both name the same
     culprit, and the unit test keeps its bound: a normal 0.9 tolerances off 1 passes, 1.1 fails."""
     put = jax.numpy.asarray if on_device else np.asarray
     monkeypatch.setattr(solver, "_check_on_device", lambda x: isinstance(x, jax.Array))
@@ -525,6 +525,14 @@ def test_input_checks_name_the_first_bad_entry_for_host_and_device_arrays(monkey
         bad[4, 1, 2] = np.inf
         with pytest.raises(ValueError, match=r"points contains NaN or inf \(first at index \(2, 0, 1\)\)"):
             safety_factor(put(bad), put(normals), put(wrench), **kw)
+        mu = np.full(points.shape[:2], 0.5)
+        mu[1, 0] = -0.25
+        with pytest.raises(ValueError, match=r"mu must be > 0; got min -0.25"):
+            safety_factor(put(points), put(normals), put(wrench), mu=put(mu), fmax=20.0)
+        torsion = np.full(points.shape[:2], 0.01)
+        torsion[4, 1] = -0.125
+        with pytest.raises(ValueError, match=r"torsion must be >= 0; got min -0.125"):
+            safety_factor(put(points), put(normals), put(wrench), **kw, torsion=put(torsion))
 
 
 # ------------------------------------------------------------------------------------------------
