@@ -10,8 +10,9 @@
 #           builds the kernel at all.
 #   sweep   bench_solver.py at 1,048,576 LPs: the naive vmapped IPM, the structured IPM (float64,
 #           float32, mixed), the XLA simplex and the simplex's block kernel (Pallas) at two
-#           (LPs per program, warps) settings. A --quick run of the kernel first: if Triton
-#           cannot compile it here, or takes over 150 s to, the table is made without it.
+#           (LPs per program, warps) settings, the default 1:1 and the old 4:4. A --quick run of
+#           the kernel first: if Triton cannot compile it here, or takes over 150 s to, the table
+#           is made without it.
 #   plan    profile_plan.py 1000 (the circular cut, 1,000 grasps per arm; cold, then warm, in one
 #           process) with the defaults (the simplex's block kernel), then with the structured IPM.
 #   stream  bench_streaming.py: $N LPs (default 1e9) in chunks of $CHUNK (default 4,194,304),
@@ -34,7 +35,7 @@ for stage in $stages; do
     probe)
       timeout "${PROBE_LIMIT:-150}" "$python" "$here/gpu_probe.py" --out "$out/gpu_probe.json" 2>&1 | tee "$out/probe.log" ;;
     sweep)
-      kernels="--kernels blocks --block-sizes 4:4 8:4"
+      kernels="--kernels blocks --block-sizes 1:1 4:4"
       timeout 150 "$python" "$here/bench_solver.py" --quick --no-fused --kernels blocks --out "$out/smoke.json" \
         >"$out/smoke.log" 2>&1 || { kernels="--kernels"; echo "block kernel failed (see smoke.log): timed without it"; }
       timeout 300 "$python" "$here/bench_solver.py" --no-fused --batch 1048576 $kernels \
