@@ -389,9 +389,9 @@ def main(argv=None):
         if mixed is not None:
             a_b, kw_b = jax_inputs(P, slice(0, b))
             t = time_best(lambda: np.asarray(solver.safety_factor_mixed(*a_b, **kw_b)), repeats)
-            # the float32 solve takes the default method: the simplex on a CPU
-            rows.append(dict(method=f"jaxforce mixed ({solver._default_method()} f32 + f64 re-check)", batch=b, lps=b / t,
-                             err=float(np.max(np.abs(mixed[0] - ref) / np.maximum(ref, 1e-3)))))
+            # the float32 solve takes the default method (the simplex unless $JAXFORCE_SOLVER says otherwise)
+            rows.append(dict(method=f"jaxforce mixed ({solver._default_method()} f32 + f64 re-check)", batch=b,
+                             lps=b / t, err=float(np.max(np.abs(mixed[0] - ref) / np.maximum(ref, 1e-3)))))
     fused_info = {}
     if not args.no_fused:
         for name in args.fused_dtypes:

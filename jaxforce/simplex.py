@@ -406,9 +406,9 @@ def solve_batched(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, ed
 # powers of two (16 x 64 for two soft grippers). Triton spreads each tableau over the program's
 # threads (32 entries a thread: one 16 x 64 tableau on one warp), so it stays in registers, and
 # the entering column, the leaving row and the objective row are masked sums along an axis (warp
-# shuffles), the argmins two plain reductions. The traced kernel is ~30x smaller than the lane form's. The
-# padding rows and columns are zero and can neither leave nor enter. Same pivot rule and update
-# as :func:`_pivot`, but for ties of the argmins (the exact first minimum here).
+# shuffles), the argmins two plain reductions. The traced kernel is ~30x smaller than the lane
+# form's. The padding rows and columns are zero and can neither leave nor enter. Same pivot rule
+# and update as :func:`_pivot`, but for ties of the argmins (the exact first minimum here).
 
 # Tableau entries per program, and per warp of a program. One LP of two soft grippers (16 x 64
 # padded) gets a program and one warp to itself: on an H200 (float32, 131,072 LPs,
@@ -618,9 +618,10 @@ def solve_blocks(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edg
     default there) or "interpret" (the same kernel in Pallas's interpreter: tests on a CPU).
     ``block``: LPs per program (default: as many padded tableaus as :data:`BLOCK_ENTRIES` hold,
     at least one; a power of two); ``num_warps``: Triton's warps per program (default
-    :func:`_block_warps` of the program's entries). The flattened batch runs in padded pieces of ``piece`` LPs, a
-    multiple of ``block`` (default for the kernel: the batch rounded up to a power of two, at
-    most :data:`LANE_PIECE`; for "interpret": the batch rounded up to a whole block)."""
+    :func:`_block_warps` of the program's entries). The flattened batch runs in padded pieces of
+    ``piece`` LPs, a multiple of ``block`` (default for the kernel: the batch rounded up to a
+    power of two, at most :data:`LANE_PIECE`; for "interpret": the batch rounded up to a whole
+    block)."""
     backend = _kernel_backend(backend, "interpret")
     flat, lead = _flat_lps((points, normals, wrench, mu, fmax, torsion, H, h))
     n_lps = math.prod(lead)
