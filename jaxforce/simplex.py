@@ -582,6 +582,19 @@ def _block_certificate(start, final, basis, improvable, blocked, pivots, data, s
     return out + (pivots,)
 
 
+@functools.partial(jax.jit, static_argnames=("edges", "soft", "max_pivots", "block", "num_warps", "interpret"))
+def _block_piece(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, max_pivots, block,
+                 num_warps, interpret):
+    """One flat piece of LPs through the start, the pivot loop and the certificate, as one
+    program: one dispatch instead of three, and the certificate reads the starting tableaus back
+    from the padded ones, so the unpadded copy is never written."""
+    L, tols = _layout_and_tolerances(points, H, edges, soft)
+    _, padded, data = _block_start(points, normals, wrench, mu, fmax, torsion, H, h, s_max, edges=edges, soft=soft)
+    pivoted = _pallas_blocks(padded, L=L, tols=tols, max_pivots=max_pivots, block=block, num_warps=num_warps,
+                             interpret=interpret)
+    return _block_certificate(padded[:, :L.rows + 1, :L.n_cols + 1], *pivoted, data, s_max, L=L)
+
+
 def _kernel_backend(backend, cpu_stand_in):
     """A Pallas kernel's backend: "pallas" (Triton; the default on a GPU) or its CPU stand-in."""
     if backend is None:
@@ -625,7 +638,7 @@ def solve_blocks(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edg
     backend = _kernel_backend(backend, "interpret")
     flat, lead = _flat_lps((points, normals, wrench, mu, fmax, torsion, H, h))
     n_lps = math.prod(lead)
-    L, tols = _layout_and_tolerances(points, H, edges, soft)
+    L, _ = _layout_and_tolerances(points, H, edges, soft)
     if block is None:
         block = max(1, BLOCK_ENTRIES // math.prod(_padded_shape(L)))
     if num_warps is None:
@@ -635,10 +648,8 @@ def solve_blocks(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edg
         piece = min(LANE_PIECE, 1 << (max(n_lps, block) - 1).bit_length())
 
     def solve_piece(arrays):
-        start, padded, data = _block_start(*arrays, s_max, edges=edges, soft=soft)
-        pivoted = _pallas_blocks(padded, L=L, tols=tols, max_pivots=int(n_iter), block=block, num_warps=num_warps,
-                                 interpret=backend == "interpret")
-        return _block_certificate(start, *pivoted, data, s_max, L=L)
+        return _block_piece(*arrays, s_max, edges=edges, soft=soft, max_pivots=int(n_iter), block=block,
+                            num_warps=num_warps, interpret=backend == "interpret")
 
     return _in_pieces(flat, lead, piece, block, solve_piece)
 

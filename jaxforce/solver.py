@@ -716,55 +716,74 @@ def _is_concrete(x):
     return not isinstance(x, _Tracer)
 
 
-# Concrete arrays at least this large that live on an accelerator are checked there: one
-# reduction and a scalar back instead of the array copied to the host (about 100 MB for 1M LPs'
-# data). Smaller ones, and any on the CPU (np.asarray is then a view), are checked in NumPy,
-# which needs no compilation per shape.
-DEVICE_CHECK_MIN_SIZE = 1 << 20
+# A call whose inputs live on an accelerator is checked there, all its arrays together: one fused
+# reduction, and one transfer of a few scalars back. Checked one by one, each array below the
+# size rule was copied to the host and each above it cost a synchronizing reduction: on an H200
+# (forty-second session) that took 15-17 ms for 131,072 LPs already on the device, against
+# 2.3 ms for their pivots. A call whose accelerator arrays all hold fewer entries than this is
+# checked in NumPy, which needs no compilation per shape.
+DEVICE_CHECK_MIN_SIZE = 1 << 18
 
 
-def _check_on_device(x):
-    return (isinstance(x, jax.Array) and x.size >= DEVICE_CHECK_MIN_SIZE
-            and any(d.platform != "cpu" for d in x.devices()))
+def _arrays_to_check_on_device(named):
+    """The concrete, non-empty accelerator arrays among ``named`` (name -> array), if one of them
+    holds at least :data:`DEVICE_CHECK_MIN_SIZE` entries; else none."""
+    on_device = {k: v for k, v in named.items()
+                 if isinstance(v, jax.Array) and _is_concrete(v) and v.size
+                 and any(d.platform != "cpu" for d in v.devices())}
+    if not on_device or max(v.size for v in on_device.values()) < DEVICE_CHECK_MIN_SIZE:
+        return {}
+    return on_device
 
 
-@jax.jit
-def _all_finite_on_device(x):
-    return jnp.all(jnp.isfinite(x))
+@functools.partial(jax.jit, static_argnames="unit")
+def _facts_on_device(arrays, unit):
+    """Per array: all entries finite, the smallest entry, and for the names in ``unit`` the
+    smallest and largest squared norm over the last axis."""
+    def facts(name, a):
+        out = dict(finite=jnp.all(jnp.isfinite(a)), min=jnp.min(a))
+        if name in unit:
+            squared = jnp.sum(a * a, axis=-1)
+            out["squared_norm_range"] = (jnp.min(squared), jnp.max(squared))
+        return out
+    return {name: facts(name, a) for name, a in arrays.items()}
 
 
-@jax.jit
-def _min_on_device(x):
-    return jnp.min(x)
+def _device_facts(named, unit=("normals",)):
+    """:func:`_facts_on_device` of :func:`_arrays_to_check_on_device`'s arrays, on the host as
+    Python scalars; ``{}`` where none are checked there."""
+    arrays = _arrays_to_check_on_device(named)
+    if not arrays:
+        return {}
+    fetched = jax.device_get(_facts_on_device(arrays, unit=tuple(k for k in unit if k in arrays)))
+    return {name: dict(finite=bool(f["finite"]), min=float(f["min"]),
+                       squared_norm_range=tuple(float(x) for x in f.get("squared_norm_range", (np.nan,) * 2)))
+            for name, f in fetched.items()}
 
 
-@jax.jit
-def _squared_norm_range_on_device(v):
-    squared = jnp.sum(v * v, axis=-1)
-    return jnp.min(squared), jnp.max(squared)
-
-
-def _check_finite(name, value):
-    """A concrete array with a NaN or inf raises, naming the first (see :func:`_check_on_device`
-    for where the check runs)."""
+def _check_finite(name, value, facts=None):
+    """A concrete array with a NaN or inf raises, naming the first. ``facts``: those of
+    :func:`_device_facts`, used where they hold ``name``; otherwise the check runs in NumPy."""
     if not _is_concrete(value):
         return
-    ok = bool(_all_finite_on_device(value)) if _check_on_device(value) else bool(np.all(np.isfinite(value)))
+    fact = (facts or {}).get(name)
+    ok = fact["finite"] if fact else bool(np.all(np.isfinite(value)))
     if not ok:
         arr = np.asarray(value)
         bad = np.argwhere(~np.isfinite(arr))[0]
         raise ValueError(f"{name} contains NaN or inf (first at index {tuple(int(i) for i in bad)})")
 
 
-def _check_unit(name, vectors):
+def _check_unit(name, vectors, facts=None):
     """Concrete vectors ``(..., 3)`` whose norm is off 1 by more than ``_UNIT_TOL`` raise, naming
     the first. Compared as squared norms against the squared bounds (the same test, monotone in
     the norm, without a square root per vector: 4x faster on 1M LPs' normals)."""
     if not _is_concrete(vectors) or np.size(vectors) == 0:
         return
     low, high = (1.0 - _UNIT_TOL) ** 2, (1.0 + _UNIT_TOL) ** 2
-    if _check_on_device(vectors):
-        smallest, largest = (float(x) for x in _squared_norm_range_on_device(vectors))
+    fact = (facts or {}).get(name)
+    if fact:
+        smallest, largest = fact["squared_norm_range"]
     else:
         squared = np.einsum("...i,...i->...", *(np.asarray(vectors),) * 2)
         smallest, largest = squared.min(), squared.max()
@@ -779,21 +798,26 @@ def _check_unit(name, vectors):
                      f"{norms[tuple(bad)]:.6g}")
 
 
-def _per_contact(name, value, C, *, positive=True):
+def _as_per_contact(name, value, C):
     """Scalar or ``(..., C)`` per-contact parameter -> array with a trailing contact axis."""
     arr = value if isinstance(value, jax.Array) else np.asarray(value, dtype=float)
     if arr.ndim == 0:
         arr = arr.reshape(1)
     if arr.shape[-1] not in (1, C):
         raise ValueError(f"{name} must be a scalar or (..., C={C}); got shape {arr.shape}")
-    _check_finite(name, arr)
+    return arr
+
+
+def _check_sign(name, arr, *, positive, facts=None):
+    """A finite per-contact parameter whose smallest entry is <= 0 (``positive``) or < 0 raises."""
+    _check_finite(name, arr, facts)
     if _is_concrete(arr) and np.size(arr):
-        smallest = float(_min_on_device(arr)) if _check_on_device(arr) else float(np.min(arr))
+        fact = (facts or {}).get(name)
+        smallest = fact["min"] if fact else float(np.min(arr))
         if positive and smallest <= 0:
             raise ValueError(f"{name} must be > 0; got min {smallest:.6g}")
         if not positive and smallest < 0:
             raise ValueError(f"{name} must be >= 0; got min {smallest:.6g}")
-    return arr
 
 
 def _is_point_contact(torsion):
@@ -813,14 +837,23 @@ def _prepare(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, d
     if not isinstance(s_max, numbers.Real) or not np.isfinite(s_max) or s_max <= 0:
         raise ValueError(f"s_max must be a finite number > 0; got {s_max!r}")
 
-    def as_array(name, value):
-        arr = value if isinstance(value, jax.Array) else np.asarray(value, dtype=float)
-        _check_finite(name, arr)
-        return arr
+    def as_array(value):
+        return value if isinstance(value, jax.Array) else np.asarray(value, dtype=float)
 
-    points = as_array("points", points)
-    normals = as_array("normals", normals)
-    wrench = as_array("wrench", wrench)
+    soft = not _is_point_contact(torsion)
+    if limits is not None and (not isinstance(limits, (tuple, list)) or len(limits) != 2):
+        raise ValueError("limits must be a pair (H, h) or None")
+    named = dict(points=points, normals=normals, wrench=wrench, mu=mu, fmax=fmax)
+    if soft:
+        named["torsion"] = torsion
+    if limits is not None:
+        named["limits H"], named["limits h"] = limits
+    named = {k: as_array(v) for k, v in named.items()}
+    facts = _device_facts(named)  # every accelerator array's checks in one reduction and transfer
+
+    for name in ("points", "normals", "wrench"):
+        _check_finite(name, named[name], facts)
+    points, normals, wrench = named["points"], named["normals"], named["wrench"]
     if points.ndim < 2 or points.shape[-1] != 3 or points.shape[-2] < 1:
         raise ValueError(f"points must be (..., C, 3) with C >= 1; got shape {points.shape}")
     C = points.shape[-2]
@@ -828,24 +861,29 @@ def _prepare(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, d
         raise ValueError(f"normals must be (..., C={C}, 3) like points; got shape {normals.shape}")
     if wrench.ndim < 1 or wrench.shape[-1] != 6:
         raise ValueError(f"wrench must be (..., 6) [force; torque]; got shape {wrench.shape}")
-    _check_unit("normals", normals)
-    mu = _per_contact("mu", mu, C)
-    fmax = _per_contact("fmax", fmax, C)
-    soft = not _is_point_contact(torsion)
-    torsion = _per_contact("torsion", torsion, C, positive=False) if soft else np.zeros((1,))
+    _check_unit("normals", normals, facts)
+    per_contact = {}
+    for name, positive in (("mu", True), ("fmax", True), ("torsion", False)):
+        if name in named:
+            per_contact[name] = _as_per_contact(name, named[name], C)
+            _check_sign(name, per_contact[name], positive=positive, facts=facts)
+    mu, fmax = per_contact["mu"], per_contact["fmax"]
+    torsion = per_contact["torsion"] if soft else np.zeros((1,))
     K = generators_per_contact(edges, soft)
     if limits is None:
         H = np.zeros((0, C * K))
         h = np.zeros((0,))
     else:
-        if not isinstance(limits, (tuple, list)) or len(limits) != 2:
-            raise ValueError("limits must be a pair (H, h) or None")
-        H, h = (as_array(n, a) for n, a in zip(("limits H", "limits h"), limits))
+        H, h = named["limits H"], named["limits h"]
+        _check_finite("limits H", H, facts)
+        _check_finite("limits h", h, facts)
         if H.ndim < 2 or H.shape[-1] != C * K:
             raise ValueError(f"limits H must be (..., m, C*K={C * K}); got shape {H.shape}")
         if h.ndim < 1 or h.shape[-1] != H.shape[-2]:
             raise ValueError(f"limits h must be (..., m={H.shape[-2]}); got shape {h.shape}")
-        if _is_concrete(h) and np.any(np.asarray(h) < 0):
+        smallest_h = facts["limits h"]["min"] if "limits h" in facts else (
+            float(np.min(np.asarray(h))) if _is_concrete(h) and np.size(h) else 0.0)
+        if smallest_h < 0:
             raise ValueError("limits h must be >= 0, so that lam = 0 (no load) stays feasible")
 
     core = {"points": 2, "normals": 2, "wrench": 1, "mu": 1, "fmax": 1, "torsion": 1, "H": 2, "h": 1}

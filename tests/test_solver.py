@@ -504,11 +504,17 @@ def test_bad_input_raises_value_error_naming_it(change, culprit):
 
 @pytest.mark.parametrize("on_device", [False, True])
 def test_input_checks_name_the_first_bad_entry_for_host_and_device_arrays(monkeypatch, on_device):
-    """NaN/inf, unit-normal and sign checks run on the device for large accelerator arrays (here
-    forced for every jax.Array) and in NumPy otherwise (norms squared); both name the same
-    culprit, and the unit test keeps its bound: a normal 0.9 tolerances off 1 passes, 1.1 fails."""
+    """NaN/inf, unit-normal and sign checks run on the device, in one fused reduction per call, for
+    large accelerator arrays (here forced for every jax.Array) and in NumPy otherwise (norms
+    squared); both name the same culprit, and the unit test keeps its bound: a normal 0.9
+    tolerances off 1 passes, 1.1 fails."""
     put = jax.numpy.asarray if on_device else np.asarray
-    monkeypatch.setattr(solver, "_check_on_device", lambda x: isinstance(x, jax.Array))
+    monkeypatch.setattr(solver, "_arrays_to_check_on_device",
+                        lambda named: {k: v for k, v in named.items() if isinstance(v, jax.Array) and v.size})
+    fused = []
+    facts_on_device = solver._facts_on_device
+    monkeypatch.setattr(solver, "_facts_on_device", lambda arrays, unit: fused.append(sorted(arrays))
+                        or facts_on_device(arrays, unit=unit))
     normals = np.tile(GOOD["normals"], (5, 1, 1))
     points = np.tile(GOOD["points"], (5, 1, 1))
     wrench = np.tile(GOOD["wrench"], (5, 1))
@@ -533,6 +539,14 @@ def test_input_checks_name_the_first_bad_entry_for_host_and_device_arrays(monkey
         torsion[4, 1] = -0.125
         with pytest.raises(ValueError, match=r"torsion must be >= 0; got min -0.125"):
             safety_factor(put(points), put(normals), put(wrench), **kw, torsion=put(torsion))
+        h = np.full((5, 1), 1.0)
+        h[2, 0] = -0.5
+        with pytest.raises(ValueError, match=r"limits h must be >= 0"):
+            safety_factor(put(points), put(normals), put(wrench), **kw, limits=(put(np.ones((5, 1, 16))), put(h)))
+    # one fused check per call, of every jax.Array it was given (fmax, and mu but once, are Python scalars)
+    assert fused == ([["normals", "points", "wrench"]] * 3 + [["mu", "normals", "points", "wrench"]]
+                     + [["normals", "points", "torsion", "wrench"]]
+                     + [["limits H", "limits h", "normals", "points", "wrench"]] if on_device else [])
 
 
 # ------------------------------------------------------------------------------------------------
