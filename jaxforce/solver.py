@@ -1100,15 +1100,23 @@ def _resolve_float64(idx, batch, points, normals, wrench, mu, fmax, edges, torsi
     times the iterations, then by HiGHS those still not CONVERGED. Returns their ``s*`` (NumPy)."""
 
     def pick(a, n_core, per_contact=False):
-        a = np.asarray(a, dtype=float)
+        """The subset's entries of ``a``, gathered where ``a`` lives: an accelerator array is
+        indexed there and only the subset comes to the host (copying a whole 4M-LP chunk to
+        re-solve one LP of it cost ~1.4 s on an H200), and nothing is broadcast to the batch."""
+        if not isinstance(a, jax.Array):
+            a = np.asarray(a, dtype=float)
         if per_contact and a.ndim == 0:
-            return a
-        full = np.broadcast_to(a, batch + a.shape[a.ndim - n_core:])
-        return full.reshape((-1,) + full.shape[len(batch):])[padded]
+            return np.asarray(a, dtype=float)
+        core = a.shape[a.ndim - n_core:]
+        lead = a.shape[: a.ndim - n_core]
+        skipped = len(batch) - len(lead)  # batch axes that ``a`` lacks (broadcast from the left)
+        index = tuple(at[skipped + i] if n > 1 else np.zeros_like(padded) for i, n in enumerate(lead))
+        return np.broadcast_to(np.asarray(a[index], dtype=float), (size,) + core)
 
     # Pad the subset to a power of two (>= 64) so re-solves reuse a few compiled shapes.
     size = max(64, 1 << int(np.ceil(np.log2(idx.size))))
     padded = np.concatenate([idx, np.full(size - idx.size, idx[0])])
+    at = np.unravel_index(padded, batch) if batch else ()  # the subset's index along each batch axis
     sub = dict(points=pick(points, 2), normals=pick(normals, 2), wrench=pick(wrench, 1), mu=pick(mu, 1, True),
                fmax=pick(fmax, 1, True), torsion=torsion if _is_point_contact(torsion) else pick(torsion, 1, True),
                limits=None if limits is None else (pick(limits[0], 2), pick(limits[1], 1)))

@@ -311,6 +311,33 @@ def test_an_lp_that_stalls_tight_highs_is_still_certified():
     assert np.isnan(y).all()  # the case is what it claims to be: the first solve was not trusted
 
 
+def test_float64_resolve_gathers_a_broadcast_subset_alike_from_host_and_device_arrays():
+    """The re-solve of a few LPs of a broadcast batch picks them out without broadcasting the
+    batch (device arrays are indexed on the device): the same s* from NumPy and jax inputs, each
+    equal to HiGHS's for that LP; a single unbatched LP too."""
+    P = {k: np.asarray(v) for k, v in STALLING_LP.items()}
+    rng = np.random.default_rng(11)
+    points = P["points"] * rng.uniform(0.8, 1.2, size=(3, 1, 1, 1))  # batch axis 0 of (3, 2)
+    wrench = P["wrench"] * rng.uniform(0.5, 1.5, size=(2, 1))  # batch axis 1
+    mu, fmax, torsion = P["mu"], 70.0, np.full((3, 1, 4), 0.005)
+    idx = np.array([1, 4])
+    with jax.enable_x64(True):
+        on_device = tuple(jax.numpy.asarray(a) for a in (points, P["normals"], wrench, mu))
+        args = [(points, P["normals"], wrench, mu, fmax, torsion), on_device + (fmax, jax.numpy.asarray(torsion))]
+        host, device = (solver._resolve_float64(idx, (3, 2), *a[:5], 8, a[5], S_MAX, None) for a in args)
+    np.testing.assert_array_equal(host, device)
+    for k, flat in enumerate(idx):
+        i, j = np.unravel_index(flat, (3, 2))
+        ref = reference_safety_factor(points[i, 0], P["normals"], wrench[j], mu, np.full(4, fmax), 8, torsion[i, 0],
+                                      S_MAX, tol=None)
+        assert abs(host[k] - ref) <= F64_REL_TOL * max(ref, 1e-3)
+    single = solver._resolve_float64(np.array([0]), (), P["points"], P["normals"], P["wrench"], mu, fmax, 8, 0.005,
+                                     S_MAX, None)
+    ref = reference_safety_factor(P["points"], P["normals"], P["wrench"], mu, np.full(4, fmax), 8, np.full(4, 0.005),
+                                  S_MAX, tol=None)
+    assert single.shape == (1,) and abs(single[0] - ref) <= F64_REL_TOL * ref
+
+
 def test_an_uncertified_highs_answer_is_an_error_not_a_guess(monkeypatch):
     """Where HiGHS stalls at tight tolerances and its answer at the defaults is not met by the
     bound from its own multipliers, the last resort raises, naming both attempts."""
