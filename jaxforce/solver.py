@@ -1101,8 +1101,9 @@ def _resolve_float64(idx, batch, points, normals, wrench, mu, fmax, edges, torsi
 
     def pick(a, n_core, per_contact=False):
         """The subset's entries of ``a``, gathered where ``a`` lives: an accelerator array is
-        indexed there and only the subset comes to the host (copying a whole 4M-LP chunk to
-        re-solve one LP of it cost ~1.4 s on an H200), and nothing is broadcast to the batch."""
+        indexed there and only the subset comes to the host, and nothing is broadcast to the
+        batch. (Copied whole, as before, a 4M-LP chunk that re-solved one LP took ~1.4 s longer
+        and 1.3 GB more host memory than the others in the H200's stream.)"""
         if not isinstance(a, jax.Array):
             a = np.asarray(a, dtype=float)
         if per_contact and a.ndim == 0:
