@@ -718,10 +718,10 @@ def _is_concrete(x):
 
 # A call whose inputs live on an accelerator is checked there, all its arrays together: one fused
 # reduction, and one transfer of a few scalars back. Checked one by one, each array below the
-# size rule was copied to the host and each above it cost a synchronizing reduction: on an H200
-# (forty-second session) that took 15-17 ms for 131,072 LPs already on the device, against
-# 2.3 ms for their pivots. A call whose accelerator arrays all hold fewer entries than this is
-# checked in NumPy, which needs no compilation per shape.
+# size rule was copied to the host and each above it cost a synchronizing reduction: on two H200
+# hosts (forty-second session) that took 10-17 ms for 131,072 LPs already on the device, against
+# 2 ms for their pivots; fused, 4 ms. A call whose accelerator arrays all hold fewer entries than
+# this is checked in NumPy, which needs no compilation per shape.
 DEVICE_CHECK_MIN_SIZE = 1 << 18
 
 
@@ -809,7 +809,8 @@ def _as_per_contact(name, value, C):
 
 
 def _check_sign(name, arr, *, positive, facts=None):
-    """A finite per-contact parameter whose smallest entry is <= 0 (``positive``) or < 0 raises."""
+    """A per-contact parameter with a NaN or inf, or whose smallest entry is <= 0 (``positive``)
+    or < 0, raises."""
     _check_finite(name, arr, facts)
     if _is_concrete(arr) and np.size(arr):
         fact = (facts or {}).get(name)
