@@ -58,6 +58,10 @@ def profile(P, n, dtype, block, num_warps, repeats, interpret, inputs):
             return flat, static, dt
 
         t_prepare = _best_seconds(lambda: prepare()[0], repeats)
+        # of which the fused input checks (accelerator inputs; NumPy inputs are checked on the host)
+        named = dict(points=args[0], normals=args[1], wrench=args[2], mu=kw["mu"], fmax=kw["fmax"],
+                     torsion=kw["torsion"])
+        t_checks = _best_seconds(lambda: solver._device_facts(named), repeats)
         prepared, static, dt = prepare()
         s_max = jnp.asarray(bench.S_MAX, dt)
         L, tols = simplex._layout_and_tolerances(prepared[0], prepared[6], static["edges"], static["soft"])
@@ -88,7 +92,7 @@ def profile(P, n, dtype, block, num_warps, repeats, interpret, inputs):
     return dict(
         dtype=np.dtype(dtype).name, block=block, num_warps=num_warps, inputs=inputs, n=n, padded_shape=[RP, CP],
         seconds=stages, share={k: v / total for k, v in stages.items()}, lps_all_stages=n / total,
-        piece_seconds=t_piece, lps_prepare_and_piece=n / (t_prepare + t_piece),
+        piece_seconds=t_piece, lps_prepare_and_piece=n / (t_prepare + t_piece), device_checks_seconds=t_checks,
         lps_pivot_loop=n / t_pivots, pivots_mean=float(counts.mean()), pivots_block_slowest_mean=float(slowest.mean()),
         pivot_loop_gb_per_s=n * tableau_bytes / t_pivots / 1e9,
         pivot_loop_gops_per_s=n * float(slowest.mean()) * ops_per_pivot / t_pivots / 1e9,
@@ -127,6 +131,7 @@ def main(argv=None):
                   f"pivot loop {row['lps_pivot_loop']:.3g} LP/s "
                   f"({row['pivot_loop_gb_per_s']:.0f} GB/s, {row['pivot_loop_gops_per_s']:.0f} Gop/s); "
                   "ms: " + ", ".join(f"{k} {1e3 * v:.1f}" for k, v in sec.items())
+                  + f" (of it the device's fused checks {1e3 * row['device_checks_seconds']:.1f})"
                   + f"; pivots {row['pivots_mean']:.1f} (block's slowest {row['pivots_block_slowest_mean']:.1f})"
                   + f"; start, loop and certificate as one program {1e3 * row['piece_seconds']:.1f} ms, "
                   f"with the preparation {row['lps_prepare_and_piece']:.3g} LP/s",

@@ -898,17 +898,26 @@ def _prepare(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, d
             "leading (batch) axes do not broadcast: " + ", ".join(f"{k} {v}" for k, v in leads.items())
         ) from None
     n_lead = len(batch)
-    out = []
+    shapes = []  # per array: its shape with the batch's rank, and that with C contacts per contact
     for k, a in arrays.items():
         lead = leads[k]
         shape = (1,) * (n_lead - len(lead)) + tuple(lead) + tuple(a.shape[a.ndim - core[k]:])
-        if k in ("mu", "fmax", "torsion"):
-            shape = shape[:-1] + (C,)
-            a = jnp.broadcast_to(jnp.reshape(jnp.asarray(a, dtype), shape[:-1] + (a.shape[-1],)), shape)
-        else:
-            a = jnp.reshape(jnp.asarray(a, dtype), shape)
-        out.append(a)
+        shapes.append((shape, shape[:-1] + (C,) if k in ("mu", "fmax", "torsion") else shape))
+    values = [a if isinstance(a, jax.Array) else np.asarray(a, dtype) for a in arrays.values()]
+    if facts:  # a large call on an accelerator: its casts, reshapes and broadcasts as one program
+        out = list(_cast_and_shape(values, shapes=tuple(shapes), dtype=dtype))
+    else:  # one small op each, compiled once per shape and shared across calls
+        out = [jnp.broadcast_to(jnp.reshape(jnp.asarray(a, dtype), shape), final)
+               for a, (shape, final) in zip(values, shapes)]
     return out, dict(edges=edges, soft=soft), batch, dtype
+
+
+@functools.partial(jax.jit, static_argnames=("shapes", "dtype"))
+def _cast_and_shape(arrays, shapes, dtype):
+    """``arrays`` cast to ``dtype``, reshaped and broadcast: ``shapes`` holds (reshape, broadcast)
+    pairs. One dispatch for what were ~20 eager ops on accelerator inputs."""
+    return [jnp.broadcast_to(jnp.reshape(jnp.asarray(a, dtype), shape), final) for a, (shape, final) in
+            zip(arrays, shapes)]
 
 
 def solve_safety_factor(points, normals, wrench, *, mu, fmax, edges=8, torsion=0.0, s_max=10.0,

@@ -534,7 +534,7 @@ def test_input_checks_name_the_first_bad_entry_for_host_and_device_arrays(monkey
     """NaN/inf, unit-normal and sign checks run on the device, in one fused reduction per call, for
     large accelerator arrays (here forced for every jax.Array) and in NumPy otherwise (norms
     squared); both name the same culprit, and the unit test keeps its bound: a normal 0.9
-    tolerances off 1 passes, 1.1 fails."""
+    tolerances off 1 passes, 1.1 fails. The device path's casts (one program) change nothing."""
     put = jax.numpy.asarray if on_device else np.asarray
     monkeypatch.setattr(solver, "_arrays_to_check_on_device",
                         lambda named: {k: v for k, v in named.items() if isinstance(v, jax.Array) and v.size})
@@ -549,7 +549,9 @@ def test_input_checks_name_the_first_bad_entry_for_host_and_device_arrays(monkey
     with jax.enable_x64(True):
         near = normals.copy()
         near[3, 1] *= 1 + 0.9 * solver._UNIT_TOL
-        assert np.all(np.isfinite(safety_factor(put(points), put(near), put(wrench), **kw)))
+        s = safety_factor(put(points), put(near), put(wrench), **kw)
+        # the device path's one-program casts give what the NumPy path's do, to the bit
+        assert np.all(np.isfinite(s)) and np.array_equal(s, safety_factor(points, near, wrench, **kw))
         near[3, 1] = normals[3, 1] * (1 + 1.1 * solver._UNIT_TOL)
         with pytest.raises(ValueError, match=r"normals\(3, 1\) has norm"):
             safety_factor(put(points), put(near), put(wrench), **kw)
