@@ -8,9 +8,11 @@
 #           1,048,576 LPs, a line per method as it is measured, within $PROBE_LIMIT s (default
 #           150). For a call with little device time left, or to learn first whether Triton
 #           builds the kernel at all.
-#   sweep   bench_solver.py at 1,048,576 LPs: the naive vmapped IPM, the structured IPM (float64,
-#           float32, mixed), the XLA simplex and the simplex's block kernel (Pallas) at two
-#           (LPs per program, warps) settings, the default 1:1 and the old 4:4. A --quick run of
+#   sweep   bench_solver.py at $SWEEP_BATCH LPs (default 262,144: at 1,048,576 the sweep did not
+#           finish within 200 s or 320 s on an H200; at 262,144, with one kernel setting, it
+#           took 113 s, compilations included): the naive vmapped IPM, the structured IPM
+#           (float64, float32, mixed), the XLA simplex and the simplex's block kernel (Pallas) at
+#           two (LPs per program, warps) settings, the default 1:1 and the old 4:4. A --quick run of
 #           the kernel first: if Triton cannot compile it here, or takes over 150 s to, the table
 #           is made without it.
 #   plan    profile_plan.py 1000 (the circular cut, 1,000 grasps per arm; cold, then warm, in one
@@ -38,7 +40,7 @@ for stage in $stages; do
       kernels="--kernels blocks --block-sizes 1:1 4:4"
       timeout 150 "$python" "$here/bench_solver.py" --quick --no-fused --kernels blocks --out "$out/smoke.json" \
         >"$out/smoke.log" 2>&1 || { kernels="--kernels"; echo "block kernel failed (see smoke.log): timed without it"; }
-      timeout 300 "$python" "$here/bench_solver.py" --no-fused --batch 1048576 $kernels \
+      timeout 400 "$python" "$here/bench_solver.py" --no-fused --batch "${SWEEP_BATCH:-262144}" $kernels \
         --out "$out/bench_solver.json" 2>&1 | tee "$out/sweep.log" ;;
     plan)
       timeout 270 "$python" "$here/profile_plan.py" 1000 "$out/profile_plan_blocks.json" \
