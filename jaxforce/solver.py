@@ -756,9 +756,7 @@ def _device_facts(named, unit=("normals",)):
     if not arrays:
         return {}
     fetched = jax.device_get(_facts_on_device(arrays, unit=tuple(k for k in unit if k in arrays)))
-    return {name: dict(finite=bool(f["finite"]), min=float(f["min"]),
-                       squared_norm_range=tuple(float(x) for x in f.get("squared_norm_range", (np.nan,) * 2)))
-            for name, f in fetched.items()}
+    return jax.tree.map(lambda x: x.item(), fetched)
 
 
 def _check_finite(name, value, facts=None):
