@@ -373,25 +373,36 @@ def main(argv=None):
     pivots = simplex_pivots(P, idx)
     err64 = float(np.max(np.abs(s64 - ref) / np.maximum(ref, 1e-3)))
     err32 = float(np.max(np.abs(s32 - ref) / np.maximum(ref, 1e-3)))
-    rows = [dict(method="linprog(highs), one at a time", batch=1, lps=lps_linprog, err=0.0),
-            dict(method="highspy, one reused model", batch=1, lps=lps_highspy,
-                 err=float(np.max(np.abs(ref_hs - ref) / np.maximum(ref, 1e-3))))]
+    header = dict(device=device, jax=jax.__version__, quick=args.quick, seed=args.seed, n_highs=n_highs,
+                  reference=reference, n_iterations=solver.N_ITERATIONS, floor_lps=FLOOR_LPS)
+    rows = []
+
+    def add(row):
+        """Keep a measured row, say so, and write the rows so far (``"partial": true``): a run cut
+        short by a timeout, such as a device call's, leaves what it measured."""
+        rows.append(row)
+        print(f"measured {row['method']} at {row['batch']}: {row['lps']:.4g} LP/s", flush=True)
+        _write_json(args.out, dict(header, partial=True, rows=rows))
+
+    add(dict(method="linprog(highs), one at a time", batch=1, lps=lps_linprog, err=0.0))
+    add(dict(method="highspy, one reused model", batch=1, lps=lps_highspy,
+             err=float(np.max(np.abs(ref_hs - ref) / np.maximum(ref, 1e-3)))))
     # float32-certified: float32 solves, float64 re-solves of the uncertain ones (solver's mixed mode)
     mixed = solver.safety_factor_mixed(*args64, **kw64, return_info=True) if hasattr(solver, "safety_factor_mixed") else None
     for b in batches:
-        rows.append(dict(method=f"jaxforce float64 (<= {solver.N_ITERATIONS} it)", batch=b,
-                         lps=bench_jaxforce(P, b, None, repeats), err=err64))
-        rows.append(dict(method="jaxforce simplex float64", batch=b, lps=bench_simplex(P, b, repeats),
-                         err=float(np.max(np.abs(s_simplex - ref) / np.maximum(ref, 1e-3))),
-                         mean_pivots=float(pivots.mean())))
-        rows.append(dict(method=f"jaxforce float32 (<= {solver.N_ITERATIONS} it)", batch=b,
-                         lps=bench_jaxforce(P, b, np.float32, repeats), err=err32))
+        add(dict(method=f"jaxforce float64 (<= {solver.N_ITERATIONS} it)", batch=b,
+                 lps=bench_jaxforce(P, b, None, repeats), err=err64))
+        add(dict(method="jaxforce simplex float64", batch=b, lps=bench_simplex(P, b, repeats),
+                 err=float(np.max(np.abs(s_simplex - ref) / np.maximum(ref, 1e-3))),
+                 mean_pivots=float(pivots.mean())))
+        add(dict(method=f"jaxforce float32 (<= {solver.N_ITERATIONS} it)", batch=b,
+                 lps=bench_jaxforce(P, b, np.float32, repeats), err=err32))
         if mixed is not None:
             a_b, kw_b = jax_inputs(P, slice(0, b))
             t = time_best(lambda: np.asarray(solver.safety_factor_mixed(*a_b, **kw_b)), repeats)
             # the float32 solve takes the default method (the simplex unless $JAXFORCE_SOLVER says otherwise)
-            rows.append(dict(method=f"jaxforce mixed ({solver._default_method()} f32 + f64 re-check)", batch=b,
-                             lps=b / t, err=float(np.max(np.abs(mixed[0] - ref) / np.maximum(ref, 1e-3)))))
+            add(dict(method=f"jaxforce mixed ({solver._default_method()} f32 + f64 re-check)", batch=b,
+                     lps=b / t, err=float(np.max(np.abs(mixed[0] - ref) / np.maximum(ref, 1e-3)))))
     fused_info = {}
     if not args.no_fused:
         for name in args.fused_dtypes:
@@ -404,8 +415,8 @@ def main(argv=None):
             for b in args.fused_batch or batches:
                 its = float(np.mean(fused_solve(P, slice(0, b), dt)[2]))  # also the warm-up
                 t = time_best(lambda: fused_solve(P, slice(0, b), dt), repeats, warm_up=False)
-                rows.append(dict(method=f"fused {name} (<= {solver.N_ITERATIONS} it)", batch=b, lps=b / t, err=err_f,
-                                 mean_iterations=its, ops_per_lp=its * fused_info[name]["ops_per_iteration"]))
+                add(dict(method=f"fused {name} (<= {solver.N_ITERATIONS} it)", batch=b, lps=b / t, err=err_f,
+                         mean_iterations=its, ops_per_lp=its * fused_info[name]["ops_per_iteration"]))
     if not args.no_fused and "float32" in args.fused_dtypes:
         mixed_f = solver.safety_factor_mixed(*args64, **kw64, return_info=True, method="fused")
         fused_info["mixed"] = dict(decision_mismatches_vs_float64=int(np.sum((mixed_f[0] >= 1) != (s64 >= 1))),
@@ -413,8 +424,8 @@ def main(argv=None):
         for b in args.fused_batch or batches:
             a_b, kw_b = jax_inputs(P, slice(0, b))
             t = time_best(lambda: np.asarray(solver.safety_factor_mixed(*a_b, **kw_b, method="fused")), repeats)
-            rows.append(dict(method="fused mixed (f32 + f64 re-check)", batch=b, lps=b / t,
-                             err=float(np.max(np.abs(mixed_f[0] - ref) / np.maximum(ref, 1e-3)))))
+            add(dict(method="fused mixed (f32 + f64 re-check)", batch=b, lps=b / t,
+                     err=float(np.max(np.abs(mixed_f[0] - ref) / np.maximum(ref, 1e-3)))))
     kernel_info = {}
     on_gpu = jax.devices()[0].platform == "gpu"
     settings = []  # (label, form, kernel options)
@@ -443,12 +454,13 @@ def main(argv=None):
                      if certified.any() else float("nan"))
             for b in batches:
                 t = time_best(lambda: kernel_solve(P, slice(0, b), np.dtype(name), form, **options), repeats)
-                rows.append(dict(method=f"simplex {label} {name} ({'Pallas' if on_gpu else 'CPU stand-in'})", batch=b,
-                                 lps=b / t, err=err_k, mean_pivots=kernel_info[f"{label} {name}"]["pivots_mean"]))
+                add(dict(method=f"simplex {label} {name} ({'Pallas' if on_gpu else 'CPU stand-in'})", batch=b,
+                         lps=b / t, err=err_k, mean_pivots=kernel_info[f"{label} {name}"]["pivots_mean"]))
     nb = batches[0] if jax.devices()[0].platform == "gpu" else min(batches[0], 4096)
     lps_naive, s_naive = bench_naive(P, nb, repeats)
-    rows.append(dict(method="naive vmapped IPM (jnp.linalg.cholesky)", batch=nb, lps=lps_naive,
-                     err=float(np.max(np.abs(s_naive[:min(nb, n_highs)] - ref[:min(nb, n_highs)]) / np.maximum(ref[:min(nb, n_highs)], 1e-3)))))
+    n_ref = min(nb, n_highs)
+    add(dict(method="naive vmapped IPM (jnp.linalg.cholesky)", batch=nb, lps=lps_naive,
+             err=float(np.max(np.abs(s_naive[:n_ref] - ref[:n_ref]) / np.maximum(ref[:n_ref], 1e-3)))))
     flops = {}
     for name, dt in (("float64", None), ("float32", np.float32)):
         try:
@@ -496,13 +508,15 @@ def main(argv=None):
         print("fused kernel:", fused_info)
     if kernel_info:
         print("simplex kernels (error over CONVERGED LPs):", kernel_info)
-    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(dict(device=device, jax=jax.__version__, quick=args.quick, seed=args.seed, n_highs=n_highs,
-                       reference=reference, n_iterations=solver.N_ITERATIONS, rows=rows, flops_per_lp=flops,
-                       decisions=decision_mismatch, fused=fused_info, kernels=kernel_info, floor_lps=FLOOR_LPS), f,
-                  indent=2)
+    _write_json(args.out, dict(header, partial=False, rows=rows, flops_per_lp=flops, decisions=decision_mismatch,
+                               fused=fused_info, kernels=kernel_info))
     print(f"wrote {args.out}")
+
+
+def _write_json(path, data):
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(data, f, indent=2)
 
 
 if __name__ == "__main__":

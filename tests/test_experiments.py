@@ -234,6 +234,27 @@ def test_bench_solver_quick_runs_every_row_and_agrees_with_highs(tmp_path):
     assert all(r["lps"] > 0 for r in data["rows"])
     decisions = data["decisions"]
     assert decisions["float64_vs_highs"] == decisions["simplex_vs_highs"] == decisions["mixed"] == 0
+    assert data["partial"] is False
+
+
+def test_bench_solver_cut_short_leaves_the_rows_it_measured(tmp_path, monkeypatch):
+    """A run stopped partway (a device call's timeout; here the last row raises) has written every
+    row measured before, marked partial."""
+    import bench_solver as script
+
+    def cut(*args):
+        raise KeyboardInterrupt("the device call's time is up")
+
+    monkeypatch.setattr(script, "bench_naive", cut)
+    out = tmp_path / "bench.json"
+    with pytest.raises(KeyboardInterrupt):
+        script.main(["--quick", "--no-fused", "--batch", "128", "--n-highs", "64", "--out", str(out)])
+    data = _load(out)
+    methods = [r["method"] for r in data["rows"]]
+    assert data["partial"] is True and data["device"] and "decisions" not in data
+    assert methods[:2] == ["linprog(highs), one at a time", "highspy, one reused model"]
+    assert any(m.startswith("jaxforce mixed") for m in methods) and not any(m.startswith("naive") for m in methods)
+    assert all(r["lps"] > 0 for r in data["rows"])
 
 
 def test_profile_kernel_times_every_stage_from_host_and_device_inputs(tmp_path):
