@@ -550,8 +550,9 @@ def test_input_checks_name_the_first_bad_entry_for_host_and_device_arrays(monkey
         near = normals.copy()
         near[3, 1] *= 1 + 0.9 * solver._UNIT_TOL
         s = safety_factor(put(points), put(near), put(wrench), **kw)
-        # the device path's one-program casts give what the NumPy path's do, to the bit
-        assert np.all(np.isfinite(s)) and np.array_equal(s, safety_factor(points, near, wrench, **kw))
+        assert np.all(np.isfinite(s))
+        if on_device:  # the device path's one-program casts give what the NumPy path's do, to the bit
+            assert np.array_equal(s, safety_factor(points, near, wrench, **kw))
         near[3, 1] = normals[3, 1] * (1 + 1.1 * solver._UNIT_TOL)
         with pytest.raises(ValueError, match=r"normals\(3, 1\) has norm"):
             safety_factor(put(points), put(near), put(wrench), **kw)
