@@ -294,3 +294,26 @@ def test_gpu_probe_checks_decisions_and_survives_a_failing_method(tmp_path, monk
     for row in measured:
         assert row["decision_mismatches"] == 0 and row["checked"] == 64 and row["lps"] > 0
         assert 0 < row["stable"] < 64  # both decisions occur: the check can fail
+
+
+def test_trace_kernels_sums_the_traced_events_of_both_calls(tmp_path):
+    import trace_kernels as script
+
+    out = tmp_path / "trace.json"
+    result = script.main(["--n", "48", "--piece", "32", "--repeats", "1", "--top", "5", "--out", str(out)])
+    assert json.loads(out.read_text()) == result
+    assert set(result["calls"]) == {"piece", "solve"}
+    for name, call in result["calls"].items():
+        assert call["lps"] == (32 if name == "piece" else 48)
+        assert call["wall_ms"] > 0 and 0 < call["busy_ms"]
+        assert 1 <= len(call["kernels"]) <= 5 and all(k["ms"] > 0 and k["calls"] > 0 for k in call["kernels"])
+        ms = [k["ms"] for k in call["kernels"]]
+        assert ms == sorted(ms, reverse=True)
+
+
+def test_busy_time_is_the_union_of_overlapping_intervals():
+    import trace_kernels as script
+
+    events = [("a", 0, 10), ("b", 5, 12), ("c", 20, 25), ("d", 21, 22)]
+    assert script._busy_ns(events) == 12 + 5
+    assert script._busy_ns([]) == 0

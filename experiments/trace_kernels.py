@@ -1,0 +1,148 @@
+"""Where a call's device time goes, kernel by kernel: the simplex's block-kernel path run under
+``jax.profiler``, its device events summed by kernel name.
+
+    python experiments/trace_kernels.py [--n 1048576] [--piece 131072] [--dtype float32] [--out F.json]
+
+Two calls are traced, each warm, ``--repeats`` times, on bench_solver.py's LPs already on the
+device:
+
+- ``piece``: ``simplex._block_piece`` over one piece (start, Pallas pivot loop and certificate as
+  one program), its inputs prepared beforehand;
+- ``solve``: what gpu_probe.py's ``blocks-*-device`` times, ``--n`` LPs from the device arrays to
+  ``s`` on the host: the checks and casts of ``solver._prepare``, ``simplex.solve_blocks`` over
+  its pieces, and the fetch.
+
+For each it prints the host's wall time, the device's busy time (the union of its kernels'
+intervals) and the idle rest, and the kernels that took the most time, with their counts. The
+idle rest is what the host's dispatches, synchronizations and copies leave the device waiting.
+Off a GPU there is no device plane; the host's XLA threads are summed instead, which only checks
+that the script works.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import glob
+import json
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import bench_solver as bench  # noqa: E402  (also puts the package on the path)
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from jaxforce import simplex, solver  # noqa: E402
+
+
+def _kernel_events(xplane_path):
+    """``(plane kind, line names, [(name, start_ns, end_ns)])``: the device planes' kernel events, or off a
+    GPU those of the host's XLA threads (every line but Python's)."""
+    profile = jax.profiler.ProfileData.from_file(xplane_path)
+    device_planes = [p for p in profile.planes if p.name.startswith("/device:")]
+    if device_planes:
+        lines = [line for p in device_planes for line in p.lines]
+        # the streams' kernels and copies; not the derived lines (modules, ops) that repeat them
+        streams = [line for line in lines if line.name.startswith("Stream")]
+        lines, kind = streams or lines, "device"
+    else:
+        host = profile.find_plane_with_name("/host:CPU")
+        lines = [line for line in (host.lines if host else []) if line.name.startswith("tf_XLA")]
+        kind = "host XLA threads"
+    events = [(e.name, e.start_ns, e.end_ns) for line in lines for e in line.events
+              if e.duration_ns > 0 and not e.name.startswith(("ThreadpoolListener", "SlinkyThreadPool"))]
+    return kind, sorted({line.name for line in lines}), events
+
+
+def _busy_ns(events):
+    """The length of the union of the events' intervals: time with at least one kernel running."""
+    busy, end = 0.0, -np.inf
+    for _, start, stop in sorted(events, key=lambda e: e[1]):
+        if stop > end:
+            busy += stop - max(start, end)
+            end = stop
+    return busy
+
+
+def trace(fn, repeats, top):
+    """``fn`` (warm) run ``repeats`` times under the profiler: the per-call wall, device busy and
+    idle milliseconds, and the ``top`` kernels by total time (per call)."""
+    jax.block_until_ready(fn())
+    with tempfile.TemporaryDirectory() as tmp:
+        with jax.profiler.trace(tmp):
+            t0 = time.perf_counter()
+            for _ in range(repeats):
+                jax.block_until_ready(fn())
+            wall = (time.perf_counter() - t0) / repeats
+        kind, line_names, events = _kernel_events(glob.glob(f"{tmp}/**/*.xplane.pb", recursive=True)[0])
+    per_name = collections.defaultdict(lambda: [0, 0.0])
+    for name, start, stop in events:
+        per_name[name][0] += 1
+        per_name[name][1] += stop - start
+    busy = _busy_ns(events) / repeats / 1e6
+    kernels = sorted(per_name.items(), key=lambda kv: -kv[1][1])[:top]
+    return dict(events_from=kind, lines=line_names[:20], wall_ms=1e3 * wall, busy_ms=busy, idle_ms=1e3 * wall - busy,
+                kernels=[dict(name=name[:160], calls=count / repeats, ms=total / repeats / 1e6)
+                         for name, (count, total) in kernels])
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--n", type=int, default=1 << 20, help="LPs of the traced solve")
+    ap.add_argument("--piece", type=int, default=simplex.LANE_PIECE, help="LPs of the traced piece")
+    ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--top", type=int, default=12, help="kernels listed per call")
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args(argv)
+    if min(args.n, args.piece, args.repeats) < 1:
+        ap.error("--n, --piece and --repeats must be positive")
+    interpret = jax.default_backend() != "gpu"
+    dtype = np.dtype(args.dtype)
+    P = bench.on_device(bench.random_lps(np.random.default_rng(0), max(args.n, args.piece)))
+    device = jax.devices()[0]
+    result = dict(device=f"{device.platform}:{device.device_kind}", jax=jax.__version__, dtype=dtype.name,
+                  n=args.n, piece=args.piece, calls={})
+    print(result["device"], "jax", jax.__version__, "(Pallas interpreter)" if interpret else "", flush=True)
+
+    args_piece, kw = bench.jax_inputs(P, slice(0, args.piece))
+    with jax.enable_x64(True):
+        prepared, static, _, dt = solver._prepare(*args_piece, kw["mu"], kw["fmax"], bench.EDGES, kw["torsion"],
+                                                  bench.S_MAX, None, dtype)
+        flat, _ = simplex._flat_lps(prepared)
+        flat = jax.block_until_ready(flat)
+        s_max = jnp.asarray(bench.S_MAX, dt)
+        # solve_blocks's defaults
+        L, _ = simplex._layout_and_tolerances(prepared[0], prepared[6], static["edges"], static["soft"])
+        entries = math.prod(simplex._padded_shape(L))
+        block = max(1, simplex.BLOCK_ENTRIES // entries)
+        warps = simplex._block_warps(block * entries)
+        calls = {
+            "piece": lambda: simplex._block_piece(*flat, s_max, **static, max_pivots=simplex.MAX_PIVOTS, block=block,
+                                                  num_warps=warps, interpret=interpret),
+            "solve": lambda: bench.kernel_solve(P, slice(0, args.n), dtype, "blocks")[0],
+        }
+        for name, fn in calls.items():
+            row = trace(fn, args.repeats, args.top)
+            lps = args.piece if name == "piece" else args.n
+            row.update(lps=lps, lps_per_s=lps / (row["wall_ms"] / 1e3))
+            result["calls"][name] = row
+            print(f"{name}: {lps} LPs, wall {row['wall_ms']:.2f} ms ({row['lps_per_s']:.3g} LP/s); "
+                  f"{row['events_from']} busy {row['busy_ms']:.2f} ms, idle {row['idle_ms']:.2f} ms", flush=True)
+            for k in row["kernels"]:
+                print(f"  {k['ms']:8.3f} ms  x{k['calls']:<5g} {k['name'][:110]}", flush=True)
+            if args.out:
+                args.out.parent.mkdir(parents=True, exist_ok=True)
+                args.out.write_text(json.dumps(result, indent=2))
+    return result
+
+
+if __name__ == "__main__":
+    main()
