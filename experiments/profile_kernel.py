@@ -6,11 +6,9 @@ on its own over one piece of LPs, already on the device, with ``block_until_read
 
 Stages: the preparation (``solver._prepare``: the input checks, and the copy to the device
 where ``--inputs host``; with ``--inputs device`` the LPs are on the device already), the XLA
-start (``_block_start``: the starting tableaus, padded), the Pallas pivot loop alone
-(``_pallas_blocks`` without extras) and the XLA certificate (``_block_certificate``, its
-reference). Then the kernel that runs the loop and the certificate together (``_pallas_blocks``
-with extras), and the one program that ``solve_blocks`` runs per piece (``_block_piece``: the
-start and that kernel). For the pivot loop it
+start (``_block_start``: the starting tableaus, padded), the Pallas pivot loop
+(``_pallas_blocks``) and the XLA certificate (``_block_certificate``); then the three as the one
+program that ``solve_blocks`` runs per piece (``_block_piece``). For the pivot loop it
 prints the bytes each LP's padded tableau moves (read once, written once) and the HBM bandwidth
 that would imply, and the lane operations of its pivots, so one can see whether the loop is
 bound by memory, arithmetic, or neither (latency and occupancy). Off a GPU the loop runs in
@@ -77,10 +75,6 @@ def profile(P, n, dtype, block, num_warps, repeats, interpret, inputs):
         t_pivots = _best_seconds(pivots, repeats)
         pivoted = pivots()
         t_cert = _best_seconds(lambda: simplex._block_certificate(start, *pivoted, data, s_max, L=L), repeats)
-        extras = simplex._block_extras(data, s_max, L)
-        t_certifying_kernel = _best_seconds(lambda: simplex._pallas_blocks(
-            padded, extras, L=L, tols=tols, max_pivots=simplex.MAX_PIVOTS, block=block, num_warps=num_warps,
-            interpret=interpret), repeats)
         t_piece = _best_seconds(lambda: simplex._block_piece(
             *prepared, s_max, **static, max_pivots=simplex.MAX_PIVOTS, block=block, num_warps=num_warps,
             interpret=interpret), repeats)
@@ -98,7 +92,7 @@ def profile(P, n, dtype, block, num_warps, repeats, interpret, inputs):
     return dict(
         dtype=np.dtype(dtype).name, block=block, num_warps=num_warps, inputs=inputs, n=n, padded_shape=[RP, CP],
         seconds=stages, share={k: v / total for k, v in stages.items()}, lps_all_stages=n / total,
-        certifying_kernel_seconds=t_certifying_kernel, piece_seconds=t_piece, lps_prepare_and_piece=n / (t_prepare + t_piece), device_checks_seconds=t_checks,
+        piece_seconds=t_piece, lps_prepare_and_piece=n / (t_prepare + t_piece), device_checks_seconds=t_checks,
         lps_pivot_loop=n / t_pivots, pivots_mean=float(counts.mean()), pivots_block_slowest_mean=float(slowest.mean()),
         pivot_loop_gb_per_s=n * tableau_bytes / t_pivots / 1e9,
         pivot_loop_gops_per_s=n * float(slowest.mean()) * ops_per_pivot / t_pivots / 1e9,
@@ -139,7 +133,6 @@ def main(argv=None):
                   "ms: " + ", ".join(f"{k} {1e3 * v:.1f}" for k, v in sec.items())
                   + f" (of it the device's fused checks {1e3 * row['device_checks_seconds']:.1f})"
                   + f"; pivots {row['pivots_mean']:.1f} (block's slowest {row['pivots_block_slowest_mean']:.1f})"
-                  + f"; loop and certificate in one kernel {1e3 * row['certifying_kernel_seconds']:.1f} ms"
                   + f"; start, loop and certificate as one program {1e3 * row['piece_seconds']:.1f} ms, "
                   f"with the preparation {row['lps_prepare_and_piece']:.3g} LP/s",
                   flush=True)

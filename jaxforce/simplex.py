@@ -528,227 +528,40 @@ def _block_pivots(tableau, max_pivots, L, tols):
 
 
 @functools.partial(jax.jit, static_argnames=("L", "tols", "max_pivots", "block", "num_warps", "interpret"))
-def _pallas_blocks(padded, extras=None, *, L, tols, max_pivots, block, num_warps, interpret):
-    """:func:`_block_pivots` as one Pallas call over blocks of ``padded (n, RP, CP)``. With
-    ``extras`` (:func:`_block_extras`) the certificate runs in the same kernel
-    (:func:`_block_certify`), which returns the packed results ``(n, CP)``, the status and the
-    pivots ``(n,)``; without, the loop alone returns the final tableaus, the ``(n, RP)`` basis and
-    ``(n,)`` improvable, blocked, pivots (for :func:`_block_certificate`: the tests' reference, and
-    experiments/profile_kernel.py's stages). ``interpret``: Pallas's interpreter (XLA, any
-    backend) instead of Triton, for tests on a CPU."""
+def _pallas_blocks(padded, *, L, tols, max_pivots, block, num_warps, interpret):
+    """:func:`_block_pivots` as one Pallas call over blocks of ``padded (n, RP, CP)``; returns the
+    final tableaus, ``(n, RP)`` basis and ``(n,)`` improvable, blocked, pivots. ``interpret``:
+    Pallas's interpreter (XLA, any backend) instead of Triton, for tests on a CPU."""
     from jax.experimental import pallas as pl
 
     n, RP, CP = padded.shape
-    flag = jax.ShapeDtypeStruct((n,), jnp.int32)
-    flag_block = pl.BlockSpec((block,), lambda p: (p,))
-    tableau_block = pl.BlockSpec((block, RP, CP), lambda p: (p, 0, 0))
-    if extras is None:
-        def kernel(tableau_ref, final_ref, basis_ref, improvable_ref, blocked_ref, pivots_ref):
-            tableau, basis, improvable, blocked, pivots = _block_pivots(tableau_ref[...], max_pivots, L, tols)
-            final_ref[...] = tableau
-            basis_ref[...] = basis
-            improvable_ref[...] = improvable
-            blocked_ref[...] = blocked
-            pivots_ref[...] = pivots
 
-        inputs, in_specs = (padded,), [tableau_block]
-        out_shape = (jax.ShapeDtypeStruct((n, RP, CP), padded.dtype), jax.ShapeDtypeStruct((n, RP), jnp.int32),
-                     flag, flag, flag)
-        out_specs = (tableau_block, pl.BlockSpec((block, RP), lambda p: (p, 0)), flag_block, flag_block, flag_block)
-    else:
-        def kernel(tableau_ref, extras_ref, packed_ref, status_ref, pivots_ref):
-            final, basis, improvable, blocked, pivots = _block_pivots(tableau_ref[...], max_pivots, L, tols)
-            # the start read again: kept live through the loop it would double the registers
-            packed, status = _block_certify(tableau_ref[...], final, basis, improvable, blocked, extras_ref[...], L)
-            packed_ref[...] = packed
-            status_ref[...] = status
-            pivots_ref[...] = pivots
+    def kernel(tableau_ref, final_ref, basis_ref, improvable_ref, blocked_ref, pivots_ref):
+        tableau, basis, improvable, blocked, pivots = _block_pivots(tableau_ref[...], max_pivots, L, tols)
+        final_ref[...] = tableau
+        basis_ref[...] = basis
+        improvable_ref[...] = improvable
+        blocked_ref[...] = blocked
+        pivots_ref[...] = pivots
 
-        inputs = (padded, extras)
-        in_specs = [tableau_block, pl.BlockSpec((block, extras.shape[1]), lambda p: (p, 0))]
-        out_shape = (jax.ShapeDtypeStruct((n, CP), padded.dtype), flag, flag)
-        out_specs = (pl.BlockSpec((block, CP), lambda p: (p, 0)), flag_block, flag_block)
     params = {}
     if not interpret:
         from jax.experimental.pallas import triton as pltriton
 
         params["compiler_params"] = pltriton.CompilerParams(num_warps=num_warps, num_stages=1)
-    return pl.pallas_call(kernel, out_shape=out_shape, grid=(n // block,), in_specs=in_specs, out_specs=out_specs,
-                          interpret=interpret, **params)(*inputs)
-
-
-# The certificate inside the kernel. Written apart (:func:`_block_certificate`, XLA), it cost
-# about as much as half the pivot loop on an H200: the final tableaus went out to memory (4 KB an
-# LP in float32) and came back, and the vmapped small products ran as XLA kernels of their own.
-# Here it is :func:`_certificate`'s arithmetic on the program's tiles, with every gather and
-# scatter (the basic columns, ``B^-1``'s columns in identity order) a masked sum along an axis,
-# and the program writes one row of results per LP instead of its tableau.
-
-# Per-LP scalars the kernel's certificate reads, at these offsets of ``extras``: rho, s_max, the
-# six row scales, then C fmax and m H-row norms.
-_EXTRA_RHO, _EXTRA_S_MAX, _EXTRA_ROW_SCALE = 0, 1, 2
-_EXTRA_FMAX = _EXTRA_ROW_SCALE + 6
-
-
-def _extras_width(L):
-    """The padded width of ``extras`` (a power of two)."""
-    return 1 << (_EXTRA_FMAX + L.C + L.m - 1).bit_length()
-
-
-def _block_extras(data, s_max, L):
-    """``(n, _extras_width(L))``: the scalars of :data:`_EXTRA_RHO` and after, per LP."""
-    n = data.rho.shape[0]
-    columns = [data.rho[:, None], jnp.broadcast_to(s_max, (n, 1)).astype(data.rho.dtype), data.row_scale, data.fmax,
-               data.hnorm]
-    extras = jnp.concatenate(columns, axis=1)
-    return jnp.pad(extras, ((0, 0), (0, _extras_width(L) - extras.shape[1])))
-
-
-def _identity_column(rows, L):
-    """For row indices ``rows`` (an int array), the column that started as that row's identity
-    (``L.identity_columns()``, built from the indices: a Triton kernel holds no constant arrays);
-    -1 past the constraint rows."""
-    column = jnp.where(rows < 6, L.a + rows, jnp.where(rows < 6 + L.C, L.u + rows - 6,
-                                                       jnp.where(rows < L.rows - 1, L.r + rows - 6 - L.C, L.q)))
-    return jnp.where(rows < L.rows, column, -1)
-
-
-def _spread(values, first, count, width, at):
-    """``(B, width)``: entries ``first .. first + count`` of ``values (B, n)`` moved to positions
-    ``at .. at + count``, zeros elsewhere (a masked sum: exact)."""
-    B, n = values.shape
-    src = jax.lax.broadcasted_iota(jnp.int32, (B, width, n), 2)
-    dst = jax.lax.broadcasted_iota(jnp.int32, (B, width, n), 1)
-    inside = (dst >= at) & (dst < at + count) & (src == dst - at + first)
-    return jnp.sum(jnp.where(inside, values[:, None, :], 0.0), axis=2)
-
-
-def _block_certify(start, final, basis, improvable, blocked, extras, L):
-    """:func:`_certificate` for each LP of a block, from its padded starting and final tableaus
-    ``(B, RP, CP)``, the basis ``(B, RP)``, the flags ``(B,)`` and the ``extras``. Returns the
-    ``status (B,)`` int32 and the results packed in one ``(B, CP)`` row per LP in the tableau's
-    column order: ``lam`` over the x columns, ``s`` in column t, the row duals (``y``, then the
-    budget and limit multipliers, all in original units) from column t + 1 on, one per
-    constraint row, and the residual in the right-hand-side column (:func:`_block_unpack`)."""
-    dtype = start.dtype
-    d = np.dtype(dtype)
-    B, RP, CP = start.shape
-    R, CK, rhs_col = L.rows, L.C * L.K, L.n_cols
-    row = jax.lax.broadcasted_iota(jnp.int32, (B, RP), 1)
-    col = jax.lax.broadcasted_iota(jnp.int32, (B, CP), 1)
-    row3 = jax.lax.broadcasted_iota(jnp.int32, (B, RP, CP), 1)
-    col3 = jax.lax.broadcasted_iota(jnp.int32, (B, RP, CP), 2)
-    real = row < R
-    at_identity = col3 == _identity_column(row3, L)  # (k, the column that held row k's identity)
-    at_basic = (col3 == basis[:, :, None]) & (row3 < R)  # (r, the column basic in row r)
-
-    def rows_only(z):
-        return jnp.where(real, z, 0.0)
-
-    def pick_col(tableau, c):
-        return jnp.sum(jnp.where(col3 == c, tableau, 0.0), axis=2)
-
-    def pick_row(tableau, r):
-        return jnp.sum(jnp.where(row3 == r, tableau, 0.0), axis=1)
-
-    def b_inv(z):  # B^-1 z: B^-1's column k is the final tableau's column of row k's identity
-        z_at_columns = jnp.sum(jnp.where(at_identity, z[:, :, None], 0.0), axis=1)
-        return rows_only(jnp.sum(final * z_at_columns[:, None, :], axis=2))
-
-    def b_inv_t(w):  # B^-T w
-        columns = jnp.sum(final * rows_only(w)[:, :, None], axis=1)
-        return jnp.sum(jnp.where(at_identity, columns[:, None, :], 0.0), axis=2)
-
-    def scatter_basic(values):  # the vector over columns with each row's value at its basic column
-        return jnp.sum(jnp.where(at_basic, values[:, :, None], 0.0), axis=1)
-
-    def gather_basic(w):  # w at each row's basic column
-        return jnp.sum(jnp.where(at_basic, w[:, None, :], 0.0), axis=2)
-
-    def constraints_times(p):  # the starting constraint rows times a vector over the columns
-        return jnp.sum(jnp.where(col3 < rhs_col, start * p[:, None, :], 0.0), axis=2)
-
-    def constraints_transposed_times(prices):
-        return jnp.sum(jnp.where(col3 < rhs_col, start * rows_only(prices)[:, :, None], 0.0), axis=1)
-
-    # one step of iterative refinement of the basic values and the simplex multipliers
-    rhs = rows_only(pick_col(start, rhs_col))
-    values = rows_only(pick_col(final, rhs_col))
-    values = values + b_inv(rhs - constraints_times(scatter_basic(values)))
-    cost = pick_row(start, R)
-    prices = -jnp.sum(jnp.where(at_identity, pick_row(final, R)[:, None, :], 0.0), axis=2)
-    prices = prices + b_inv_t(gather_basic(cost - constraints_transposed_times(prices)))
-    primal = scatter_basic(values)
-    is_x = col < CK
-    t = jnp.sum(jnp.where(col == L.t, primal, 0.0), axis=1)
-
-    # primal infeasibility: |A x + v t| on the equality rows, Hs x - hs and the budgets' and the
-    # t bound's excess on the others (each row's x and t columns of the start, against its rhs)
-    row_activity = jnp.sum(jnp.where(col3 <= L.t, start * primal[:, None, :], 0.0), axis=2)
-    equality = row < 6
-    r_E_size = jnp.max(jnp.where(equality, jnp.abs(row_activity), 0.0), axis=1)
-    excess = jnp.where(equality | ~real, 0.0, jnp.maximum(row_activity - rhs, 0.0))
-    primal_infeasibility = jnp.maximum(jnp.maximum(r_E_size, jnp.max(excess, axis=1)),
-                                       jnp.maximum(jnp.max(jnp.where(is_x, jnp.maximum(-primal, 0.0), 0.0), axis=1),
-                                                   jnp.maximum(-t, 0.0)))
-    # dual infeasibility: the x columns' reduced costs, t's, and the inequality multipliers' signs
-    priced = constraints_transposed_times(prices)
-    reduced_x = jnp.max(jnp.where(is_x, jnp.maximum(priced, 0.0), 0.0), axis=1)
-    reduced_t = jnp.maximum(1.0 + jnp.sum(jnp.where(col == L.t, priced, 0.0), axis=1), 0.0)
-    multiplier_sign = jnp.max(jnp.where(equality | ~real, 0.0, jnp.maximum(prices, 0.0)), axis=1)
-    dual_infeasibility = jnp.maximum(jnp.maximum(reduced_x, reduced_t), multiplier_sign)
-    # the gap: sum(pu) + hs . pr + T pq - t, the inequality rows' multipliers against their rhs
-    bound = -jnp.sum(jnp.where(equality, 0.0, prices * rhs), axis=1)
-    gap = jnp.abs(bound - t) / (1.0 + jnp.abs(t))
-    residual = jnp.maximum(jnp.maximum(primal_infeasibility, dual_infeasibility), gap)
-
-    def extra(offset):
-        return jnp.sum(jnp.where(jax.lax.broadcasted_iota(jnp.int32, extras.shape, 1) == offset, extras, 0.0), axis=1)
-
-    rho, s_max = extra(_EXTRA_RHO), extra(_EXTRA_S_MAX)
-    v = jnp.where(equality, pick_col(start, L.t), 0.0)
-    tiny = float(np.sqrt(np.finfo(d).tiny))
-    s_uncertainty = r_E_size / jnp.maximum(jnp.sqrt(jnp.sum(v * v, axis=1)) * jnp.maximum(t, rho), tiny)
-    finite = jnp.isfinite(residual)
-    ok = (improvable == 0) & (blocked == 0) & finite & (residual < solver._CONVERGED_TOL[d])
-    ok = ok & (s_uncertainty < solver._S_UNCERTAINTY_TOL[d])
-    status = jnp.where(ok, int(solver.Status.CONVERGED), int(solver.Status.INACCURATE)).astype(jnp.int32)
-    residual = jnp.where(finite, residual, np.inf)
-    s = jnp.minimum(jnp.maximum(t / rho, 0.0), s_max)
-
-    # results in original units: lam = fmax_c x, y row_scale / rho, pu / (rho fmax), pr / (rho hnorm)
-    fmax_of_column = jnp.sum(_spread_by_contact(extras, L), axis=2)
-    lam = jnp.maximum(primal, 0.0) * fmax_of_column
-    row_scale = _spread(extras, _EXTRA_ROW_SCALE, 6, RP, 0)
-    fmax_of_row = _spread(extras, _EXTRA_FMAX, L.C, RP, 6)
-    hnorm_of_row = _spread(extras, _EXTRA_FMAX + L.C, L.m, RP, 6 + L.C)
-    sign = jnp.where(equality, 1.0, -1.0)  # y = prices; pu, pr = -prices
-    unit = jnp.where(equality, row_scale, 1.0 / jnp.where(real & ~equality, fmax_of_row + hnorm_of_row, 1.0))
-    row_duals = jnp.where(row < R - 1, sign * prices * unit, 0.0) / rho[:, None]
-    at_dual_column = (col3 == row3 + (L.t + 1)) & (row3 < R)
-    packed = jnp.where(is_x, lam, 0.0) + jnp.sum(jnp.where(at_dual_column, row_duals[:, :, None], 0.0), axis=1)
-    packed = jnp.where(col == L.t, s[:, None], jnp.where(col == rhs_col, residual[:, None], packed))
-    return packed, status
-
-
-def _spread_by_contact(extras, L):
-    """``(B, CP, EP)``: ``extras`` masked to each x column's contact's fmax (summed over the last
-    axis, that contact's fmax per column)."""
-    B, EP = extras.shape
-    CP = _padded_shape(L)[1]
-    c = jax.lax.broadcasted_iota(jnp.int32, (B, CP, EP), 1)
-    e = jax.lax.broadcasted_iota(jnp.int32, (B, CP, EP), 2)
-    first = (e - _EXTRA_FMAX) * L.K  # contact e - _EXTRA_FMAX owns columns first .. first + K
-    mine = (e >= _EXTRA_FMAX) & (e < _EXTRA_FMAX + L.C) & (c >= first) & (c < first + L.K)
-    return jnp.where(mine, extras[:, None, :], 0.0)
-
-
-def _block_unpack(packed, status, pivots, L):
-    """:func:`_block_certify`'s packed rows as :func:`_certificate`'s outputs, plus the pivots."""
-    CK, t = L.C * L.K, L.t
-    duals = packed[:, t + 1:t + 1 + L.rows - 1]
-    return (packed[:, t], status, packed[:, L.n_cols], packed[:, :CK], duals[:, :6], duals[:, 6:6 + L.C],
-            duals[:, 6 + L.C:6 + L.C + L.m], pivots)
+    flag = jax.ShapeDtypeStruct((n,), jnp.int32)
+    flag_block = pl.BlockSpec((block,), lambda p: (p,))
+    return pl.pallas_call(
+        kernel,
+        out_shape=(jax.ShapeDtypeStruct((n, RP, CP), padded.dtype), jax.ShapeDtypeStruct((n, RP), jnp.int32),
+                   flag, flag, flag),
+        grid=(n // block,),
+        in_specs=[pl.BlockSpec((block, RP, CP), lambda p: (p, 0, 0))],
+        out_specs=(pl.BlockSpec((block, RP, CP), lambda p: (p, 0, 0)), pl.BlockSpec((block, RP), lambda p: (p, 0)),
+                   flag_block, flag_block, flag_block),
+        interpret=interpret,
+        **params,
+    )(padded)
 
 
 @functools.partial(jax.jit, static_argnames=("edges", "soft"))
@@ -772,15 +585,14 @@ def _block_certificate(start, final, basis, improvable, blocked, pivots, data, s
 @functools.partial(jax.jit, static_argnames=("edges", "soft", "max_pivots", "block", "num_warps", "interpret"))
 def _block_piece(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, max_pivots, block,
                  num_warps, interpret):
-    """One flat piece of LPs through the start (XLA) and the pivot loop and certificate (one
-    Pallas kernel), as one program: one dispatch, and of each LP only its padded starting
-    tableau and a row of results pass through memory."""
+    """One flat piece of LPs through the start, the pivot loop and the certificate, as one
+    program: one dispatch instead of three, and the certificate reads the starting tableaus back
+    from the padded ones, so the unpadded copy is never written."""
     L, tols = _layout_and_tolerances(points, H, edges, soft)
     _, padded, data = _block_start(points, normals, wrench, mu, fmax, torsion, H, h, s_max, edges=edges, soft=soft)
-    packed, status, pivots = _pallas_blocks(padded, _block_extras(data, s_max, L), L=L, tols=tols,
-                                            max_pivots=max_pivots, block=block, num_warps=num_warps,
-                                            interpret=interpret)
-    return _block_unpack(packed, status, pivots, L)
+    pivoted = _pallas_blocks(padded, L=L, tols=tols, max_pivots=max_pivots, block=block, num_warps=num_warps,
+                             interpret=interpret)
+    return _block_certificate(padded[:, :L.rows + 1, :L.n_cols + 1], *pivoted, data, s_max, L=L)
 
 
 def _kernel_backend(backend, cpu_stand_in):

@@ -270,7 +270,7 @@ def test_profile_kernel_times_every_stage_from_host_and_device_inputs(tmp_path):
         assert set(row["seconds"]) == {"prepare", "start", "pivots", "certificate"}
         assert all(t > 0 for t in row["seconds"].values()) and abs(sum(row["share"].values()) - 1) < 1e-9
         assert row["padded_shape"] == [16, 64] and 1 <= row["pivots_mean"] <= row["pivots_block_slowest_mean"]
-        assert row["device_checks_seconds"] >= 0 and row["piece_seconds"] > 0 and row["certifying_kernel_seconds"] > 0
+        assert row["device_checks_seconds"] >= 0 and row["piece_seconds"] > 0
         assert row["lps_prepare_and_piece"] == 64 / (row["seconds"]["prepare"] + row["piece_seconds"])
     # the same LPs pivot alike wherever they start; two a program wait for the slower of each pair
     assert rows["device", 1]["pivots_mean"] == rows["host", 1]["pivots_mean"] == rows["host", 2]["pivots_mean"]
