@@ -121,9 +121,10 @@ class _Data(NamedTuple):
     hnorm: jax.Array  # (m,)
 
 
-def _start(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft):
+def _start(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, shape=None):
     """One LP's starting tableau ``(rows + 1, n_cols + 1)`` (artificials and slacks basic) and its
-    scaled data."""
+    scaled data. ``shape``: a larger ``(rows, columns)`` to write the tableau into, zeros around it
+    (the block kernel's padding, written once instead of padded after)."""
     dtype = points.dtype
     C = points.shape[0]
     K = generators_per_contact(edges, soft)
@@ -139,26 +140,29 @@ def _start(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, so
         Hs, hs, hnorm = jnp.zeros((0, C * K), dtype), jnp.zeros((0,), dtype), jnp.ones((0,), dtype)
     # Everything but the data is a NumPy constant: the tableau is one concatenation per block of
     # rows (assembling it from many small pieces cost more than the scaling, under vmap).
-    template = _template(L, dtype)
+    template = _template(L, dtype, shape or (L.rows + 1, L.n_cols + 1))
+    rhs = L.n_cols
     tableau = jnp.concatenate([
         jnp.concatenate([A_eq, v[:, None], template[:6, L.t + 1:]], axis=1),
         template[6:6 + C],
-        jnp.concatenate([Hs, template[6 + C:6 + C + m, L.t:-1], hs[:, None]], axis=1),
-        jnp.concatenate([template[L.rows - 1:L.rows, :-1], T[None, None]], axis=1),
+        jnp.concatenate([Hs, template[6 + C:6 + C + m, L.t:rhs], hs[:, None], template[6 + C:6 + C + m, rhs + 1:]],
+                        axis=1),
+        jnp.concatenate([template[L.rows - 1:L.rows, :rhs], T[None, None], template[L.rows - 1:L.rows, rhs + 1:]],
+                        axis=1),
         template[L.rows:],
     ], axis=0)
     return tableau, _Data(A_eq, v, T, rho, row_scale, fmax, Hs, hs, hnorm)
 
 
 @functools.lru_cache(maxsize=None)
-def _template(L, dtype):
-    """The tableau's constant entries: budget rows (ones over each contact's columns, the slack,
-    the right-hand side 1), the slacks' and artificials' identity, the t-bound row and the
-    objective (minimize -t)."""
-    table = np.zeros((L.rows + 1, L.n_cols + 1), dtype)
+def _template(L, dtype, shape):
+    """The tableau's constant entries, in a zero array of ``shape``: budget rows (ones over each
+    contact's columns, the slack, the right-hand side 1), the slacks' and artificials' identity,
+    the t-bound row and the objective (minimize -t)."""
+    table = np.zeros(shape, dtype)
     for c in range(L.C):
         table[6 + c, c * L.K:(c + 1) * L.K] = 1.0
-        table[6 + c, -1] = 1.0
+        table[6 + c, L.n_cols] = 1.0
     table[np.arange(L.rows), L.identity_columns()] = 1.0
     table[L.rows - 1, L.t] = 1.0
     table[L.rows, L.t] = -1.0
@@ -274,12 +278,10 @@ def _certificate(start, tableau, basis, improvable, blocked, data, s_max, L):
     budget = start[6:6 + L.C, :CK]
     A_eq, v, T, rho = data.A_eq, data.v, data.T, data.rho
     r_E = A_eq @ x + v * t
-    primal_infeasibility = jnp.max(jnp.concatenate([
-        jnp.abs(r_E), jnp.maximum(budget @ x - 1.0, 0.0), jnp.maximum(data.Hs @ x - data.hs, 0.0),
-        jnp.maximum(-x, 0.0), jnp.stack([jnp.maximum(t - T, 0.0), jnp.maximum(-t, 0.0)])]))
+    primal_infeasibility = _largest(jnp.abs(r_E), budget @ x - 1.0, data.Hs @ x - data.hs, -x, t - T, -t)
     zx = pu @ budget + pr @ data.Hs - y @ A_eq
     zt = -1.0 - v @ y + pq
-    dual_infeasibility = jnp.max(jnp.maximum(-jnp.concatenate([zx, zt[None], pu, pr, pq[None]]), 0.0))
+    dual_infeasibility = _largest(-zx, -zt, -pu, -pr, -pq)
     gap = jnp.abs(jnp.sum(pu) + data.hs @ pr + T * pq - t) / (1.0 + jnp.abs(t))
     residual = jnp.maximum(jnp.maximum(primal_infeasibility, dual_infeasibility), gap)
     tiny = jnp.asarray(np.sqrt(np.finfo(d).tiny), dtype)
@@ -291,6 +293,13 @@ def _certificate(start, tableau, basis, improvable, blocked, data, s_max, L):
     s = jnp.clip(t / rho, 0.0, s_max)
     lam = jnp.maximum(x, 0.0) * jnp.repeat(data.fmax, L.K)
     return (s, status, residual, lam, y * data.row_scale / rho, pu / (rho * data.fmax), pr / (rho * data.hnorm))
+
+
+def _largest(*values):
+    """The largest entry of all ``values`` (scalars and vectors, the empty ones skipped), and at
+    least 0: as a maximum of maxima, with no concatenation for XLA to write out (on a GPU the
+    certificate's two concatenations were kernels of their own)."""
+    return functools.reduce(jnp.maximum, [jnp.max(v) for v in values if v.size], jnp.zeros((), values[0].dtype))
 
 
 def _layout_and_tolerances(points, H, edges, soft):
@@ -313,9 +322,9 @@ def _flat_lps(arrays):
             for a, n in zip(arrays, solver._CORE_NDIM)], lead
 
 
-def _starts(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft):
+def _starts(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, shape=None):
     """:func:`_start` for each LP of a flat batch (one leading axis)."""
-    return jax.vmap(functools.partial(_start, edges=edges, soft=soft), in_axes=(0,) * 8 + (None,))(
+    return jax.vmap(functools.partial(_start, edges=edges, soft=soft, shape=shape), in_axes=(0,) * 8 + (None,))(
         points, normals, wrench, mu, fmax, torsion, H, h, s_max)
 
 
@@ -567,11 +576,12 @@ def _pallas_blocks(padded, *, L, tols, max_pivots, block, num_warps, interpret):
 @functools.partial(jax.jit, static_argnames=("edges", "soft"))
 def _block_start(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft):
     """The starting tableaus ``(n, rows + 1, n_cols + 1)``, the same padded to
-    :func:`_padded_shape`, and the scaled data, of one flat piece of LPs."""
-    start, data = _starts(points, normals, wrench, mu, fmax, torsion, H, h, s_max, edges=edges, soft=soft)
+    :func:`_padded_shape` (written as such: on an H200 padding them after took as long as writing
+    them), and the scaled data, of one flat piece of LPs."""
     L, _ = _layout_and_tolerances(points, H, edges, soft)
-    RP, CP = _padded_shape(L)
-    return start, jnp.pad(start, ((0, 0), (0, RP - start.shape[1]), (0, CP - start.shape[2]))), data
+    padded, data = _starts(points, normals, wrench, mu, fmax, torsion, H, h, s_max, edges=edges, soft=soft,
+                           shape=_padded_shape(L))
+    return padded[:, :L.rows + 1, :L.n_cols + 1], padded, data
 
 
 @functools.partial(jax.jit, static_argnames=("L",))
@@ -613,15 +623,31 @@ def _in_pieces(flat, lead, piece, block, solve_piece):
         piece = -(-max(n_lps, 1) // block) * block
     if piece % block:
         raise ValueError(f"block ({block}) must divide piece ({piece})")
-    parts = []
-    for first in range(0, n_lps, piece):
-        if first + piece <= n_lps:  # a slice: no index array sent to the device
-            parts.append(solve_piece([a[first:first + piece] for a in flat]))
-        else:
-            idx = np.minimum(np.arange(first, first + piece), n_lps - 1)
-            parts.append(solve_piece([a[idx] for a in flat]))
-    out = [jnp.concatenate(p)[:n_lps] for p in zip(*parts)]
-    return tuple(o.reshape(lead + o.shape[1:]) for o in out)
+    pieces = [list(flat)] if n_lps == piece else _split_into_pieces(tuple(flat), piece=piece)
+    return _join_pieces([solve_piece(list(arrays)) for arrays in pieces], lead=lead)
+
+
+# Cutting the batch into pieces and joining their outputs are one program each: sliced one array
+# and piece at a time, with jnp indexing, they were ~50 dispatches for 1,048,576 LPs, each with
+# its start index copied from the host, and the GPU sat idle between them (trace_kernels.py on an
+# H200: busy 25 ms of the call's 36).
+
+
+@functools.partial(jax.jit, static_argnames="piece")
+def _split_into_pieces(flat, piece):
+    """Per piece of ``piece`` LPs, the flat arrays' slices; the last piece padded with copies of
+    the last LP."""
+    n = flat[0].shape[0]
+    n_pieces = -(-n // piece)
+    padded = [jnp.concatenate([a, jnp.broadcast_to(a[-1:], (n_pieces * piece - n,) + a.shape[1:])]) for a in flat]
+    return [[a[first:first + piece] for a in padded] for first in range(0, n_pieces * piece, piece)]
+
+
+@functools.partial(jax.jit, static_argnames="lead")
+def _join_pieces(parts, lead):
+    """The pieces' outputs (per piece a tuple) joined, cut to the batch and reshaped to ``lead``."""
+    n_lps = math.prod(lead)
+    return tuple(jnp.concatenate(p)[:n_lps].reshape(lead + p[0].shape[1:]) for p in zip(*parts))
 
 
 def solve_blocks(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, n_iter, backend=None,

@@ -736,27 +736,49 @@ def _arrays_to_check_on_device(named):
     return on_device
 
 
+def _fact_layout(names, unit):
+    """The ``(name, fact)`` pairs that :func:`_facts_on_device` stacks, in its order."""
+    return tuple((name, fact) for name in names
+                 for fact in ("finite", "min") + (("smallest squared norm", "largest squared norm") if name in unit else ()))
+
+
 @functools.partial(jax.jit, static_argnames="unit")
 def _facts_on_device(arrays, unit):
-    """Per array: all entries finite, the smallest entry, and for the names in ``unit`` the
-    smallest and largest squared norm over the last axis."""
+    """:func:`_fact_layout`'s facts of ``arrays`` (name -> array) as one vector: per array whether
+    all entries are finite (1 or 0) and its smallest entry, and for the names in ``unit`` the
+    smallest and largest squared norm over the last axis. One vector, so that fetching it is one
+    transfer (a tree of scalars was one transfer each, 17 on the benchmark's calls)."""
     def facts(name, a):
-        out = dict(finite=jnp.all(jnp.isfinite(a)), min=jnp.min(a))
+        out = [jnp.all(jnp.isfinite(a)), jnp.min(a)]
         if name in unit:
             squared = jnp.sum(a * a, axis=-1)
-            out["squared_norm_range"] = (jnp.min(squared), jnp.max(squared))
+            out += [jnp.min(squared), jnp.max(squared)]
         return out
-    return {name: facts(name, a) for name, a in arrays.items()}
+
+    values = [v for name in sorted(arrays) for v in facts(name, arrays[name])]
+    # the widest dtype among them: a float32 or float64 entry, and 0 or 1, convert exactly
+    dtype = jnp.result_type(*(v.dtype for v in values), jnp.float32)
+    return jnp.stack([v.astype(dtype) for v in values])
 
 
 def _device_facts(named, unit=("normals",)):
-    """:func:`_facts_on_device` of :func:`_arrays_to_check_on_device`'s arrays, on the host as
-    Python scalars; ``{}`` where none are checked there."""
+    """:func:`_facts_on_device` of :func:`_arrays_to_check_on_device`'s arrays, on the host:
+    name -> {"finite": bool, "min": float, and for ``unit`` arrays "squared_norm_range": (float,
+    float)}; ``{}`` where none are checked there."""
     arrays = _arrays_to_check_on_device(named)
     if not arrays:
         return {}
-    fetched = jax.device_get(_facts_on_device(arrays, unit=tuple(k for k in unit if k in arrays)))
-    return jax.tree.map(lambda x: x.item(), fetched)
+    unit = tuple(k for k in unit if k in arrays)
+    layout = _fact_layout(sorted(arrays), unit)
+    fetched = np.asarray(jax.device_get(_facts_on_device(arrays, unit=unit))).tolist()
+    facts = {}
+    for (name, fact), value in zip(layout, fetched):
+        facts.setdefault(name, {})[fact] = value
+    for fact in facts.values():
+        fact["finite"] = bool(fact["finite"])
+        if "smallest squared norm" in fact:
+            fact["squared_norm_range"] = (fact.pop("smallest squared norm"), fact.pop("largest squared norm"))
+    return facts
 
 
 def _check_finite(name, value, facts=None):
