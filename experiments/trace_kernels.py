@@ -101,6 +101,8 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--top", type=int, default=12, help="kernels listed per call")
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--hlo", type=Path, default=None,
+                    help="write the piece's optimized HLO here: which operations each fusion named above holds")
     args = ap.parse_args(argv)
     if min(args.n, args.piece, args.repeats) < 1:
         ap.error("--n, --piece and --repeats must be positive")
@@ -124,9 +126,12 @@ def main(argv=None):
         entries = math.prod(simplex._padded_shape(L))
         block = max(1, simplex.BLOCK_ENTRIES // entries)
         warps = simplex._block_warps(block * entries)
+        piece_options = dict(static, max_pivots=simplex.MAX_PIVOTS, block=block, num_warps=warps, interpret=interpret)
+        if args.hlo:
+            args.hlo.parent.mkdir(parents=True, exist_ok=True)
+            args.hlo.write_text(simplex._block_piece.lower(*flat, s_max, **piece_options).compile().as_text())
         calls = {
-            "piece": lambda: simplex._block_piece(*flat, s_max, **static, max_pivots=simplex.MAX_PIVOTS, block=block,
-                                                  num_warps=warps, interpret=interpret),
+            "piece": lambda: simplex._block_piece(*flat, s_max, **piece_options),
             "solve": lambda: bench.kernel_solve(P, slice(0, args.n), dtype, "blocks")[0],
         }
         for name, fn in calls.items():

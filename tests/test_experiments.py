@@ -300,8 +300,11 @@ def test_trace_kernels_sums_the_traced_events_of_both_calls(tmp_path):
     import trace_kernels as script
 
     out = tmp_path / "trace.json"
-    result = script.main(["--n", "48", "--piece", "32", "--repeats", "1", "--top", "5", "--out", str(out)])
+    hlo = tmp_path / "piece.hlo"
+    result = script.main(["--n", "48", "--piece", "32", "--repeats", "1", "--top", "5", "--out", str(out),
+                          "--hlo", str(hlo)])
     assert json.loads(out.read_text()) == result
+    assert "ENTRY" in hlo.read_text()
     assert set(result["calls"]) == {"piece", "solve"}
     for name, call in result["calls"].items():
         assert call["lps"] == (32 if name == "piece" else 48)
