@@ -1,13 +1,16 @@
 #!/usr/bin/env bash
 # The GPU measurements of the performance issue, in stages that each fit a 10-minute slot:
 #
-#   bash experiments/gpu_benchmarks.sh OUT_DIR [probe] [sweep] [plan] [stream]
+#   bash experiments/gpu_benchmarks.sh OUT_DIR [probe] [trace] [sweep] [plan] [stream]
 #                                                          (default: sweep plan stream)
 #
 #   probe   gpu_probe.py: LP/s of the block kernel, the XLA simplex, the structured IPM and the lane kernel at
 #           1,048,576 LPs, a line per method as it is measured, within $PROBE_LIMIT s (default
 #           150). For a call with little device time left, or to learn first whether Triton
 #           builds the kernel at all.
+#   trace   trace_kernels.py: the block kernel's piece and a 1,048,576-LP call under jax.profiler,
+#           device time by kernel, busy against idle, and the piece's optimized HLO (which
+#           operations each fusion holds); float32, then float64. About 40 s.
 #   sweep   bench_solver.py at $SWEEP_BATCH LPs (default 262,144: at 1,048,576 the sweep did not
 #           finish within 200 s or 320 s on an H200; at 262,144, with one kernel setting, it
 #           took 113 s, compilations included): the naive vmapped IPM, the structured IPM
@@ -24,7 +27,7 @@
 # Each stage writes its JSON and a log into OUT_DIR. Needs the package importable (pip install -e .);
 # $PYTHON (default python3) runs the scripts.
 set -uo pipefail
-out=${1:?usage: gpu_benchmarks.sh OUT_DIR [probe] [sweep] [plan] [stream]}
+out=${1:?usage: gpu_benchmarks.sh OUT_DIR [probe] [trace] [sweep] [plan] [stream]}
 shift
 stages=${*:-sweep plan stream}
 here=$(dirname "$0")
@@ -36,6 +39,11 @@ for stage in $stages; do
   case $stage in
     probe)
       timeout "${PROBE_LIMIT:-150}" "$python" "$here/gpu_probe.py" --out "$out/gpu_probe.json" 2>&1 | tee "$out/probe.log" ;;
+    trace)
+      for dtype in float32 float64; do
+        timeout 100 "$python" "$here/trace_kernels.py" --dtype $dtype --top 40 --hlo "$out/piece_hlo_$dtype.txt" \
+          --out "$out/trace_kernels_$dtype.json" 2>&1 | tee "$out/trace_$dtype.log"
+      done ;;
     sweep)
       kernels="--kernels blocks --block-sizes 1:1 4:4"
       timeout 150 "$python" "$here/bench_solver.py" --quick --no-fused --kernels blocks --out "$out/smoke.json" \
@@ -50,6 +58,6 @@ for stage in $stages; do
     stream)
       "$python" "$here/bench_streaming.py" --n "${N:-1000000000}" --chunk "${CHUNK:-4194304}" \
         --max-seconds "${LIMIT:-420}" --draw device --no-progress --out "$out/bench_streaming.json" 2>&1 | tee "$out/stream.log" ;;
-    *) echo "unknown stage: $stage (probe, sweep, plan or stream)"; exit 2 ;;
+    *) echo "unknown stage: $stage (probe, trace, sweep, plan or stream)"; exit 2 ;;
   esac
 done
