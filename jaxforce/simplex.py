@@ -627,10 +627,10 @@ def _in_pieces(flat, lead, piece, block, solve_piece):
     return _join_pieces([solve_piece(list(arrays)) for arrays in pieces], lead=lead)
 
 
-# Cutting the batch into pieces and joining their outputs are one program each: sliced one array
-# and piece at a time, with jnp indexing, they were ~50 dispatches for 1,048,576 LPs, each with
-# its start index copied from the host, and the GPU sat idle between them (trace_kernels.py on an
-# H200: busy 25 ms of the call's 36).
+# Cutting the batch into pieces and joining their outputs are one program each. Sliced one array
+# and piece at a time with jnp indexing, they were ~50 dispatches for 1,048,576 LPs, each with its
+# start index copied from the host, and the GPU sat idle between them (trace_kernels.py on an
+# H200: busy 25 ms of a 68 ms traced call; one program each, 26 ms of 39).
 
 
 @functools.partial(jax.jit, static_argnames="piece")

@@ -738,8 +738,8 @@ def _arrays_to_check_on_device(named):
 
 def _fact_layout(names, unit):
     """The ``(name, fact)`` pairs that :func:`_facts_on_device` stacks, in its order."""
-    return tuple((name, fact) for name in names
-                 for fact in ("finite", "min") + (("smallest squared norm", "largest squared norm") if name in unit else ()))
+    norms = ("smallest squared norm", "largest squared norm")
+    return tuple((name, fact) for name in names for fact in ("finite", "min") + (norms if name in unit else ()))
 
 
 @functools.partial(jax.jit, static_argnames="unit")
