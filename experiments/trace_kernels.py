@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import collections
 import glob
-import json
 import math
 import sys
 import tempfile
@@ -36,6 +35,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_solver as bench  # noqa: E402  (also puts the package on the path)
+import common  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
@@ -143,9 +143,8 @@ def main(argv=None):
                   f"{row['events_from']} busy {row['busy_ms']:.2f} ms, idle {row['idle_ms']:.2f} ms", flush=True)
             for k in row["kernels"]:
                 print(f"  {k['ms']:8.3f} ms  x{k['calls']:<5g} {k['name'][:110]}", flush=True)
-            if args.out:
-                args.out.parent.mkdir(parents=True, exist_ok=True)
-                args.out.write_text(json.dumps(result, indent=2))
+            if args.out:  # after each call: a run cut short keeps what it traced
+                common.write_json(args.out, result)
     return result
 
 
