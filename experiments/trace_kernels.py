@@ -2,6 +2,7 @@
 ``jax.profiler``, its device events summed by kernel name.
 
     python experiments/trace_kernels.py [--n 1048576] [--piece 131072] [--dtype float32] [--out F.json]
+        [--hlo piece_hlo.txt]
 
 Two calls are traced, each warm, ``--repeats`` times, on bench_solver.py's LPs already on the
 device:
@@ -43,8 +44,8 @@ from jaxforce import simplex, solver  # noqa: E402
 
 
 def _kernel_events(xplane_path):
-    """``(plane kind, line names, [(name, start_ns, end_ns)])``: the device planes' kernel events, or off a
-    GPU those of the host's XLA threads (every line but Python's)."""
+    """``(plane kind, line names, [(name, start_ns, end_ns)])``: the device planes' kernel events,
+    or off a GPU those of the host's XLA threads (every line but Python's)."""
     profile = jax.profiler.ProfileData.from_file(xplane_path)
     device_planes = [p for p in profile.planes if p.name.startswith("/device:")]
     if device_planes:
