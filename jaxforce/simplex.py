@@ -596,13 +596,14 @@ def _block_certificate(start, final, basis, improvable, blocked, pivots, data, s
 def _block_piece(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, max_pivots, block,
                  num_warps, interpret):
     """One flat piece of LPs through the start, the pivot loop and the certificate, as one
-    program: one dispatch instead of three, and the certificate reads the starting tableaus back
-    from the padded ones, so the unpadded copy is never written."""
+    program: one dispatch instead of three, and the starting tableaus are written once, padded
+    (``start`` is a slice of them)."""
     L, tols = _layout_and_tolerances(points, H, edges, soft)
-    _, padded, data = _block_start(points, normals, wrench, mu, fmax, torsion, H, h, s_max, edges=edges, soft=soft)
+    start, padded, data = _block_start(points, normals, wrench, mu, fmax, torsion, H, h, s_max, edges=edges,
+                                       soft=soft)
     pivoted = _pallas_blocks(padded, L=L, tols=tols, max_pivots=max_pivots, block=block, num_warps=num_warps,
                              interpret=interpret)
-    return _block_certificate(padded[:, :L.rows + 1, :L.n_cols + 1], *pivoted, data, s_max, L=L)
+    return _block_certificate(start, *pivoted, data, s_max, L=L)
 
 
 def _kernel_backend(backend, cpu_stand_in):

@@ -763,8 +763,8 @@ def _facts_on_device(arrays, unit):
 
 def _device_facts(named, unit=("normals",)):
     """:func:`_facts_on_device` of :func:`_arrays_to_check_on_device`'s arrays, on the host:
-    name -> {"finite": bool, "min": float, and for ``unit`` arrays "squared_norm_range": (float,
-    float)}; ``{}`` where none are checked there."""
+    name -> {fact: float} with :func:`_fact_layout`'s facts ("finite" is 1.0 or 0.0); ``{}``
+    where none are checked there."""
     arrays = _arrays_to_check_on_device(named)
     if not arrays:
         return {}
@@ -774,10 +774,6 @@ def _device_facts(named, unit=("normals",)):
     facts = {}
     for (name, fact), value in zip(layout, fetched):
         facts.setdefault(name, {})[fact] = value
-    for fact in facts.values():
-        fact["finite"] = bool(fact["finite"])
-        if "smallest squared norm" in fact:
-            fact["squared_norm_range"] = (fact.pop("smallest squared norm"), fact.pop("largest squared norm"))
     return facts
 
 
@@ -787,7 +783,7 @@ def _check_finite(name, value, facts=None):
     if not _is_concrete(value):
         return
     fact = (facts or {}).get(name)
-    ok = fact["finite"] if fact else bool(np.all(np.isfinite(value)))
+    ok = bool(fact["finite"]) if fact else bool(np.all(np.isfinite(value)))
     if not ok:
         arr = np.asarray(value)
         bad = np.argwhere(~np.isfinite(arr))[0]
@@ -803,7 +799,7 @@ def _check_unit(name, vectors, facts=None):
     low, high = (1.0 - _UNIT_TOL) ** 2, (1.0 + _UNIT_TOL) ** 2
     fact = (facts or {}).get(name)
     if fact:
-        smallest, largest = fact["squared_norm_range"]
+        smallest, largest = fact["smallest squared norm"], fact["largest squared norm"]
     else:
         squared = np.einsum("...i,...i->...", *(np.asarray(vectors),) * 2)
         smallest, largest = squared.min(), squared.max()

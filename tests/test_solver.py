@@ -529,6 +529,25 @@ def test_bad_input_raises_value_error_naming_it(change, culprit):
         safety_factor(kw.pop("points"), kw.pop("normals"), kw.pop("wrench"), **kw)
 
 
+def test_device_facts_are_numpys_facts_for_every_array(monkeypatch):
+    """The fused check's one vector, unpacked, gives each array its own facts (the layout follows
+    the arrays' sorted names): finite or not, the smallest entry, the normals' squared-norm range."""
+    monkeypatch.setattr(solver, "_arrays_to_check_on_device", lambda named: named)
+    rng = np.random.default_rng(3)
+    named = {"wrench": rng.normal(size=(7, 6)), "points": rng.normal(size=(7, 2, 3)) - 5.0,
+             "normals": rng.normal(size=(7, 2, 3)), "mu": rng.uniform(0.2, 0.9, size=(7, 2))}
+    named["points"][4, 1, 2] = np.inf
+    with jax.enable_x64(True):
+        facts = solver._device_facts({k: jax.numpy.asarray(v) for k, v in named.items()})
+    assert set(facts) == set(named)
+    for name, a in named.items():
+        assert facts[name]["finite"] == float(np.all(np.isfinite(a))) and facts[name]["min"] == a.min()
+    squared = np.sum(named["normals"] ** 2, axis=-1)
+    assert facts["normals"]["smallest squared norm"] == pytest.approx(squared.min(), rel=1e-15)
+    assert facts["normals"]["largest squared norm"] == pytest.approx(squared.max(), rel=1e-15)
+    assert "smallest squared norm" not in facts["mu"] and facts["points"]["finite"] == 0.0
+
+
 @pytest.mark.parametrize("on_device", [False, True])
 def test_input_checks_name_the_first_bad_entry_for_host_and_device_arrays(monkeypatch, on_device):
     """NaN/inf, unit-normal and sign checks run on the device, in one fused reduction per call, for
