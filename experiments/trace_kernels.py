@@ -14,7 +14,8 @@ device:
   its pieces, and the fetch.
 
 For each it prints the host's wall time, the device's busy time (the union of its kernels'
-intervals) and the idle rest, and the kernels that took the most time, with their counts. The
+intervals) and the idle rest, the kernels that took the most time, with their counts, and the
+longest idle gaps, with the kernels on either side. The
 idle rest is what the host's dispatches, synchronizations and copies leave the device waiting.
 Off a GPU there is no device plane; the host's XLA threads are summed instead, which only checks
 that the script works.
@@ -72,6 +73,22 @@ def _busy_ns(events):
     return busy
 
 
+def _gaps(events, top):
+    """The ``top`` longest idle gaps between the events' busy intervals, longest first: each its
+    length and start (ms, from the first event) and the kernels that end before it and start
+    after it. Between repeats the gap holds the host's wait for the last result."""
+    gaps, end, last, first = [], -np.inf, None, None
+    for name, start, stop in sorted(events, key=lambda e: e[1]):
+        first = start if first is None else first
+        if last is not None and start > end:
+            gaps.append((start - end, end, last, name))
+        if stop > end:
+            end, last = stop, name
+    gaps.sort(key=lambda g: -g[0])
+    return [dict(ms=length / 1e6, at_ms=(at - first) / 1e6, after=before[:80], before=after[:80])
+            for length, at, before, after in gaps[:top]]
+
+
 def trace(fn, repeats, top):
     """``fn`` (warm) run ``repeats`` times under the profiler: the per-call wall, device busy and
     idle milliseconds, and the ``top`` kernels by total time (per call)."""
@@ -91,7 +108,7 @@ def trace(fn, repeats, top):
     kernels = sorted(per_name.items(), key=lambda kv: -kv[1][1])[:top]
     return dict(events_from=kind, lines=line_names[:20], wall_ms=1e3 * wall, busy_ms=busy, idle_ms=1e3 * wall - busy,
                 kernels=[dict(name=name[:160], calls=count / repeats, ms=total / repeats / 1e6)
-                         for name, (count, total) in kernels])
+                         for name, (count, total) in kernels], gaps=_gaps(events, top))
 
 
 def main(argv=None):
@@ -144,6 +161,10 @@ def main(argv=None):
                   f"{row['events_from']} busy {row['busy_ms']:.2f} ms, idle {row['idle_ms']:.2f} ms", flush=True)
             for k in row["kernels"]:
                 print(f"  {k['ms']:8.3f} ms  x{k['calls']:<5g} {k['name'][:110]}", flush=True)
+            print("  longest idle gaps (all repeats):", flush=True)
+            for g in row["gaps"]:
+                print(f"  {g['ms']:8.3f} ms at {g['at_ms']:8.2f} ms, after {g['after'][:50]}, before {g['before'][:50]}",
+                      flush=True)
             if args.out:  # after each call: a run cut short keeps what it traced
                 common.write_json(args.out, result)
     return result

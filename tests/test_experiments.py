@@ -312,11 +312,15 @@ def test_trace_kernels_sums_the_traced_events_of_both_calls(tmp_path):
         assert 1 <= len(call["kernels"]) <= 5 and all(k["ms"] > 0 and k["calls"] > 0 for k in call["kernels"])
         ms = [k["ms"] for k in call["kernels"]]
         assert ms == sorted(ms, reverse=True)
+        assert len(call["gaps"]) <= 5 and all(g["ms"] > 0 for g in call["gaps"])
 
 
-def test_busy_time_is_the_union_of_overlapping_intervals():
+def test_busy_time_and_idle_gaps_come_from_the_union_of_intervals():
     import trace_kernels as script
 
-    events = [("a", 0, 10), ("b", 5, 12), ("c", 20, 25), ("d", 21, 22)]
-    assert script._busy_ns(events) == 12 + 5
+    events = [("a", 0, 10), ("b", 5, 12), ("c", 20, 25), ("d", 21, 22), ("e", 26, 30)]
+    assert script._busy_ns(events) == 12 + 5 + 4
     assert script._busy_ns([]) == 0
+    gaps = script._gaps(events, top=5)
+    assert [(g["ms"] * 1e6, g["at_ms"] * 1e6, g["after"], g["before"]) for g in gaps] == [
+        (8, 12, "b", "c"), (1, 25, "c", "e")]
