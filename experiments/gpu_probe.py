@@ -15,6 +15,7 @@ stand-ins (Pallas's interpreter), which only checks that the probe works.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 import time
@@ -31,11 +32,11 @@ from jaxforce import solver  # noqa: E402
 
 
 def _kernel(form, dtype):
-    return lambda P, idx: bench.kernel_solve(P, idx, np.dtype(dtype), form)[0]
+    return lambda P, idx, piece=None: bench.kernel_solve(P, idx, np.dtype(dtype), form, piece=piece)[0]
 
 
 def _library(dtype=None, method=None):
-    def solve(P, idx):
+    def solve(P, idx, piece=None):  # piece: the kernels' option only
         args, kw = bench.jax_inputs(P, idx)
         if method is not None:
             return np.asarray(solver.solve_safety_factor(*args, **kw, method=method, dtype=dtype).s)
@@ -43,7 +44,7 @@ def _library(dtype=None, method=None):
     return solve
 
 
-def _mixed(P, idx):
+def _mixed(P, idx, piece=None):
     args, kw = bench.jax_inputs(P, idx)
     return np.asarray(solver.safety_factor_mixed(*args, **kw))
 
@@ -70,6 +71,8 @@ def main(argv=None):
     ap.add_argument("--check", type=int, default=4096, help="LPs whose decisions are compared with float64")
     ap.add_argument("--methods", nargs="*", default=list(METHODS), choices=list(METHODS))
     ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--piece", type=int, default=None,
+                    help="LPs per kernel program (default: the kernels' own, simplex.LANE_PIECE at most)")
     ap.add_argument("--out", type=Path, default=None, help="JSON of the rows (default: none written)")
     args = ap.parse_args(argv)
     if args.n < 1 or args.check < 1:
@@ -77,12 +80,13 @@ def main(argv=None):
     P = bench.random_lps(np.random.default_rng(0), max(args.n, args.check))
     P_device = bench.on_device(P) if any(m.endswith("-device") for m in args.methods) else None
     device = jax.devices()[0]
-    result = dict(device=f"{device.platform}:{device.device_kind}", jax=jax.__version__, n=args.n, rows=[])
+    result = dict(device=f"{device.platform}:{device.device_kind}", jax=jax.__version__, n=args.n, piece=args.piece,
+                  rows=[])
     print(result["device"], "jax", jax.__version__, flush=True)
     check = slice(0, args.check)
     s64 = _library()(P, check)
     for name in args.methods:
-        solve = METHODS[name]
+        solve = functools.partial(METHODS[name], piece=args.piece)
         lps = P_device if name.endswith("-device") else P
         try:
             t0 = time.perf_counter()

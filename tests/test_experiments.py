@@ -280,14 +280,14 @@ def test_profile_kernel_times_every_stage_from_host_and_device_inputs(tmp_path):
 def test_gpu_probe_checks_decisions_and_survives_a_failing_method(tmp_path, monkeypatch):
     import gpu_probe as script
 
-    def no_triton(P, idx):
+    def no_triton(P, idx, piece=None):
         raise RuntimeError("Triton cannot build this")
 
     monkeypatch.setitem(script.METHODS, "blocks-f64", no_triton)
     out = tmp_path / "probe" / "probe.json"
-    result = script.main(["--n", "96", "--check", "64", "--repeats", "1", "--out", str(out),
+    result = script.main(["--n", "96", "--check", "64", "--repeats", "1", "--piece", "64", "--out", str(out),
                           "--methods", "blocks-f64", "blocks-f32", "blocks-f32-device", "simplex-f64"])
-    assert json.loads(out.read_text()) == result and result["n"] == 96
+    assert json.loads(out.read_text()) == result and result["n"] == 96 and result["piece"] == 64
     failed, *measured = result["rows"]
     assert failed == {"method": "blocks-f64", "error": "RuntimeError: Triton cannot build this"}
     assert [r["method"] for r in measured] == ["blocks-f32", "blocks-f32-device", "simplex-f64"]
