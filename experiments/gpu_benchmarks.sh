@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU measurements of the performance issue, in stages that each fit a 10-minute slot:
 #
-#   bash experiments/gpu_benchmarks.sh OUT_DIR [probe] [trace] [sweep] [plan] [stream]
+#   bash experiments/gpu_benchmarks.sh OUT_DIR [probe] [trace] [candidates] [sweep] [plan] [stream]
 #                                                          (default: sweep plan stream)
 #
 #   probe   gpu_probe.py: LP/s of the block kernel, the XLA simplex, the structured IPM and the lane kernel at
@@ -11,6 +11,12 @@
 #   trace   trace_kernels.py: the block kernel's piece and a 1,048,576-LP call under jax.profiler,
 #           device time by kernel, busy against idle, and the piece's optimized HLO (which
 #           operations each fusion holds); float32, then float64. About 40 s.
+#   candidates  the changes in experiments/candidates/*.diff (kernel and certificate changes
+#           written and tested on the CPU, not yet timed on a GPU), each applied to a copy of
+#           jaxforce/ and experiments/, and all of them together ("all"), timed against this
+#           tree by gpu_probe.py's blocks-f32-device at $PROBE_N LPs (default 1,048,576; decisions
+#           of $PROBE_CHECK checked, default 4,096), interleaved, $ROUNDS rounds (default 2). A
+#           change goes into the library only where it wins here.
 #   sweep   bench_solver.py at $SWEEP_BATCH LPs (default 262,144: at 1,048,576 the sweep did not
 #           finish within 200 s or 320 s on an H200; at 262,144, with one kernel setting, it
 #           took 113 s, compilations included): the naive vmapped IPM, the structured IPM
@@ -27,12 +33,12 @@
 # Each stage writes its JSON and a log into OUT_DIR. Needs the package importable (pip install -e .);
 # $PYTHON (default python3) runs the scripts.
 set -uo pipefail
-out=${1:?usage: gpu_benchmarks.sh OUT_DIR [probe] [trace] [sweep] [plan] [stream]}
+out=${1:?usage: gpu_benchmarks.sh OUT_DIR [probe] [trace] [candidates] [sweep] [plan] [stream]}
 shift
 stages=${*:-sweep plan stream}
-here=$(dirname "$0")
+here=$(cd "$(dirname "$0")" && pwd)
 python=${PYTHON:-python3}
-mkdir -p "$out"
+mkdir -p "$out" && out=$(cd "$out" && pwd)  # absolute: the candidates stage runs in other folders
 export PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null || true
 for stage in $stages; do
@@ -44,6 +50,28 @@ for stage in $stages; do
         timeout 100 "$python" "$here/trace_kernels.py" --dtype $dtype --top 40 --hlo "$out/piece_hlo_$dtype.txt" \
           --out "$out/trace_kernels_$dtype.json" 2>&1 | tee "$out/trace_$dtype.log"
       done ;;
+    candidates)
+      tmp=$(mktemp -d)
+      names=()
+      for diff in "$here"/candidates/*.diff all; do
+        name=$(basename "$diff" .diff)
+        mkdir -p "$tmp/$name" && cp -r "$here/../jaxforce" "$here/../experiments" "$tmp/$name/"
+        for d in $([ "$name" = all ] && ls "$here"/candidates/*.diff || echo "$diff"); do
+          (cd "$tmp/$name" && patch -p1 -s <"$d") || { echo "$name: $(basename "$d") does not apply"; continue 2; }
+        done
+        names+=("$name")
+      done
+      probe="experiments/gpu_probe.py --methods blocks-f32-device --n ${PROBE_N:-1048576} --check ${PROBE_CHECK:-4096}"
+      for round in $(seq "${ROUNDS:-2}"); do
+        echo "== round $round: this tree"
+        (cd "$here/.." && timeout 150 "$python" $probe --out "$out/candidate_head_$round.json" 2>&1 | tail -2)
+        for name in "${names[@]}"; do
+          echo "== round $round: $name"
+          (cd "$tmp/$name" && PYTHONPATH="$tmp/$name:${PYTHONPATH:-}" timeout 150 "$python" $probe \
+            --out "$out/candidate_${name}_$round.json" 2>&1 | tail -2)
+        done
+      done 2>&1 | tee "$out/candidates.log"
+      rm -rf "$tmp" ;;
     sweep)
       kernels="--kernels blocks --block-sizes 1:1 4:4"
       timeout 150 "$python" "$here/bench_solver.py" --quick --no-fused --kernels blocks --out "$out/smoke.json" \
@@ -58,6 +86,6 @@ for stage in $stages; do
     stream)
       "$python" "$here/bench_streaming.py" --n "${N:-1000000000}" --chunk "${CHUNK:-4194304}" \
         --max-seconds "${LIMIT:-420}" --draw device --no-progress --out "$out/bench_streaming.json" 2>&1 | tee "$out/stream.log" ;;
-    *) echo "unknown stage: $stage (probe, trace, sweep, plan or stream)"; exit 2 ;;
+    *) echo "unknown stage: $stage (probe, trace, candidates, sweep, plan or stream)"; exit 2 ;;
   esac
 done

@@ -324,3 +324,24 @@ def test_busy_time_and_idle_gaps_come_from_the_union_of_intervals():
     gaps = script._gaps(events, top=5)
     assert [(g["ms"] * 1e6, g["at_ms"] * 1e6, g["after"], g["before"]) for g in gaps] == [
         (8, 12, "b", "c"), (1, 25, "c", "e")]
+
+
+def test_the_candidate_changes_still_apply_one_by_one_and_together(tmp_path):
+    """experiments/candidates/*.diff wait for a GPU to be timed (gpu_benchmarks.sh candidates):
+    a change to the library that breaks one is caught here, not in a device call."""
+    import shutil
+    import subprocess
+
+    diffs = sorted((ROOT / "experiments" / "candidates").glob("*.diff"))
+    assert diffs
+    shutil.copytree(ROOT / "jaxforce", tmp_path / "jaxforce")
+
+    def apply(diff, *check):
+        done = subprocess.run(["git", "apply", *check, str(diff)], cwd=tmp_path, capture_output=True, text=True)
+        assert done.returncode == 0, f"{diff.name}: {done.stderr}"
+
+    for diff in diffs:  # each alone
+        apply(diff, "--check")
+    for diff in diffs:  # together, in the stage's order
+        apply(diff)
+    compile((tmp_path / "jaxforce" / "simplex.py").read_text(), "simplex.py", "exec")
