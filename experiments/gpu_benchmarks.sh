@@ -38,6 +38,7 @@ shift
 stages=${*:-sweep plan stream}
 here=$(cd "$(dirname "$0")" && pwd)
 python=${PYTHON:-python3}
+[[ $python == */* ]] && python=$(cd "$(dirname "$python")" && pwd)/$(basename "$python")  # the candidates cd
 mkdir -p "$out" && out=$(cd "$out" && pwd)  # absolute: the candidates stage runs in other folders
 export PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null || true

@@ -15,8 +15,8 @@ device:
 
 For each it prints the host's wall time, the device's busy time (the union of its kernels'
 intervals) and the idle rest, the kernels that took the most time, with their counts, and the
-longest idle gaps, with the kernels on either side. The
-idle rest is what the host's dispatches, synchronizations and copies leave the device waiting.
+longest idle gaps, with the kernels on either side. The idle rest is what the host's
+dispatches, synchronizations and copies leave the device waiting.
 Off a GPU there is no device plane; the host's XLA threads are summed instead, which only checks
 that the script works.
 """
@@ -77,7 +77,7 @@ def _gaps(events, top):
     """The ``top`` longest idle gaps between the events' busy intervals, longest first: each its
     length and start (ms, from the first event) and the kernels that end before it and start
     after it. Between repeats the gap holds the host's wait for the last result."""
-    gaps, end, last, first = [], -np.inf, None, None
+    gaps, end, last, first = [], -np.inf, None, None  # last: the kernel that ends the busy time so far
     for name, start, stop in sorted(events, key=lambda e: e[1]):
         first = start if first is None else first
         if last is not None and start > end:
@@ -85,8 +85,8 @@ def _gaps(events, top):
         if stop > end:
             end, last = stop, name
     gaps.sort(key=lambda g: -g[0])
-    return [dict(ms=length / 1e6, at_ms=(at - first) / 1e6, after=before[:80], before=after[:80])
-            for length, at, before, after in gaps[:top]]
+    return [dict(ms=length / 1e6, at_ms=(at - first) / 1e6, after=previous[:80], before=following[:80])
+            for length, at, previous, following in gaps[:top]]
 
 
 def trace(fn, repeats, top):
