@@ -63,35 +63,40 @@ def _kernel_events(xplane_path):
     return kind, sorted({line.name for line in lines}), events
 
 
-def _busy_ns(events):
-    """The length of the union of the events' intervals: time with at least one kernel running."""
-    busy, end = 0.0, -np.inf
-    for _, start, stop in sorted(events, key=lambda e: e[1]):
-        if stop > end:
-            busy += stop - max(start, end)
-            end = stop
-    return busy
-
-
-def _gaps(events, top):
-    """The ``top`` longest idle gaps between the events' busy intervals, longest first: each its
-    length and start (ms, from the first event) and the kernels that end before it and start
-    after it. Between repeats the gap holds the host's wait for the last result."""
-    gaps, end, last, first = [], -np.inf, None, None  # last: the kernel that ends the busy time so far
+def _idle_gaps(events):
+    """``(span_ns, gaps)``: from the first event's start to the last one's end, and the idle gaps
+    between the events' busy intervals (their union), in time order, each ``(length_ns, at_ns,
+    kernel ending before it, kernel starting after it)``."""
+    gaps, first, end, last = [], None, -np.inf, None  # last: the kernel that ends the busy time so far
     for name, start, stop in sorted(events, key=lambda e: e[1]):
         first = start if first is None else first
         if last is not None and start > end:
             gaps.append((start - end, end, last, name))
         if stop > end:
             end, last = stop, name
-    gaps.sort(key=lambda g: -g[0])
+    return (0.0 if first is None else end - first), gaps
+
+
+def _busy_ns(events):
+    """The length of the union of the events' intervals: time with at least one kernel running."""
+    span, gaps = _idle_gaps(events)
+    return span - sum(g[0] for g in gaps)
+
+
+def _gaps(events, top):
+    """The ``top`` longest idle gaps, longest first: each its length and start (ms, from the first
+    event) and the kernels on either side. Between repeats the gap holds the host's wait for the
+    last result."""
+    _, gaps = _idle_gaps(events)
+    first = min(e[1] for e in events) if events else 0
     return [dict(ms=length / 1e6, at_ms=(at - first) / 1e6, after=previous[:80], before=following[:80])
-            for length, at, previous, following in gaps[:top]]
+            for length, at, previous, following in sorted(gaps, key=lambda g: -g[0])[:top]]
 
 
 def trace(fn, repeats, top):
     """``fn`` (warm) run ``repeats`` times under the profiler: the per-call wall, device busy and
-    idle milliseconds, and the ``top`` kernels by total time (per call)."""
+    idle milliseconds, the ``top`` kernels by total time (per call) and the ``top`` longest idle
+    gaps."""
     jax.block_until_ready(fn())
     with tempfile.TemporaryDirectory() as tmp:
         with jax.profiler.trace(tmp):
