@@ -52,6 +52,9 @@ for stage in $stages; do
           --out "$out/trace_kernels_$dtype.json" 2>&1 | tee "$out/trace_$dtype.log"
       done ;;
     candidates)
+      if ! compgen -G "$here/candidates/*.diff" >/dev/null; then
+        echo "candidates: none wait in experiments/candidates/"; continue
+      fi
       tmp=$(mktemp -d)
       names=()
       for diff in "$here"/candidates/*.diff all; do
