@@ -335,7 +335,9 @@ def test_the_candidate_changes_still_apply_one_by_one_and_together(tmp_path):
     diffs = sorted((ROOT / "experiments" / "candidates").glob("*.diff"))
     if not diffs:
         pytest.skip("no candidate changes wait in experiments/candidates/")
+    # what the stage copies and patches: the library and the scripts
     shutil.copytree(ROOT / "jaxforce", tmp_path / "jaxforce")
+    shutil.copytree(ROOT / "experiments", tmp_path / "experiments", ignore=shutil.ignore_patterns("results", "*.diff"))
 
     def apply(diff, *check):
         done = subprocess.run(["git", "apply", *check, str(diff)], cwd=tmp_path, capture_output=True, text=True)
@@ -345,4 +347,5 @@ def test_the_candidate_changes_still_apply_one_by_one_and_together(tmp_path):
         apply(diff, "--check")
     for diff in diffs:  # together, in the stage's order
         apply(diff)
-    compile((tmp_path / "jaxforce" / "simplex.py").read_text(), "simplex.py", "exec")
+    for path in tmp_path.rglob("*.py"):  # every patched file still parses
+        compile(path.read_text(), str(path), "exec")
