@@ -347,5 +347,5 @@ def test_the_candidate_changes_still_apply_one_by_one_and_together(tmp_path):
         apply(diff, "--check")
     for diff in diffs:  # together, in the stage's order
         apply(diff)
-    for path in tmp_path.rglob("*.py"):  # every patched file still parses
+    for path in tmp_path.rglob("*.py"):  # the patched copy still parses, file by file
         compile(path.read_text(), str(path), "exec")
