@@ -268,7 +268,7 @@ def kernel_solve(P, idx, dtype, form, **options):
     with jax.enable_x64(True):
         prepared, static, _, dt = solver._prepare(*args, kw["mu"], kw["fmax"], EDGES, kw["torsion"], S_MAX, None, dtype)
         out = solve(*prepared, jnp.asarray(S_MAX, dt), n_iter=simplex.MAX_PIVOTS, **static, **options)
-        return np.asarray(out[0]), np.asarray(out[1]), np.asarray(out[-1])
+        return tuple(np.asarray(o) for o in jax.device_get((out[0], out[1], out[-1])))  # the copies at once
 
 
 def simplex_pivots(P, idx):

@@ -263,12 +263,11 @@ def _certificate(start, tableau, basis, improvable, blocked, data, s_max, L):
     # The columns that started as the identity now hold B^-1, row for row: one refinement step
     # with it corrects the pivots' round-off (~1e-9 after 30 pivots on ill-conditioned LPs).
     constraints, rhs, cost = start[:R, :L.n_cols], start[:R, -1], start[R, :L.n_cols]
-    identity = L.identity_columns()
-    B_inv = tableau[:R, identity]
+    B_inv = _identity_block(tableau[:R], L)
     B = constraints[:, basis]
     values = tableau[:R, -1]
     values = values + B_inv @ (rhs - B @ values)
-    prices = -tableau[R, identity]  # simplex multipliers: reduced costs = cost - constraints^T prices
+    prices = -_identity_block(tableau[R], L)  # simplex multipliers: reduced costs = cost - constraints^T prices
     prices = prices + B_inv.T @ (cost[basis] - B.T @ prices)
     primal = jnp.zeros((L.n_cols,), dtype).at[basis].set(values)
     x, t = primal[:CK], primal[L.t]
@@ -293,6 +292,14 @@ def _certificate(start, tableau, basis, improvable, blocked, data, s_max, L):
     s = jnp.clip(t / rho, 0.0, s_max)
     lam = jnp.maximum(x, 0.0) * jnp.repeat(data.fmax, L.K)
     return (s, status, residual, lam, y * data.row_scale / rho, pu / (rho * data.fmax), pr / (rho * data.hnorm))
+
+
+def _identity_block(rows, L):
+    """``rows[..., L.identity_columns()]`` as two static slices: the identity columns are the
+    artificials ``[a, a + 6)`` then the slacks ``[u, a)``, both contiguous. (An index array is a
+    gather, which on a GPU reads a memory sector per entry of the final tableaus.)"""
+    assert np.array_equal(L.identity_columns(), np.r_[L.a:L.a + 6, L.u:L.a])
+    return jnp.concatenate([rows[..., L.a:L.a + 6], rows[..., L.u:L.a]], axis=-1)
 
 
 def _largest(*values):

@@ -590,7 +590,12 @@ def _solve_chunked(*args, edges, soft, n_iter, method="structured", outputs=None
 
     def whole():
         out = _batched_solver(method)(*args, edges=edges, soft=soft, n_iter=n_iter)
-        return out if outputs is None else tuple(np.asarray(out[k]) for k in keep)
+        if outputs is None:
+            return out
+        # One device_get starts every copy to the host before it waits on the first: fetched one
+        # by one, each array's host-side copy left the GPU idle (trace_kernels.py on an H100:
+        # 2.1-2.7 ms gaps between the fetches of a 1,048,576-LP call).
+        return tuple(np.asarray(o) for o in jax.device_get(tuple(out[k] for k in keep)))
 
     def pieces():
         out = _solve_pieces(batch, *args, edges=edges, soft=soft, n_iter=n_iter, method=method, outputs=keep)
