@@ -10,7 +10,9 @@ with ``jnp.linalg.cholesky``; it lives here, not in the library) shows what the 
     .venv/bin/python experiments/bench_solver.py [--quick] [--seed 0] [--batch 4096 65536] [--out ...]
         [--kernels blocks lanes] [--block-sizes 4:4 8:4 1:1]   # the simplex's Pallas kernels
 
-Prints a table (device, batch, LP/s, ratio to highspy, max error vs HiGHS) and writes JSON.
+Prints a table (device, batch, LP/s, ratio to highspy, max error vs HiGHS) and writes JSON. The
+simplex's kernels are timed twice: with their LPs in host memory, copied in by every call, and with
+the same LPs already on the device (the issue's target: a planner builds its LPs there).
 """
 
 from __future__ import annotations
@@ -436,6 +438,7 @@ def main(argv=None):
                 settings.append((f"blocks B={B} w={warps}", form, dict(block=B, num_warps=warps)))
         else:
             settings.append((form, form, {}))
+    P_device = on_device(P) if settings else None
     for label, form, options in settings:
         for name in ("float64", "float32"):
             try:
@@ -453,9 +456,12 @@ def main(argv=None):
             err_k = (float(np.max(np.abs(s_k - ref)[certified] / np.maximum(ref[certified], 1e-3)))
                      if certified.any() else float("nan"))
             for b in batches:
-                t = time_best(lambda: kernel_solve(P, slice(0, b), np.dtype(name), form, **options), repeats)
-                add(dict(method=f"simplex {label} {name} ({'Pallas' if on_gpu else 'CPU stand-in'})", batch=b,
-                         lps=b / t, err=err_k, mean_pivots=kernel_info[f"{label} {name}"]["pivots_mean"]))
+                # LPs in host memory, copied in by every call; then the same LPs already on the
+                # device, as a pipeline that builds its LPs there has them (the issue's target)
+                for lps, where in ((P, ""), (P_device, ", LPs on the device")):
+                    t = time_best(lambda: kernel_solve(lps, slice(0, b), np.dtype(name), form, **options), repeats)
+                    add(dict(method=f"simplex {label} {name} ({'Pallas' if on_gpu else 'CPU stand-in'}{where})",
+                             batch=b, lps=b / t, err=err_k, mean_pivots=kernel_info[f"{label} {name}"]["pivots_mean"]))
     nb = batches[0] if jax.devices()[0].platform == "gpu" else min(batches[0], 4096)
     lps_naive, s_naive = bench_naive(P, nb, repeats)
     n_ref = min(nb, n_highs)
@@ -493,14 +499,15 @@ def main(argv=None):
     decision_mismatch["simplex_not_converged"] = int(np.sum(np.asarray(simplex_sol.status) != 0))
     decision_mismatch["simplex_pivots_mean_max"] = (float(pivots.mean()), int(pivots.max()))
     print(f"device: {device}; jax {jax.__version__}; reference ({reference}) on {n_highs} LPs")
-    print(f"{'method':48s} {'batch':>7s} {'LP/s':>11s} {'x highspy':>10s} {'max rel err':>12s} {'GFLOP/s':>8s} "
+    width = max(48, *(len(r["method"]) for r in rows))
+    print(f"{'method':{width}s} {'batch':>7s} {'LP/s':>11s} {'x highspy':>10s} {'max rel err':>12s} {'GFLOP/s':>8s} "
           f"{'of floor':>9s}")
     for r in rows:
         r["ratio_highspy"] = r["lps"] / lps_highspy
         r["floor_share"] = r["lps"] / FLOOR_LPS if jax.devices()[0].platform == "gpu" else float("nan")
         extra = f" {r['mean_iterations']:.1f} it/LP" if "mean_iterations" in r else ""
         extra += f" {r['mean_pivots']:.1f} pivots/LP" if "mean_pivots" in r else ""
-        print(f"{r['method']:48s} {r['batch']:7d} {r['lps']:11.4g} {r['ratio_highspy']:10.3g} {r['err']:12.2e} "
+        print(f"{r['method']:{width}s} {r['batch']:7d} {r['lps']:11.4g} {r['ratio_highspy']:10.3g} {r['err']:12.2e} "
               f"{r.get('gflops', float('nan')):8.3g} {_percent(r['floor_share']):>9s}{extra}")
     print("flops per LP (total, per iteration):", {k: (f"{v[0]:.3g}", f"{v[1]:.3g}") for k, v in flops.items()})
     print("decision mismatches vs float64 (s >= 1):", decision_mismatch)

@@ -237,6 +237,21 @@ def test_bench_solver_quick_runs_every_row_and_agrees_with_highs(tmp_path):
     assert data["partial"] is False
 
 
+def test_bench_solver_times_the_block_kernel_from_host_memory_and_on_the_device(tmp_path):
+    """Off a GPU the block kernel runs in Pallas's interpreter: a few LPs, enough to check both rows
+    of each precision and that the kernel's decisions are float64's."""
+    import bench_solver as script
+
+    out = tmp_path / "bench.json"
+    script.main(["--quick", "--no-fused", "--batch", "32", "--n-highs", "32", "--kernels", "blocks", "--out", str(out)])
+    data = _load(out)
+    kernel_rows = {r["method"]: r for r in data["rows"] if r["method"].startswith("simplex blocks")}
+    assert sorted(kernel_rows) == sorted(f"simplex blocks {p} (CPU stand-in{where})" for p in ("float64", "float32")
+                                         for where in ("", ", LPs on the device"))
+    assert all(r["lps"] > 0 and r["batch"] == 32 for r in kernel_rows.values())
+    assert all(k["decision_mismatches_vs_float64"] == 0 for k in data["kernels"].values())
+
+
 def test_bench_solver_cut_short_leaves_the_rows_it_measured(tmp_path, monkeypatch):
     """A run stopped partway (a device call's timeout; here the last row raises) has written every
     row measured before, marked partial."""
