@@ -12,7 +12,8 @@ with ``jnp.linalg.cholesky``; it lives here, not in the library) shows what the 
 
 Prints a table (device, batch, LP/s, ratio to highspy, max error vs HiGHS) and writes JSON. The
 simplex's kernels are timed twice: with their LPs in host memory, copied in by every call, and with
-the same LPs already on the device (the issue's target: a planner builds its LPs there).
+the same LPs already on the device (the issue's target figure: a pipeline that builds its LPs on
+the device pays no copy).
 """
 
 from __future__ import annotations
