@@ -25,7 +25,9 @@
 #           the kernel first: if Triton cannot compile it here, or takes over 150 s to, the table
 #           is made without it.
 #   plan    profile_plan.py 1000 (the circular cut, 1,000 grasps per arm; cold, then warm, in one
-#           process) with the defaults (the simplex's block kernel), then with the structured IPM.
+#           process) with the defaults (the simplex's block kernel), again in a second process
+#           with the IK and XLA caches the first left on disk (a user's repeated `jaxforce plan`),
+#           then with the structured IPM.
 #   stream  bench_streaming.py: $N LPs (default 1e9) in chunks of $CHUNK (default 4,194,304),
 #           drawn on the device, with $JAXFORCE_SOLVER's first solve; it stops after the chunk
 #           that ends past $LIMIT s (default 420) and reports what was done.
@@ -85,6 +87,9 @@ for stage in $stages; do
     plan)
       timeout 270 "$python" "$here/profile_plan.py" 1000 "$out/profile_plan_blocks.json" \
         --cache "${TMPDIR:-/tmp}/jaxforce-gpu-cache-blocks" 2>&1 | tail -60 | tee "$out/plan_blocks.log"
+      # a second process with the caches the first left: a user's repeated `jaxforce plan`
+      timeout 200 "$python" "$here/profile_plan.py" 1000 "$out/profile_plan_blocks_again.json" \
+        --cache "${TMPDIR:-/tmp}/jaxforce-gpu-cache-blocks" 2>&1 | grep -E '^(cold|warm) ' | tee "$out/plan_blocks_again.log"
       JAXFORCE_SOLVER=structured timeout 230 "$python" "$here/profile_plan.py" 1000 "$out/profile_plan_structured.json" \
         --cache "${TMPDIR:-/tmp}/jaxforce-gpu-cache-structured" 2>&1 | tail -60 | tee "$out/plan_structured.log" ;;
     stream)
