@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU measurements of the performance issue, in stages that each fit a 10-minute slot:
 #
-#   bash experiments/gpu_benchmarks.sh OUT_DIR [probe] [trace] [candidates] [sweep] [plan] [stream]
+#   bash experiments/gpu_benchmarks.sh OUT_DIR [probe] [trace] [candidates] [sweep] [plan] [replan] [stream]
 #                                                          (default: sweep plan stream)
 #
 #   probe   gpu_probe.py: LP/s of the block kernel, the XLA simplex, the structured IPM and the lane kernel at
@@ -28,6 +28,10 @@
 #           process) with the defaults (the simplex's block kernel), again in a second process
 #           with the IK and XLA caches the first left on disk (a user's repeated `jaxforce plan`),
 #           then with the structured IPM.
+#   replan  a user's repeated `jaxforce plan` under two compilation-cache settings on one machine:
+#           per setting, profile_plan.py 1000 in a process that fills fresh caches, then in a
+#           second process that finds them; jaxforce.cli's former 0.5 s minimum compile time
+#           first, then its default (every compilation cached). About 200 s.
 #   stream  bench_streaming.py: $N LPs (default 1e9) in chunks of $CHUNK (default 4,194,304),
 #           drawn on the device, with $JAXFORCE_SOLVER's first solve; it stops after the chunk
 #           that ends past $LIMIT s (default 420) and reports what was done.
@@ -35,7 +39,7 @@
 # Each stage writes its JSON and a log into OUT_DIR. Needs the package importable (pip install -e .);
 # $PYTHON (default python3) runs the scripts.
 set -uo pipefail
-out=${1:?usage: gpu_benchmarks.sh OUT_DIR [probe] [trace] [candidates] [sweep] [plan] [stream]}
+out=${1:?usage: gpu_benchmarks.sh OUT_DIR [probe] [trace] [candidates] [sweep] [plan] [replan] [stream]}
 shift
 stages=${*:-sweep plan stream}
 here=$(cd "$(dirname "$0")" && pwd)
@@ -92,9 +96,20 @@ for stage in $stages; do
         --cache "${TMPDIR:-/tmp}/jaxforce-gpu-cache-blocks" 2>&1 | grep -E '^(cold|warm) ' | tee "$out/plan_blocks_again.log"
       JAXFORCE_SOLVER=structured timeout 230 "$python" "$here/profile_plan.py" 1000 "$out/profile_plan_structured.json" \
         --cache "${TMPDIR:-/tmp}/jaxforce-gpu-cache-structured" 2>&1 | tail -60 | tee "$out/plan_structured.log" ;;
+    replan)
+      for seconds in 0.5 default; do
+        cache="${TMPDIR:-/tmp}/jaxforce-gpu-replan-$seconds"
+        option=$([ "$seconds" = default ] || echo "--min-compile-s $seconds")
+        for process in fill again; do
+          echo "min compile time $seconds, $process:"
+          timeout 200 "$python" "$here/profile_plan.py" 1000 "$out/replan_${seconds}_$process.json" --cache "$cache" \
+            $option 2>&1 | grep -E '^(cold|warm) ' | tee -a "$out/replan.log"
+        done
+        echo "cached programs: $(ls "$cache/xla" | wc -l) ($(du -sh "$cache/xla" | cut -f1))"
+      done ;;
     stream)
       "$python" "$here/bench_streaming.py" --n "${N:-1000000000}" --chunk "${CHUNK:-4194304}" \
         --max-seconds "${LIMIT:-420}" --draw device --no-progress --out "$out/bench_streaming.json" 2>&1 | tee "$out/stream.log" ;;
-    *) echo "unknown stage: $stage (probe, trace, candidates, sweep, plan or stream)"; exit 2 ;;
+    *) echo "unknown stage: $stage (probe, trace, candidates, sweep, plan, replan or stream)"; exit 2 ;;
   esac
 done

@@ -1,5 +1,5 @@
 """Profile the default plan: a fresh process (compiles included), then the same plan again in
-that process (everything compiled), the second under cProfile.
+that process (everything compiled), the second under cProfile (``--profile cold``: the first).
 
     python experiments/profile_plan.py [N_GRASPS] [OUT.json] [--host-max-lps N] [--cache DIR]
 
@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import common  # noqa: E402
 
-from jaxforce import planner, solver  # noqa: E402
+from jaxforce import cli, planner, solver  # noqa: E402
 
 
 def main(argv=None):
@@ -38,6 +38,10 @@ def main(argv=None):
     parser.add_argument("out", nargs="?", type=Path, default=Path(__file__).parent / "results" / "profile_plan.json")
     parser.add_argument("--host-max-lps", type=int, default=solver.HOST_MAX_LPS)
     parser.add_argument("--cache", type=Path, help="IK and XLA compilation caches (default: none kept)")
+    parser.add_argument("--min-compile-s", type=float, default=cli.COMPILE_CACHE_MIN_SECONDS,
+                        help="with --cache: cache compilations that took at least this long (default: jaxforce.cli's)")
+    parser.add_argument("--profile", choices=("cold", "warm"), default="warm",
+                        help="which run to profile (cold: where a fresh process's time goes)")
     parser.add_argument("--then-host-max-lps", type=int,
                         help="after the warm run, two more with this HOST_MAX_LPS (the first compiles what it needs)")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
@@ -48,18 +52,18 @@ def main(argv=None):
         import jax
 
         jax.config.update("jax_compilation_cache_dir", str(args.cache / "xla"))
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)  # as jaxforce.cli
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", args.min_compile_s)
         ik_cache = args.cache / "ik"
     else:
         ik_cache = tempfile.mkdtemp(prefix="jaxforce-ik-")
     result = {"device": common.device_string(), "n_grasps": n_grasps, "host_max_lps": args.host_max_lps,
-              "disk_caches": bool(args.cache)}
+              "disk_caches": bool(args.cache), "min_compile_s": args.min_compile_s if args.cache else None}
     runs = [("cold", args.host_max_lps), ("warm", args.host_max_lps)]
     if args.then_host_max_lps is not None:
         runs += [(f"host_max_lps={args.then_host_max_lps} {r}", args.then_host_max_lps) for r in ("first", "again")]
     for run, host_max_lps in runs:
         solver.HOST_MAX_LPS = host_max_lps
-        profile = cProfile.Profile() if run == "warm" else None
+        profile = cProfile.Profile() if run == args.profile else None
         start = time.perf_counter()
         if profile:
             profile.enable()

@@ -32,6 +32,13 @@ def _parser():
     return parser
 
 
+# Cache every compilation, however quick: besides the solvers a plan compiles ~50 small programs,
+# and at a 0.5 s minimum each new process compiled those again. On the 2-core CPU a repeated
+# `jaxforce plan` took 9.6 s instead of 12.3 (four interleaved rounds), and the cache holds 56
+# programs in 820 KB instead of 5 in 516 KB (experiments/solver_notes.md, fifty-eighth session).
+COMPILE_CACHE_MIN_SECONDS = 0.0
+
+
 def _enable_compile_cache():
     """Keep XLA's compiled solvers on disk between runs: on a small CPU compiling takes a good
     share of a plan's time. Only the command does this; the library leaves the user's JAX
@@ -43,7 +50,7 @@ def _enable_compile_cache():
     if jax.config.jax_compilation_cache_dir:
         return
     jax.config.update("jax_compilation_cache_dir", str(default_cache_dir() / "xla"))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", COMPILE_CACHE_MIN_SECONDS)
 
 
 def _load(args):
