@@ -17,6 +17,7 @@ Conventions:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -50,6 +51,23 @@ FK_ORIENTATION_TOL_DEG = 1.0  # degrees
 _CACHE_VERSION = "reach-v1"
 
 
+class _Arms(NamedTuple):
+    """What a :class:`Robot` reads from its URDF: each arm's chain and limits."""
+
+    chain_left: object
+    chain_right: object
+    tau_max_left: np.ndarray
+    tau_max_right: np.ndarray
+    q_low_left: np.ndarray
+    q_high_left: np.ndarray
+    q_low_right: np.ndarray
+    q_high_right: np.ndarray
+
+
+def _read_from_urdf(name):
+    return property(lambda self: getattr(self._arms, name), doc=f"``{name}``, read from the URDF on first use.")
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Robot:
     """A dual-arm robot: two serial chains from a common root link to two gripper frames.
@@ -58,6 +76,11 @@ class Robot:
       urdf_text: the URDF source (part of the cache key).
       root_link, left_link, right_link: link names; the gripper links follow the grasp convention
         (origin between the pads, x closing, z approach).
+      source: where the URDF came from, for error messages.
+
+    Read from the URDF on first use (by pytorch-kinematics, whose import of torch takes ~3 s: a
+    plan whose IK is all in the cache never needs them); :func:`load_robot` reads them at once
+    unless asked not to:
       chain_left, chain_right: ``pytorch_kinematics.SerialChain`` in float64 on the CPU.
       tau_max_left, tau_max_right: ``(n_dof,)`` joint effort limits [N m] from the URDF.
       q_low_left, q_high_left, q_low_right, q_high_right: ``(n_dof,)`` joint position limits [rad].
@@ -67,14 +90,20 @@ class Robot:
     root_link: str
     left_link: str
     right_link: str
-    chain_left: object
-    chain_right: object
-    tau_max_left: np.ndarray
-    tau_max_right: np.ndarray
-    q_low_left: np.ndarray
-    q_high_left: np.ndarray
-    q_low_right: np.ndarray
-    q_high_right: np.ndarray
+    source: str = "URDF"
+
+    @functools.cached_property
+    def _arms(self) -> _Arms:
+        return _read_arms(self.urdf_text, self.root_link, self.left_link, self.right_link, self.source)
+
+    chain_left = _read_from_urdf("chain_left")
+    chain_right = _read_from_urdf("chain_right")
+    tau_max_left = _read_from_urdf("tau_max_left")
+    tau_max_right = _read_from_urdf("tau_max_right")
+    q_low_left = _read_from_urdf("q_low_left")
+    q_high_left = _read_from_urdf("q_high_left")
+    q_low_right = _read_from_urdf("q_low_right")
+    q_high_right = _read_from_urdf("q_high_right")
 
     @property
     def n_dof(self) -> int:
@@ -111,37 +140,64 @@ class Robot:
         return J.reshape(q.shape[:-1] + (6, q.shape[-1]))
 
 
-def load_robot(urdf_path, left_link: str, right_link: str, *, root_link: str | None = None) -> Robot:
+def load_robot(urdf_path, left_link: str, right_link: str, *, root_link: str | None = None,
+               lazy: bool = False) -> Robot:
     """Load a dual-arm robot from a URDF: one serial chain per gripper link.
 
     Args:
       urdf_path: path to the URDF file.
       left_link, right_link: names of the two gripper-frame links (grasp convention).
       root_link: common root (the world frame); default: the URDF's root link.
+      lazy: read the chains and limits only when first used (``planner.plan_task`` does this, so
+        a plan whose IK is all cached never imports torch). Then only a missing file, and without
+        ``root_link`` an unparsable one, is reported here; the other errors below come at that
+        first use.
 
     Raises:
-      ValueError: the file is missing or a named link is not in the URDF, or the chains have no
-        movable joints or different numbers of them.
+      ValueError: the file is missing or cannot be parsed, a named link is not in the URDF, or
+        the chains have no movable joints, a joint without a positive effort limit, or different
+        numbers of joints.
     """
-    import pytorch_kinematics as pk
-    import torch
-    from pytorch_kinematics.urdf_parser_py.urdf import URDF
-
     path = Path(urdf_path)
     if not path.is_file():
         raise ValueError(f"URDF file {str(path)!r} does not exist")
     text = path.read_text()
+    root = root_link if root_link is not None else _urdf_root(text, str(path))
+    robot = Robot(urdf_text=text, root_link=root, left_link=left_link, right_link=right_link, source=str(path))
+    if not lazy:
+        robot._arms  # noqa: B018 (reads and checks the chains now)
+    return robot
+
+
+def _urdf_root(text, source):
+    """The URDF's root link: the one link that is no joint's child (XML only, no torch)."""
+    import xml.etree.ElementTree as ET
+
+    try:
+        tree = ET.fromstring(text)
+    except ET.ParseError as exc:
+        raise ValueError(f"URDF {source!r} could not be parsed: {exc}") from exc
+    children = {child.get("link") for child in tree.iterfind("joint/child")}
+    roots = [link.get("name") for link in tree.iterfind("link") if link.get("name") not in children]
+    if len(roots) != 1:
+        raise ValueError(f"URDF {source!r} needs exactly one root link (no joint's child); it has {roots}")
+    return roots[0]
+
+
+def _read_arms(text, root, left_link, right_link, source) -> _Arms:
+    """Each arm's serial chain from ``root`` and its limits, checked (see :func:`load_robot`)."""
+    import pytorch_kinematics as pk
+    import torch
+    from pytorch_kinematics.urdf_parser_py.urdf import URDF
+
     try:
         model = URDF.from_xml_string(text)
     except Exception as exc:  # the parser raises assorted errors on malformed XML
-        raise ValueError(f"URDF {str(path)!r} could not be parsed: {exc}") from exc
+        raise ValueError(f"URDF {source!r} could not be parsed: {exc}") from exc
     links = {link.name for link in model.links}
-    root = root_link if root_link is not None else model.get_root()
     for role, name in (("root_link", root), ("left_link", left_link), ("right_link", right_link)):
         if name not in links:
-            raise ValueError(
-                f"{role} {name!r} is not a link of URDF {str(path)!r}; its links are {sorted(links)}"
-            )
+            raise ValueError(f"{role} {name!r} is not a link of URDF {source!r}; its links are {sorted(links)}")
     chains, limits = [], []
     for role, name in (("left_link", left_link), ("right_link", right_link)):
         try:
@@ -155,33 +211,20 @@ def load_robot(urdf_path, left_link: str, right_link: str, *, root_link: str | N
         effort = np.array([abs(j.effort_limits[1]) if j.effort_limits is not None else np.inf for j in joints])
         if not np.all(np.isfinite(effort)) or np.any(effort <= 0):
             raise ValueError(f"every joint to {role} {name!r} needs a positive effort limit; got {effort}")
-        low = chain.low.numpy().astype(float)
-        high = chain.high.numpy().astype(float)
         chains.append(chain)
-        limits.append((effort, low, high))
+        limits.append((effort, chain.low.numpy().astype(float), chain.high.numpy().astype(float)))
     if len(limits[0][0]) != len(limits[1][0]):
         raise ValueError(
             f"left and right chains have {len(limits[0][0])} and {len(limits[1][0])} joints; they must match"
         )
-    return Robot(
-        urdf_text=text,
-        root_link=root,
-        left_link=left_link,
-        right_link=right_link,
-        chain_left=chains[0],
-        chain_right=chains[1],
-        tau_max_left=limits[0][0],
-        tau_max_right=limits[1][0],
-        q_low_left=limits[0][1],
-        q_high_left=limits[0][2],
-        q_low_right=limits[1][1],
-        q_high_right=limits[1][2],
-    )
+    (tau_left, low_left, high_left), (tau_right, low_right, high_right) = limits
+    return _Arms(chains[0], chains[1], tau_left, tau_right, low_left, high_left, low_right, high_right)
 
 
-def default_robot() -> Robot:
-    """The bundled two-Panda robot (``robots/dual_panda.urdf``; layout documented in the file)."""
-    return load_robot(DEFAULT_URDF, "left_gripper", "right_gripper", root_link="world")
+def default_robot(*, lazy: bool = False) -> Robot:
+    """The bundled two-Panda robot (``robots/dual_panda.urdf``; layout documented in the file).
+    ``lazy``: as :func:`load_robot`'s."""
+    return load_robot(DEFAULT_URDF, "left_gripper", "right_gripper", root_link="world", lazy=lazy)
 
 
 def default_object_poses(obj=None, n_poses: int = 8, *, centre=(0.55, 0.0, 1.0)) -> np.ndarray:

@@ -86,6 +86,39 @@ def test_load_robot_errors(tmp_path):
         K.load_robot(one_arm, "tool", "right_gripper")
 
 
+def test_lazy_robot_reads_the_urdf_on_first_use(robot, tmp_path):
+    lazy = K.default_robot(lazy=True)
+    assert "_arms" not in lazy.__dict__
+    np.testing.assert_array_equal(lazy.tau_max_left, robot.tau_max_left)
+    for arm in ("left", "right"):
+        for mine, eager in zip(lazy.arm(arm)[1:], robot.arm(arm)[1:]):
+            np.testing.assert_array_equal(mine, eager)
+    q = np.linspace(-0.5, 0.5, 7)
+    np.testing.assert_array_equal(lazy.forward_kinematics("left", q), robot.forward_kinematics("left", q))
+    # a bad link name is found at the first use, with the same message as an eager load's
+    typo = K.load_robot(K.DEFAULT_URDF, "left_gripper", "right_tool", root_link="world", lazy=True)
+    with pytest.raises(ValueError, match="right_link 'right_tool' is not a link"):
+        typo.tau_max_left
+    # without a root link the root is read from the XML alone; a broken file is reported at once
+    one_arm = tmp_path / "one_arm.urdf"
+    one_arm.write_text('<robot name="r"><link name="base"/><link name="tool"/><joint name="j" type="fixed">'
+                       '<parent link="base"/><child link="tool"/></joint></robot>')
+    assert K.load_robot(one_arm, "tool", "tool", lazy=True).root_link == "base"
+    broken = tmp_path / "broken.urdf"
+    broken.write_text('<robot name="r"><link name="base">')
+    with pytest.raises(ValueError, match="could not be parsed"):
+        K.load_robot(broken, "a", "b", lazy=True)
+
+
+def test_cache_hit_needs_no_chains(board_scene):
+    obj, grasps, poses, reach, cache = board_scene
+    lazy = K.default_robot(lazy=True)
+    again = K.reachability(lazy, poses, grasps, cache_dir=cache, progress=False)
+    assert "_arms" not in lazy.__dict__  # the URDF was not read: no torch on a plan's cached IK
+    for name in K.Reachability._fields:
+        np.testing.assert_array_equal(getattr(again, name), getattr(reach, name), err_msg=name)
+
+
 def test_jacobian_matches_finite_differences(robot):
     rng = np.random.default_rng(2)
     _, low, high, _ = robot.arm("right")
