@@ -224,7 +224,7 @@ def candidate_set(task, *, progress: bool = True, cache_dir=None, joint_limits: 
     grasps = G.sample_grasps(task.object, task.gripper, task.n_grasps, seed=task.seed)
     seconds["sampling"] = time.perf_counter() - start
     start = time.perf_counter()
-    robot = K.default_robot() if task.robot is None else K.load_robot(task.robot, *task.robot_links)
+    robot = task.load_robot()
     poses = task.object_poses if task.object_poses is not None else K.default_object_poses(task.object, task.n_poses)
     reach = K.reachability(robot, poses, grasps, progress=progress, cache_dir=cache_dir)
     seconds["ik"] = time.perf_counter() - start

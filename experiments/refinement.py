@@ -86,7 +86,7 @@ def study_board(args, rng, n_refine, steps, n_configs):
                                  n_primitives=task.n_primitives, progress=not args.no_progress, screen=False)
     margins_s = time.perf_counter() - t0
     pick = rng.choice(len(configs), size=min(n_refine, len(configs)), replace=False)
-    robot = _robot(task)
+    robot = task.load_robot()
     poses = cand.reach.object_poses[configs.pose_index]
     log(f"board: refining {len(pick)} random configurations, {steps} steps")
     t0 = time.perf_counter()
@@ -107,12 +107,6 @@ def study_board(args, rng, n_refine, steps, n_configs):
                       "changed": int(r.changed.sum()), "rejected_projections": int(r.rejected.sum()),
                       "margin_before": r.margin_before, "margin_after": r.margin_after,
                       "history_mean": r.history.mean(axis=1)})
-
-
-def _robot(task):
-    from jaxforce import kinematics as K
-
-    return K.default_robot() if task.robot is None else K.load_robot(task.robot, *task.robot_links)
 
 
 def study_mesh(args, rng, n_refine, steps):

@@ -724,13 +724,7 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
     n_ops = len(ops.kinds)
     grasps = G.sample_grasps(obj, task.gripper, task.n_grasps, seed=task.seed)
     lap("sampling")
-    # lazy: with every IK result cached, torch is never imported (~3 s of a repeated plan)
-    if task.robot is None:
-        robot = K.default_robot(lazy=True)
-    else:
-        if task.robot_links is None:
-            raise ValueError(f"task {task.name!r}: a robot URDF needs robot_links (left, right)")
-        robot = K.load_robot(task.robot, *task.robot_links, lazy=True)
+    robot = task.load_robot()  # lazy: with every IK result cached, torch is never imported (~3 s)
     object_poses = task.object_poses if task.object_poses is not None else K.default_object_poses(obj, task.n_poses)
     reach = K.reachability(robot, object_poses, grasps, progress=progress, cache_dir=cache_dir)
     lap("ik")

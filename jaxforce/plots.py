@@ -338,8 +338,7 @@ def _plan_stable_columns(task, plan):
     from .stability import configuration_margins
 
     states = sorted({tuple(int(v) for v in c) for c in plan.configurations})
-    robot = K.default_robot(lazy=True) if task.robot is None else K.load_robot(task.robot, *task.robot_links, lazy=True)
-    reach = K.reachability(robot, plan.object_poses[: plan.n_task_poses], plan.grasps, progress=False)
+    reach = K.reachability(task.load_robot(), plan.object_poses[: plan.n_task_poses], plan.grasps, progress=False)
     cfg = Configurations(*(_np.array(v) for v in zip(*states)))
     contacts = cfg.contact_set(task.gripper, plan.grasps, reach)
     result = configuration_margins(contacts, task.operations, task.object,

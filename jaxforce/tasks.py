@@ -92,6 +92,17 @@ class Task:
     def replace(self, **changes) -> "Task":
         return dataclasses.replace(self, **changes)
 
+    def load_robot(self, *, lazy: bool = True):
+        """The task's ``kinematics.Robot`` (the built-in one when ``robot`` is ``None``), by default
+        lazy: its URDF is read when first needed, so a plan whose IK is cached skips torch."""
+        from . import kinematics as K
+
+        if self.robot is None:
+            return K.default_robot(lazy=lazy)
+        if self.robot_links is None:
+            raise ValueError(f"task {self.name!r}: a robot URDF needs robot_links (left, right)")
+        return K.load_robot(self.robot, *self.robot_links, lazy=lazy)
+
 
 def _vec(section, key, default=None, name="value"):
     value = section.get(key, default)

@@ -110,6 +110,20 @@ def test_lazy_robot_reads_the_urdf_on_first_use(robot, tmp_path):
         K.load_robot(broken, "a", "b", lazy=True)
 
 
+def test_task_load_robot(robot):
+    from jaxforce.tasks import default_task
+
+    task = default_task()
+    built_in = task.load_robot()
+    assert "_arms" not in built_in.__dict__ and built_in.urdf_text == robot.urdf_text
+    own = task.replace(robot=str(K.DEFAULT_URDF), robot_links=("left_gripper", "right_gripper"))
+    mine = own.load_robot()
+    assert mine.root_link == "world"  # the root read from the XML matches the built-in robot's
+    np.testing.assert_array_equal(mine.q_high_right, robot.q_high_right)
+    with pytest.raises(ValueError, match="needs robot_links"):
+        own.replace(robot_links=None).load_robot()
+
+
 def test_cache_hit_needs_no_chains(board_scene):
     obj, grasps, poses, reach, cache = board_scene
     lazy = K.default_robot(lazy=True)
