@@ -2,12 +2,14 @@
 that process (everything compiled), the second under cProfile (``--profile cold``: the first).
 
     python experiments/profile_plan.py [N_GRASPS] [OUT.json] [--host-max-lps N] [--cache DIR]
+        [--min-compile-s S] [--profile cold|warm]
 
 Prints the stage timings of both runs as JSON lines and the profile's top entries, and writes
 ``{"cold": ..., "warm": ...}`` to OUT.json (default ``experiments/results/profile_plan.json``).
 The IK cache is a fresh temporary folder, so the first run solves IK too, unless ``--cache DIR``
 keeps IK solutions and XLA compilations in ``DIR`` as ``jaxforce plan`` does in its cache: run
-twice, the second process shows a user's repeated ``jaxforce plan``. ``--host-max-lps`` sets
+twice, the second process shows a user's repeated ``jaxforce plan`` (``--min-compile-s``: the
+shortest compilation kept, default ``jaxforce.cli``'s). ``--host-max-lps`` sets
 ``solver.HOST_MAX_LPS`` (0: every batch stays on the accelerator); ``--then-host-max-lps N`` adds
 two runs with ``N`` after the warm one, to compare in one process.
 """
