@@ -1,6 +1,9 @@
 """``jaxforce plan``: the default task end to end at a small size, and bad input as a clear error."""
 
 import json
+import os
+import subprocess
+import sys
 
 import pytest
 
@@ -49,3 +52,14 @@ def test_bad_task_file_is_a_clear_error(tmp_path, cache, capsys):
     assert rc == 2
     assert err.startswith("jaxforce: error:") and "mu" in err
     assert not (tmp_path / "out" / "plan.json").exists()
+
+
+def test_the_compile_cache_keeps_quick_programs(tmp_path):
+    """Every compilation is kept, however quick: a plan's ~50 small programs were compiled again
+    in each new process while only those over 0.5 s were (a fresh process: jax's configuration
+    is global)."""
+    code = ("import jax, jax.numpy as jnp; from jaxforce import cli; cli._enable_compile_cache(); "
+            "jax.jit(lambda x: 2 * x + 1)(jnp.arange(3.0)).block_until_ready()")
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    subprocess.run([sys.executable, "-c", code], env={**env, "JAXFORCE_CACHE": str(tmp_path)}, check=True)
+    assert len(list((tmp_path / "xla").iterdir())) >= 1
