@@ -422,9 +422,11 @@ def solve_batched(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, ed
 # powers of two (16 x 64 for two soft grippers). Triton spreads each tableau over the program's
 # threads (32 entries a thread: one 16 x 64 tableau on one warp), so it stays in registers, and
 # the entering column, the leaving row and the objective row are masked sums along an axis (warp
-# shuffles), the argmins two plain reductions. The traced kernel is ~30x smaller than the lane
+# shuffles), each argmin one integer reduction. The traced kernel is ~30x smaller than the lane
 # form's. The padding rows and columns are zero and can neither leave nor enter. Same pivot rule
-# and update as :func:`_pivot`, but for ties of the argmins (the exact first minimum here).
+# and update as :func:`_pivot`, but for near-ties of the argmins (broken toward the first index
+# within 2^-17 relative in float32, see :func:`_block_entering` and :func:`_leaving_keys`) and,
+# on a GPU, the fused multiply-adds of the update.
 
 # Tableau entries per program, and per warp of a program. One LP of two soft grippers (16 x 64
 # padded) gets a program and one warp to itself: on an H200 (float32, 131,072 LPs,
@@ -458,17 +460,6 @@ def _block_warps(entries):
     return warps
 
 
-def _block_first_min(values, axis):
-    """``(index, value)``: the first smallest along ``axis`` (a NaN never wins), by two plain
-    reductions."""
-    values = jnp.where(jnp.isnan(values), jnp.inf, values)  # XLA's min would return the NaN
-    best = jnp.min(values, axis=axis, keepdims=True)
-    iota = jax.lax.broadcasted_iota(jnp.int32, values.shape, axis)
-    n = values.shape[axis]
-    index = jnp.min(jnp.where(values == best, iota, n), axis=axis)
-    return jnp.minimum(index, n - 1), jnp.squeeze(best, axis)
-
-
 def _block_pick(tableau, axis, index):
     """Per LP of a block, the row (``axis=1``) or column (``axis=2``) ``index`` ``(B,)`` of the
     ``(B, RP, CP)`` tableaus: a masked sum, exact (one nonzero term)."""
@@ -476,52 +467,125 @@ def _block_pick(tableau, axis, index):
     return jnp.sum(jnp.where(at, tableau, 0.0), axis=axis)
 
 
+def _int_type(dtype):
+    """The signed integer type as wide as ``dtype``, and its width in bits."""
+    return (jnp.int64, 64) if np.dtype(dtype) == np.float64 else (jnp.int32, 32)
+
+
+def _ordered_bits(values):
+    """Each float's bits as a signed integer, all but the sign flipped where negative, so that the
+    integers order as the floats do (NaNs aside: callers exclude them)."""
+    itype, width = _int_type(values.dtype)
+    bits = jax.lax.bitcast_convert_type(values, itype)
+    return jnp.where(bits < 0, bits ^ jnp.asarray((1 << (width - 1)) - 1, itype), bits)
+
+
+def _packed_first_min(keys, axis, index_bits):
+    """``(index, found)``: per LP, the index along ``axis`` of the smallest of the integer ``keys``
+    (the first among equals), and whether any key is below the integer maximum (the mark of an
+    excluded entry). ONE integer reduction: each key's lowest ``index_bits`` bits hold its index,
+    so the keys must leave them free (shifted or cleared); the arg-min and its value were two
+    reductions, and the pivot loop is bound by the instructions it issues (ncu, H200)."""
+    itype = keys.dtype
+    excluded = jnp.asarray(np.iinfo(itype).max, itype)  # all its low bits set: it stays itself below
+    packed = jnp.min(keys | jax.lax.broadcasted_iota(itype, keys.shape, axis), axis=axis)
+    return (packed & ((1 << index_bits) - 1)).astype(jnp.int32), packed < excluded
+
+
 def _block_entering(objective, bland, L, optimal_tol):
-    """:func:`_entering` for each LP of a block, from its objective rows ``(B, CP)``."""
+    """:func:`_entering` for each LP of a block, from its objective rows ``(B, CP)``: Dantzig's
+    rule on the reduced costs' ordered bits, their lowest bits cleared for the column index
+    (ties within 2^-17 relative in float32 go to the first column, which the rule allows), or
+    Bland's first eligible column."""
     B, CP = objective.shape
-    cols = jax.lax.broadcasted_iota(jnp.int32, (B, CP), 1)
-    reduced = jnp.where(cols < L.a, objective, jnp.inf)
-    key = jnp.where(bland[:, None], jnp.where(reduced < -optimal_tol, cols.astype(reduced.dtype), jnp.inf), reduced)
-    j, smallest = _block_first_min(key, 1)
-    return j, jnp.where(bland, smallest < jnp.inf, smallest < -optimal_tol)
+    index_bits = (CP - 1).bit_length()
+    itype, _ = _int_type(objective.dtype)
+    cols = jax.lax.broadcasted_iota(itype, (B, CP), 1)
+    eligible = (cols < L.a) & (objective < -optimal_tol)  # a NaN is never eligible
+    dantzig = _ordered_bits(objective) & ~((1 << index_bits) - 1)
+    excluded = jnp.asarray(np.iinfo(itype).max, itype)
+    keys = jnp.where(eligible, jnp.where(bland[:, None], 0, dantzig), excluded)
+    return _packed_first_min(keys, 1, index_bits)
 
 
-def _block_pivot(state, max_pivots, L, tols):
+def _leaving_keys(size, artificial, basis, bland, index_bits):
+    """Integer keys of the tied rows' tie-break, smallest first, their lowest ``index_bits`` bits
+    free: under Dantzig's rule artificials first, then the largest pivot ``size`` (its bits, which
+    order as nonnegative floats do, shifted right to make room); under Bland's the smallest basic
+    index, artificials (-1) first. The same order as :func:`_pivot`'s ``size / (1 + size) + 2``
+    without a division per row, but for sizes within 2^-18 relative (there, the first row)."""
+    itype, width = _int_type(size.dtype)
+    flag = width - 2 - index_bits  # above every shifted size's bits, below the sign once shifted back
+    magnitude = jax.lax.bitcast_convert_type(size, itype) >> (index_bits + 1)
+    dantzig = -(magnitude | jnp.where(artificial, jnp.asarray(1 << flag, itype), jnp.zeros((), itype)))
+    return jnp.where(bland[:, None], jnp.where(artificial, -1, basis).astype(itype), dantzig) << index_bits
+
+
+def _minus_product(c, a, b, fused):
+    """``c - a * b`` (``a`` and ``b`` broadcast to ``c``'s shape); with ``fused``, one correctly
+    rounded fused multiply-add per entry in PTX, where Triton emits a multiply and a subtract (the
+    rank-one update is a third of the loop's floating-point instructions), else in two steps
+    (Pallas's interpreter, any backend)."""
+    if not fused:
+        return c - a * b
+    from jax.experimental.pallas import triton as pltriton
+
+    width, register = ("f64", "l") if c.dtype == jnp.float64 else ("f32", "r")
+    (out,) = pltriton.elementwise_inline_asm(
+        f"fma.rn.{width} $0, $1, $2, $3;", args=[jnp.broadcast_to(-a, c.shape), jnp.broadcast_to(b, c.shape), c],
+        constraints=",".join(["=" + register] + [register] * 3), pack=1,
+        result_shape_dtypes=[jax.ShapeDtypeStruct(c.shape, c.dtype)])
+    return out
+
+
+def _block_pivot(state, max_pivots, L, tols, fused=False):
     """:func:`_pivot` for each LP of a block: ``tableau (B, RP, CP)``, its objective row
     ``objective (B, CP)`` and right-hand side ``rhs (B, RP)`` carried beside it (updated by the
     same arithmetic, so the pricing and the ratio test need no masked sum over the whole tile),
-    ``basis (B, RP)`` (the padding rows' entries unused), the rest ``(B,)``."""
+    ``basis (B, RP)`` (the padding rows' entries unused), the rest ``(B,)``.
+
+    Written for the instructions a warp issues, which bound the loop (ncu on an H200: 76% of
+    cycles issue, 126 registers, 25% occupancy): a vector over the rows is held 8 times per
+    thread and replicated over 16 lanes, so each operation on one costs as much as a quarter of
+    the tile's update. Hence one integer reduction per arg-min, no division in the tie-break, and
+    ``go`` applied to the pivot row (64 entries) rather than to the factors. ``fused``: the
+    updates as fused multiply-adds (Triton only), the same rounding for the tile and the two
+    vectors carried beside it."""
     tableau, objective, rhs, basis, j, improvable, blocked, stalled, k = state
     optimal_tol, pivot_tol, tie = tols
     B, RP, CP = tableau.shape
     active = improvable & ~blocked & (k < max_pivots)
     bland = stalled >= _STALL_PIVOTS
     column = _block_pick(tableau, 2, j)  # (B, RP): constraint rows, the objective at L.rows, zeros
-    nonnegative_rhs = jnp.maximum(rhs, 0.0)
     row_index = jax.lax.broadcasted_iota(jnp.int32, (B, RP), 1)
     artificial = basis >= L.a
-    blocks = (row_index < L.rows) & jnp.where(artificial, jnp.abs(column) > pivot_tol, column > pivot_tol)
-    ratio = jnp.where(blocks, jnp.where(artificial, 0.0, nonnegative_rhs) / jnp.where(blocks, column, 1.0), jnp.inf)
+    size = jnp.abs(column)
+    # an artificial blocks at ratio 0 either way; the others where the column is positive
+    magnitude = jnp.where(artificial, size, column)
+    blocks = (row_index < L.rows) & (magnitude > pivot_tol)
+    numerator = jnp.where(artificial, 0.0, jnp.maximum(rhs, 0.0))
+    ratio = jnp.where(blocks, numerator / magnitude, jnp.inf)  # the rows that do not block: never read
     best = jnp.min(ratio, axis=1)
     tied = ratio <= (best + tie * (1.0 + best))[:, None]
-    size = jnp.abs(column)
-    largest = size / (1.0 + size) + jnp.where(artificial, 2.0, 0.0)
-    smallest = -jnp.where(artificial, -1, basis).astype(tableau.dtype)
-    i, _ = _block_first_min(jnp.where(tied, -jnp.where(bland[:, None], smallest, largest), jnp.inf), 1)
+    index_bits = (RP - 1).bit_length()
+    keys = _leaving_keys(size, artificial, basis, bland, index_bits)
+    excluded = jnp.asarray(np.iinfo(keys.dtype).max, keys.dtype)
+    i, _ = _packed_first_min(jnp.where(tied, keys, excluded), 1, index_bits)
     blocked = blocked | (active & ~jnp.isfinite(best))
     go = active & ~blocked
     at_i = row_index == i[:, None]
     pivot = jnp.sum(jnp.where(at_i, column, 0.0), axis=1)
-    row = _block_pick(tableau, 1, i) / jnp.where(go, pivot, 1.0)[:, None]
-    factor = jnp.where(go[:, None], column - jnp.where(at_i, 1.0, 0.0), 0.0)
-    tableau = tableau - factor[:, :, None] * row[:, None, :]
+    # a division, not a reciprocal: the entering column's entry becomes exactly 1 (x / x)
+    row = jnp.where(go[:, None], _block_pick(tableau, 1, i) / jnp.where(go, pivot, 1.0)[:, None], 0.0)
+    factor = column - jnp.where(at_i, 1.0, 0.0)  # a zero row (not go) leaves everything as it was
+    tableau = _minus_product(tableau, factor[:, :, None], row[:, None, :], fused)
     # The objective row and the right-hand side carried beside the tableau take the same update
-    # as their entries in it (so the same pricing and ratios, bit for bit), from vectors: no
-    # masked sum over the whole tile for either next pivot (H100: +2-4% LP/s at 4M LPs).
+    # as their entries in it (so the same pricing and ratios), from vectors: no masked sum over
+    # the whole tile for either next pivot (H100: +2-4% LP/s at 4M LPs).
     objective_factor = jnp.sum(jnp.where(row_index == L.rows, factor, 0.0), axis=1)
-    objective = objective - objective_factor[:, None] * row
+    objective = _minus_product(objective, objective_factor[:, None], row, fused)
     cols = jax.lax.broadcasted_iota(jnp.int32, (B, CP), 1)
-    rhs = rhs - factor * jnp.sum(jnp.where(cols == L.n_cols, row, 0.0), axis=1)[:, None]
+    rhs = _minus_product(rhs, factor, jnp.sum(jnp.where(cols == L.n_cols, row, 0.0), axis=1)[:, None], fused)
     basis = jnp.where(go[:, None] & at_i, j[:, None], basis)
     stalled = jnp.where(go, jnp.where(best * jnp.abs(pivot) <= tie, stalled + 1, 0), stalled)
     j_next, improvable_next = _block_entering(objective, stalled >= _STALL_PIVOTS, L, optimal_tol)
@@ -529,10 +593,10 @@ def _block_pivot(state, max_pivots, L, tols):
             blocked, stalled, k + active.astype(jnp.int32))
 
 
-def _block_pivots(tableau, max_pivots, L, tols):
+def _block_pivots(tableau, max_pivots, L, tols, fused=False):
     """The pivot loop of a block of padded starting tableaus ``(B, RP, CP)`` until all its LPs are
     done: the final tableaus, the basis ``(B, RP)`` and ``improvable``, ``blocked``, ``pivots``
-    ``(B,)`` int32."""
+    ``(B,)`` int32. ``fused``: see :func:`_block_pivot`."""
     B, RP, _ = tableau.shape
     row_index = jax.lax.broadcasted_iota(jnp.int32, (B, RP), 1)
     basis = jnp.zeros((B, RP), jnp.int32)
@@ -549,7 +613,7 @@ def _block_pivots(tableau, max_pivots, L, tols):
         return jnp.max((improvable & ~blocked & (k < max_pivots)).astype(jnp.int32)) > 0  # Triton: no bool max
 
     tableau, _, _, basis, _, improvable, blocked, _, pivots = jax.lax.while_loop(
-        running, lambda st: _block_pivot(st, max_pivots, L, tols), state)
+        running, lambda st: _block_pivot(st, max_pivots, L, tols, fused), state)
     return tableau, basis, improvable.astype(jnp.int32), blocked.astype(jnp.int32), pivots
 
 
@@ -563,7 +627,8 @@ def _pallas_blocks(padded, *, L, tols, max_pivots, block, num_warps, interpret):
     n, RP, CP = padded.shape
 
     def kernel(tableau_ref, final_ref, basis_ref, improvable_ref, blocked_ref, pivots_ref):
-        tableau, basis, improvable, blocked, pivots = _block_pivots(tableau_ref[...], max_pivots, L, tols)
+        tableau, basis, improvable, blocked, pivots = _block_pivots(tableau_ref[...], max_pivots, L, tols,
+                                                                    fused=not interpret)
         final_ref[...] = tableau
         basis_ref[...] = basis
         improvable_ref[...] = improvable

@@ -284,16 +284,69 @@ def test_gpu_batches_take_the_named_kernel_only(monkeypatch, kernel):
     np.testing.assert_array_equal(np.asarray(on[0]), np.asarray(off[0]))
 
 
-def test_block_argmin_is_the_first_smallest_and_skips_nans():
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_block_entering_is_dantzigs_or_blands_column(dtype):
+    """The block kernel's pricing (one integer reduction): under Dantzig's rule the first most
+    negative reduced cost below -tol among the columns that may enter, under Bland's the first
+    such column; NaNs, artificials and padding never enter."""
+    L = simplex._Layout(4, 10, 0)
     rng = np.random.default_rng(3)
-    values = rng.integers(0, 4, size=(64, 16)).astype(float)  # many ties
-    values[rng.random(values.shape) < 0.2] = np.nan
-    values[0] = np.nan
-    index, best = (np.asarray(o) for o in simplex._block_first_min(values, 1))
-    finite = np.where(np.isnan(values), np.inf, values)
-    np.testing.assert_array_equal(index, np.argmin(finite, axis=1))  # NumPy's argmin: the first
-    np.testing.assert_array_equal(best, finite.min(axis=1))
-    assert index[0] == 0 and best[0] == np.inf
+    objective = rng.integers(-4, 3, size=(256, 64)).astype(dtype)  # many exact ties
+    objective[rng.random(objective.shape) < 0.1] = np.nan
+    objective[0] = 1.0  # nothing to improve
+    objective[1, :L.a], objective[1, L.a:] = 1.0, -10.0  # only artificials and padding "improve"
+    bland = rng.random(256) < 0.5
+    tol = simplex._OPTIMAL_TOL[np.dtype(dtype)]
+    with jax.enable_x64(True):
+        j, improvable = (np.asarray(o) for o in simplex._block_entering(jax.numpy.asarray(objective),
+                                                                         jax.numpy.asarray(bland), L, tol))
+    eligible = (np.arange(64) < L.a) & (objective < -tol)  # NaN < -tol is False
+    np.testing.assert_array_equal(improvable, eligible.any(axis=1))
+    assert not improvable[0] and not improvable[1]
+    dantzig = np.argmin(np.where(eligible, objective, np.inf), axis=1)
+    first = np.argmax(eligible, axis=1)
+    expected = np.where(bland, first, dantzig)
+    np.testing.assert_array_equal(j[improvable], expected[improvable])
+
+
+def test_leaving_keys_order_rows_as_the_grouped_simplex_does():
+    """The block kernel's tie-break among tied rows, by integer keys without a division, in the
+    order of :func:`simplex._pivot`'s ``size / (1 + size) + 2 artificial`` (Dantzig) and of the
+    basic index with artificials first (Bland), for sizes that differ by more than 2^-18."""
+    rng = np.random.default_rng(5)
+    rows, n = 16, 512
+    size = np.abs(rng.normal(size=(n, rows)) * 10.0 ** rng.integers(-3, 4, size=(n, rows))).astype(np.float32)
+    size[:, 3] = 0.0
+    artificial = rng.random((n, rows)) < 0.3
+    basis = rng.permutation(np.arange(64))[:rows][None].repeat(n, 0).astype(np.int32)
+    basis[artificial] = 100
+    bland = rng.random(n) < 0.5
+    tied = rng.random((n, rows)) < 0.5
+    tied[:, 0] = True
+    keys = np.asarray(simplex._leaving_keys(jax.numpy.asarray(size), jax.numpy.asarray(artificial),
+                                            jax.numpy.asarray(basis), jax.numpy.asarray(bland), 4))
+    assert np.all(keys % 16 == 0)  # the index bits are left free
+    i, _ = (np.asarray(o) for o in simplex._packed_first_min(
+        jax.numpy.asarray(np.where(tied, keys, np.iinfo(np.int32).max)), 1, 4))
+    dantzig = -(size.astype(np.float64) / (1.0 + size) + 2.0 * artificial)
+    blands = np.where(artificial, -1, basis).astype(np.float64)
+    expected = np.argmin(np.where(tied, np.where(bland[:, None], blands, dantzig), np.inf), axis=1)
+    np.testing.assert_array_equal(i, expected)
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_block_kernel_lowers_to_triton_with_fused_updates(dtype):
+    """Lowering for CUDA runs the Pallas-to-Triton translation here, inline PTX (the fused
+    multiply-adds) included: an operation Triton lacks fails on this machine, not first on a
+    GPU. (The tests above run the same kernel in Pallas's interpreter, unfused.)"""
+    pytest.importorskip("jax.experimental.pallas.triton")
+    with jax.enable_x64(True):
+        L, tols = simplex._layout_and_tolerances(np.zeros((4, 3), dtype), np.zeros((0, 40), dtype), 8, True)
+        solve = functools.partial(simplex._pallas_blocks, L=L, tols=tols, max_pivots=simplex.MAX_PIVOTS, block=1,
+                                  num_warps=1, interpret=False)
+        text = jax.jit(solve).trace(jax.ShapeDtypeStruct((256, 16, 64), dtype)).lower(
+            lowering_platforms=("cuda",)).as_text()
+    assert "triton" in text and "fma.rn" in text
 
 
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
