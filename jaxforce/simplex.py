@@ -624,7 +624,9 @@ def _pallas_blocks(padded, *, L, tols, max_pivots, block, num_warps, interpret):
     Pallas's interpreter (XLA, any backend) instead of Triton, for tests on a CPU."""
     from jax.experimental import pallas as pl
 
-    n, RP, CP = padded.shape
+    n, tile = padded.shape[0], padded.shape[1:]
+    RP = tile[0]  # the tableau's rows (padded): the basis has one entry per row
+    span = block  # LPs a program solves
 
     def kernel(tableau_ref, final_ref, basis_ref, improvable_ref, blocked_ref, pivots_ref):
         tableau, basis, improvable, blocked, pivots = _block_pivots(tableau_ref[...], max_pivots, L, tols,
@@ -641,14 +643,14 @@ def _pallas_blocks(padded, *, L, tols, max_pivots, block, num_warps, interpret):
 
         params["compiler_params"] = pltriton.CompilerParams(num_warps=num_warps, num_stages=1)
     flag = jax.ShapeDtypeStruct((n,), jnp.int32)
-    flag_block = pl.BlockSpec((block,), lambda p: (p,))
+    flag_block = pl.BlockSpec((span,), lambda p: (p,))
     return pl.pallas_call(
         kernel,
-        out_shape=(jax.ShapeDtypeStruct((n, RP, CP), padded.dtype), jax.ShapeDtypeStruct((n, RP), jnp.int32),
+        out_shape=(jax.ShapeDtypeStruct((n, *tile), padded.dtype), jax.ShapeDtypeStruct((n, RP), jnp.int32),
                    flag, flag, flag),
-        grid=(n // block,),
-        in_specs=[pl.BlockSpec((block, RP, CP), lambda p: (p, 0, 0))],
-        out_specs=(pl.BlockSpec((block, RP, CP), lambda p: (p, 0, 0)), pl.BlockSpec((block, RP), lambda p: (p, 0)),
+        grid=(n // span,),
+        in_specs=[pl.BlockSpec((span, *tile), lambda p: (p, 0, 0))],
+        out_specs=(pl.BlockSpec((span, *tile), lambda p: (p, 0, 0)), pl.BlockSpec((span, RP), lambda p: (p, 0)),
                    flag_block, flag_block, flag_block),
         interpret=interpret,
         **params,
