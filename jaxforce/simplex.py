@@ -451,6 +451,11 @@ def _padded_shape(L):
     return 1 << L.rows.bit_length(), 1 << L.n_cols.bit_length()
 
 
+def _tile_rows(tile):
+    """The padded tableau's rows, from the shape ``(RP, CP)`` a program's tile is stored in."""
+    return tile[0]
+
+
 def _block_warps(entries):
     """Triton's warps for a program of ``entries`` padded tableau entries: one per
     :data:`BLOCK_ENTRIES_PER_WARP`, from 1 to :data:`MAX_BLOCK_WARPS` (a power of two)."""
@@ -625,7 +630,7 @@ def _pallas_blocks(padded, *, L, tols, max_pivots, block, num_warps, interpret):
     from jax.experimental import pallas as pl
 
     n, tile = padded.shape[0], padded.shape[1:]
-    RP = tile[0]  # the tableau's rows (padded): the basis has one entry per row
+    RP = _tile_rows(tile)  # the basis has one entry per row
     span = block  # LPs a program solves
 
     def kernel(tableau_ref, final_ref, basis_ref, improvable_ref, blocked_ref, pivots_ref):
