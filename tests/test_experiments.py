@@ -292,6 +292,20 @@ def test_profile_kernel_times_every_stage_from_host_and_device_inputs(tmp_path):
     assert rows["host", 1]["pivots_block_slowest_mean"] < rows["host", 2]["pivots_block_slowest_mean"]
 
 
+def test_kernel_anatomy_fits_the_loop_against_its_pivot_budget(tmp_path):
+    import kernel_anatomy as script
+
+    out = tmp_path / "anatomy.json"
+    result = script.main(["--piece", "32", "--budgets", "0", "3", "120", "--dtypes", "float32", "--repeats", "1",
+                          "--out", str(out)])
+    assert json.loads(out.read_text()) == result and result["piece"] == 32
+    rows = result["dtypes"]["float32"]["rows"]
+    assert [r["budget"] for r in rows] == [0, 3, 120]
+    # every LP stops at its own count or at the budget: none pivots at 0, all 3 at 3 (each needs more)
+    assert rows[0]["pivots_mean"] == 0 and rows[1]["pivots_mean"] == 3 and rows[2]["pivots_mean"] > 3
+    assert all(r["seconds"] > 0 for r in rows) and result["dtypes"]["float32"]["line"] is not None
+
+
 def test_gpu_probe_checks_decisions_and_survives_a_failing_method(tmp_path, monkeypatch):
     import gpu_probe as script
 
