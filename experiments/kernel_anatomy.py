@@ -28,9 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -42,16 +40,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from jaxforce import simplex, solver  # noqa: E402
-
-
-def _best_seconds(fn, repeats):
-    jax.block_until_ready(fn())
-    best = math.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - t0)
-    return best
+from profile_kernel import best_seconds  # noqa: E402
 
 
 def budget_rows(P, n, dtype, budgets, repeats, interpret):
@@ -69,7 +58,7 @@ def budget_rows(P, n, dtype, budgets, repeats, interpret):
                 return simplex._pallas_blocks(padded, L=L, tols=tols, max_pivots=budget, block=1, num_warps=1,
                                               interpret=interpret)
 
-            seconds = _best_seconds(loop, repeats)
+            seconds = best_seconds(loop, repeats)
             taken = np.asarray(loop()[-1])
             rows.append(dict(budget=budget, seconds=seconds, pivots_mean=float(taken.mean()),
                              pivots_max=int(taken.max())))

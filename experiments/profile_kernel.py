@@ -36,7 +36,9 @@ import jax.numpy as jnp  # noqa: E402
 from jaxforce import simplex, solver  # noqa: E402
 
 
-def _best_seconds(fn, repeats):
+def best_seconds(fn, repeats):
+    """The best of ``repeats`` timed calls of ``fn``, each until its outputs are ready, after one
+    call that compiles and warms up."""
     jax.block_until_ready(fn())  # compile / warm up
     best = math.inf
     for _ in range(repeats):
@@ -57,25 +59,25 @@ def profile(P, n, dtype, block, num_warps, repeats, interpret, inputs):
             flat, _ = simplex._flat_lps(prepared)  # H, h broadcast per LP, as solve_blocks does
             return flat, static, dt
 
-        t_prepare = _best_seconds(lambda: prepare()[0], repeats)
+        t_prepare = best_seconds(lambda: prepare()[0], repeats)
         # of which the fused input checks (accelerator inputs; NumPy inputs are checked on the host)
         named = dict(points=args[0], normals=args[1], wrench=args[2], mu=kw["mu"], fmax=kw["fmax"],
                      torsion=kw["torsion"])
-        t_checks = _best_seconds(lambda: solver._device_facts(named), repeats)
+        t_checks = best_seconds(lambda: solver._device_facts(named), repeats)
         prepared, static, dt = prepare()
         s_max = jnp.asarray(bench.S_MAX, dt)
         L, tols = simplex._layout_and_tolerances(prepared[0], prepared[6], static["edges"], static["soft"])
         start, padded, data = jax.block_until_ready(simplex._block_start(*prepared, s_max, **static))
-        t_start = _best_seconds(lambda: simplex._block_start(*prepared, s_max, **static), repeats)
+        t_start = best_seconds(lambda: simplex._block_start(*prepared, s_max, **static), repeats)
 
         def pivots():
             return simplex._pallas_blocks(padded, L=L, tols=tols, max_pivots=simplex.MAX_PIVOTS, block=block,
                                           num_warps=num_warps, interpret=interpret)
 
-        t_pivots = _best_seconds(pivots, repeats)
+        t_pivots = best_seconds(pivots, repeats)
         pivoted = pivots()
-        t_cert = _best_seconds(lambda: simplex._block_certificate(start, *pivoted, data, s_max, L=L), repeats)
-        t_piece = _best_seconds(lambda: simplex._block_piece(
+        t_cert = best_seconds(lambda: simplex._block_certificate(start, *pivoted, data, s_max, L=L), repeats)
+        t_piece = best_seconds(lambda: simplex._block_piece(
             *prepared, s_max, **static, max_pivots=simplex.MAX_PIVOTS, block=block, num_warps=num_warps,
             interpret=interpret), repeats)
         counts = np.asarray(pivoted[-1])
