@@ -13,7 +13,8 @@
 #           operations each fusion holds); float32, then float64. About 40 s.
 #   candidates  the changes in experiments/candidates/*.diff (kernel and certificate changes
 #           written and tested on the CPU, not yet timed on a GPU), each applied to a copy of
-#           jaxforce/ and experiments/, and all of them together ("all"), timed against this
+#           jaxforce/ and experiments/, and all of them together ("all"; not the alt_*.diff,
+#           each an alternative to another candidate that cannot stack with it), timed against this
 #           tree by gpu_probe.py's blocks-f32-device at $PROBE_N LPs (default 1,048,576; decisions
 #           of $PROBE_CHECK checked, default 4,096), interleaved, $ROUNDS rounds (default 2). A
 #           change goes into the library only where it wins here.
@@ -66,7 +67,7 @@ for stage in $stages; do
       for diff in "$here"/candidates/*.diff all; do
         name=$(basename "$diff" .diff)
         mkdir -p "$tmp/$name" && cp -r "$here/../jaxforce" "$here/../experiments" "$tmp/$name/"
-        for d in $([ "$name" = all ] && ls "$here"/candidates/*.diff || echo "$diff"); do
+        for d in $([ "$name" = all ] && ls "$here"/candidates/*.diff | grep -v '/alt_' || echo "$diff"); do
           (cd "$tmp/$name" && patch -p1 -s <"$d") || { echo "$name: $(basename "$d") does not apply"; continue 2; }
         done
         names+=("$name")

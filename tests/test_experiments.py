@@ -357,7 +357,8 @@ def test_busy_time_and_idle_gaps_come_from_the_union_of_intervals():
 
 def test_the_candidate_changes_still_apply_one_by_one_and_together(tmp_path):
     """experiments/candidates/*.diff wait for a GPU to be timed (gpu_benchmarks.sh candidates):
-    a change to the library that breaks one is caught here, not in a device call."""
+    a change to the library that breaks one is caught here, not in a device call. Each applies
+    alone, and all but the alternatives (alt_*.diff) together, as the stage's "all"."""
     import shutil
     import subprocess
 
@@ -375,6 +376,7 @@ def test_the_candidate_changes_still_apply_one_by_one_and_together(tmp_path):
     for diff in diffs:  # each alone
         apply(diff, "--check")
     for diff in diffs:  # together, in the stage's order
-        apply(diff)
+        if not diff.name.startswith("alt_"):
+            apply(diff)
     for path in tmp_path.rglob("*.py"):  # the patched copy still parses, file by file
         compile(path.read_text(), str(path), "exec")
