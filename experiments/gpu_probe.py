@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import sys
 import time
 from pathlib import Path
@@ -26,6 +25,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_solver as bench  # noqa: E402  (also puts the package on the path)
+import common  # noqa: E402
 import jax  # noqa: E402
 
 from jaxforce import solver  # noqa: E402
@@ -104,8 +104,7 @@ def main(argv=None):
                   f"{row['decision_mismatches']} of {args.check} decisions differ from float64", flush=True)
         result["rows"].append(row)
         if args.out:  # after every method: a run killed later keeps what it measured
-            args.out.parent.mkdir(parents=True, exist_ok=True)
-            args.out.write_text(json.dumps(result, indent=2))
+            common.write_json(args.out, result)
     return result
 
 

@@ -27,7 +27,6 @@ interpreter: that only checks that the script works.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -36,6 +35,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_solver as bench  # noqa: E402  (also puts the package on the path)
+import common  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
@@ -102,8 +102,7 @@ def main(argv=None):
                   f"per mean pivot; the pivots are {100 * line['pivot_share_of_full']:.0f}% of the full budget's "
                   f"time (worst residual {1e3 * line['worst_residual_seconds']:.3f} ms)", flush=True)
     if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(result, indent=2))
+        common.write_json(args.out, result)
     return result
 
 
