@@ -451,11 +451,6 @@ def _padded_shape(L):
     return 1 << L.rows.bit_length(), 1 << L.n_cols.bit_length()
 
 
-def _tile_rows(tile):
-    """The padded tableau's rows, from the shape ``(RP, CP)`` a program's tile is stored in."""
-    return tile[0]
-
-
 def _block_warps(entries):
     """Triton's warps for a program of ``entries`` padded tableau entries: one per
     :data:`BLOCK_ENTRIES_PER_WARP`, from 1 to :data:`MAX_BLOCK_WARPS` (a power of two)."""
@@ -631,8 +626,7 @@ def _pallas_blocks(padded, *, L, tols, max_pivots, block, num_warps, interpret):
     from jax.experimental import pallas as pl
 
     n, tile = padded.shape[0], padded.shape[1:]
-    RP = _tile_rows(tile)  # the basis has one entry per row
-    span = block  # LPs a program solves
+    RP = tile[0]  # the basis has one entry per row
 
     def kernel(tableau_ref, final_ref, basis_ref, improvable_ref, blocked_ref, pivots_ref):
         tableau, basis, improvable, blocked, pivots = _block_pivots(tableau_ref[...], max_pivots, L, tols,
@@ -649,14 +643,14 @@ def _pallas_blocks(padded, *, L, tols, max_pivots, block, num_warps, interpret):
 
         params["compiler_params"] = pltriton.CompilerParams(num_warps=num_warps, num_stages=1)
     flag = jax.ShapeDtypeStruct((n,), jnp.int32)
-    flag_block = pl.BlockSpec((span,), lambda p: (p,))
+    flag_block = pl.BlockSpec((block,), lambda p: (p,))
     return pl.pallas_call(
         kernel,
         out_shape=(jax.ShapeDtypeStruct((n, *tile), padded.dtype), jax.ShapeDtypeStruct((n, RP), jnp.int32),
                    flag, flag, flag),
-        grid=(n // span,),
-        in_specs=[pl.BlockSpec((span, *tile), lambda p: (p, 0, 0))],
-        out_specs=(pl.BlockSpec((span, *tile), lambda p: (p, 0, 0)), pl.BlockSpec((span, RP), lambda p: (p, 0)),
+        grid=(n // block,),
+        in_specs=[pl.BlockSpec((block, *tile), lambda p: (p, 0, 0))],
+        out_specs=(pl.BlockSpec((block, *tile), lambda p: (p, 0, 0)), pl.BlockSpec((block, RP), lambda p: (p, 0)),
                    flag_block, flag_block, flag_block),
         interpret=interpret,
         **params,
