@@ -5,15 +5,17 @@ Each chunk of bench_solver's LPs (4 soft fingers, 8-edge pyramids, 40 generator 
 on the fly from its own seed: in NumPy on the host, or (``--draw device``) by ``jax.random`` where
 the solve runs, since on a GPU the host's NumPy draw (1-2 us per LP) would bound the stream.
 It is solved by ``solver.certified_safety_factor`` (the stability stage's call: every value from a
-CONVERGED solve) and reduced to running counts (stable, the smallest ``s``, a histogram), so
+CONVERGED solve; ``--precision float64``, the default) or ``solver.safety_factor_mixed``
+(``--precision mixed``: float32 first, float64 again within its band around 1, so the decisions
+are float64's while the other values carry float32's error) and reduced to running counts (stable, the smallest ``s``, a histogram), so
 nothing grows with the stream. Per chunk it records the solve time, the process's resident memory,
-on a GPU the device's bytes in use, and how many LPs the certified path solved again
-(``solver.fallback_counts``). It prints the throughput of the first, middle and last
+on a GPU the device's bytes in use, how many LPs the certified path solved again
+(``solver.fallback_counts``), and in the mixed mode how many it re-checked in float64. It prints the throughput of the first, middle and last
 tenth of the stream and the memory growth after the first tenth, and draws both against LPs
 solved.
 
     python experiments/bench_streaming.py [--n 4194304] [--chunk 65536] [--draw host|device] [--quick]
-        [--max-seconds S] [--out PATH.json]
+        [--precision float64|mixed] [--max-seconds S] [--out PATH.json]
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ import jax.numpy as jnp  # noqa: E402
 from bench_solver import N_CONTACTS, jax_inputs, random_lps  # noqa: E402
 
 SCRIPT = "bench_streaming"
+PRECISIONS = ("float64", "mixed")
 HISTOGRAM_EDGES = np.linspace(0.0, 10.0, 41)  # s is capped at s_max = 10
 
 
@@ -83,15 +86,18 @@ def draw_chunk(draw, seed, k, size):
     return P
 
 
-def stream(n_lps, chunk, seed, progress=True, draw="host", max_seconds=None):
+def stream(n_lps, chunk, seed, progress=True, draw="host", max_seconds=None, precision="float64"):
     """Solve ``n_lps`` LPs in chunks of ``chunk`` drawn by ``draw`` (see :func:`draw_chunk`),
-    or fewer: the stream stops after the first chunk that ends past ``max_seconds``. Returns the
-    per-chunk records and the totals."""
+    or fewer: the stream stops after the first chunk that ends past ``max_seconds``. ``precision``:
+    ``"float64"`` (``certified_safety_factor``) or ``"mixed"`` (``safety_factor_mixed``). Returns
+    the per-chunk records and the totals."""
     from tqdm.auto import tqdm
 
     from jaxforce import solver
 
-    records, stable, s_min = [], 0, np.inf
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}; got {precision!r}")
+    records, stable, s_min, rechecked = [], 0, np.inf, 0
     solver.fallback_counts(reset=True)  # zeroed, so that each chunk reports its own
     fallbacks = collections.Counter()
     histogram = np.zeros(len(HISTOGRAM_EDGES) - 1, np.int64)
@@ -104,8 +110,12 @@ def stream(n_lps, chunk, seed, progress=True, draw="host", max_seconds=None):
         start = time.perf_counter()
         args, kw = jax_inputs(draw_chunk(draw, seed, k, size))
         drawn = time.perf_counter()
-        s = solver.certified_safety_factor(*args, **kw)
+        if precision == "mixed":
+            s, info = solver.safety_factor_mixed(*args, **kw, return_info=True)
+        else:
+            s, info = solver.certified_safety_factor(*args, **kw), {"n_rechecked": 0}
         solved = time.perf_counter()
+        rechecked += info["n_rechecked"]
         resolved = solver.fallback_counts(reset=True)
         fallbacks.update(resolved)
         stable += int(np.sum(s >= 1.0))
@@ -113,10 +123,11 @@ def stream(n_lps, chunk, seed, progress=True, draw="host", max_seconds=None):
         histogram += np.histogram(s, HISTOGRAM_EDGES)[0]
         records.append({"lps_done": first + size, "lps": size, "draw_s": drawn - start, "solve_s": solved - drawn,
                         "lp_per_s": size / (solved - drawn), "resident_mib": resident_mib(),
-                        "device_mib": device_mib(), "fallbacks": resolved})
+                        "device_mib": device_mib(), "fallbacks": resolved, "rechecked": info["n_rechecked"]})
         bar.update(size)
     bar.close()
-    return records, {"stable": stable, "s_min": s_min, "histogram": histogram, "fallbacks": dict(fallbacks)}
+    return records, {"stable": stable, "s_min": s_min, "histogram": histogram, "fallbacks": dict(fallbacks),
+                     "rechecked": rechecked}
 
 
 def summarize(records):
@@ -168,6 +179,9 @@ def main(argv=None):
                         help="stop after the chunk that ends past this many seconds (and report what was done)")
     parser.add_argument("--draw", choices=("host", "device"),
                         help="where chunks are drawn (default: host on a CPU, device on an accelerator)")
+    parser.add_argument("--precision", choices=PRECISIONS, default="float64",
+                        help="certified float64 (the stability stage's call) or mixed: float32 first, float64 "
+                        "within the band around 1 (default: %(default)s)")
     args = parser.parse_args(argv)
     from jaxforce import stability
 
@@ -179,14 +193,14 @@ def main(argv=None):
     device = common.device_string()
     draw = args.draw or ("host" if jax.default_backend() == "cpu" else "device")
     records, totals = stream(n_lps, chunk, args.seed, progress=not args.no_progress, draw=draw,
-                             max_seconds=args.max_seconds)
+                             max_seconds=args.max_seconds, precision=args.precision)
     summary = summarize(records)
     rate = summary["lp_per_s"]
     requested, n_lps = n_lps, records[-1]["lps_done"]  # fewer where --max-seconds stopped the stream
     print(f"device: {device}")
     if n_lps < requested:
         print(f"stopped after {args.max_seconds:g} s (--max-seconds): {n_lps:,} of the {requested:,} LPs solved")
-    print(f"{n_lps:,} LPs in {len(records)} chunks of {chunk:,} drawn on the {draw}: LP/s first tenth "
+    print(f"{n_lps:,} LPs ({args.precision}) in {len(records)} chunks of {chunk:,} drawn on the {draw}: LP/s first tenth "
           f"{rate['first']:.4g}, middle {rate['middle']:.4g}, last {rate['last']:.4g} "
           f"(last / middle {summary['last_over_middle']:.3f})")
     device_peak = summary["device_mib_peak"]
@@ -200,10 +214,12 @@ def main(argv=None):
     resolved = totals["fallbacks"]
     print(f"solved again: {resolved['float64']:,} in float64, {resolved['highs']:,} of them by HiGHS "
           f"({resolved['highs_default_tolerances']:,} only at its default tolerances)")
+    if args.precision == "mixed":
+        print(f"re-checked in float64 (mixed): {totals['rechecked']:,} of {n_lps:,} ({totals['rechecked'] / n_lps:.2%})")
     plot(records, summary, device, out.figure(SCRIPT))
     common.write_json(out.json, {"script": SCRIPT, "device": device, "quick": bool(args.quick), "n": n_lps,
                                  "n_requested": requested, "max_seconds": args.max_seconds,
-                                 "chunk": chunk, "seed": args.seed, "draw": draw, "summary": summary, "totals": totals,
+                                 "chunk": chunk, "seed": args.seed, "draw": draw, "precision": args.precision, "summary": summary, "totals": totals,
                                  "records": records, "figures": [out.figure(SCRIPT)]})
     print(f"wrote {out.json} and {out.figure(SCRIPT)}")
     return summary

@@ -34,8 +34,9 @@
 #           second process that finds them; jaxforce.cli's former 0.5 s minimum compile time
 #           first, then its default (every compilation cached). About 200 s.
 #   stream  bench_streaming.py: $N LPs (default 1e9) in chunks of $CHUNK (default 4,194,304),
-#           drawn on the device, with $JAXFORCE_SOLVER's first solve; it stops after the chunk
-#           that ends past $LIMIT s (default 420) and reports what was done.
+#           drawn on the device, with $JAXFORCE_SOLVER's first solve, in $PRECISION (float64, the
+#           default, or mixed: float32 first, float64 within the band around 1); it stops after
+#           the chunk that ends past $LIMIT s (default 420) and reports what was done.
 #
 # Each stage writes its JSON and a log into OUT_DIR. Needs the package importable (pip install -e .);
 # $PYTHON (default python3) runs the scripts.
@@ -110,7 +111,8 @@ for stage in $stages; do
       done ;;
     stream)
       "$python" "$here/bench_streaming.py" --n "${N:-1000000000}" --chunk "${CHUNK:-4194304}" \
-        --max-seconds "${LIMIT:-420}" --draw device --no-progress --out "$out/bench_streaming.json" 2>&1 | tee "$out/stream.log" ;;
+        --max-seconds "${LIMIT:-420}" --draw device --precision "${PRECISION:-float64}" --no-progress \
+        --out "$out/bench_streaming.json" 2>&1 | tee "$out/stream.log" ;;
     *) echo "unknown stage: $stage (probe, trace, candidates, sweep, plan, replan or stream)"; exit 2 ;;
   esac
 done

@@ -195,6 +195,29 @@ def test_bench_streaming_counts_what_highs_counts(tmp_path, draw):
     _assert_pngs(data["figures"])
 
 
+def test_bench_streaming_mixed_decides_as_highs_and_counts_its_rechecks(tmp_path):
+    import bench_solver
+    import bench_streaming as script
+    from jaxforce import solver
+
+    out = tmp_path / "stream.json"
+    script.main(["--quick", "--no-progress", "--n", "1000", "--chunk", "500", "--draw", "host", "--precision", "mixed",
+                 "--out", str(out)])
+    data = _load(out)
+    assert data["precision"] == "mixed"
+    chunks = [script.draw_chunk("host", 0, k, r["lps"]) for k, r in enumerate(data["records"])]
+    P = {key: np.concatenate([np.asarray(c[key], np.float64) for c in chunks]) for key in chunks[0]}
+    reference, _ = bench_solver.bench_highspy(P, np.arange(1000))
+    totals = data["totals"]
+    assert totals["stable"] == int(np.sum(reference >= 1.0)) and 0 < totals["stable"] < 1000
+    # the band around 1 holds some of these LPs, so the mixed mode re-checks some and not all
+    near_one = int(np.sum(np.abs(reference - 1.0) <= 0.5 * solver.MIXED_BAND))
+    assert 0 < near_one <= totals["rechecked"] < 1000
+    assert totals["rechecked"] == sum(r["rechecked"] for r in data["records"])
+    with pytest.raises(ValueError, match="precision"):
+        script.stream(10, 10, 0, progress=False, precision="float16")
+
+
 def test_bench_streaming_stops_at_its_time_limit_and_says_so(tmp_path):
     import bench_streaming as script
 
