@@ -6,13 +6,13 @@ on the fly from its own seed: in NumPy on the host, or (``--draw device``) by ``
 the solve runs, since on a GPU the host's NumPy draw (1-2 us per LP) would bound the stream.
 It is solved by ``solver.certified_safety_factor`` (the stability stage's call: every value from a
 CONVERGED solve; ``--precision float64``, the default) or ``solver.safety_factor_mixed``
-(``--precision mixed``: float32 first, float64 again within its band around 1, so the decisions
-are float64's while the other values carry float32's error) and reduced to running counts (stable, the smallest ``s``, a histogram), so
-nothing grows with the stream. Per chunk it records the solve time, the process's resident memory,
-on a GPU the device's bytes in use, how many LPs the certified path solved again
-(``solver.fallback_counts``), and in the mixed mode how many it re-checked in float64. It prints the throughput of the first, middle and last
-tenth of the stream and the memory growth after the first tenth, and draws both against LPs
-solved.
+(``--precision mixed``: float32 first, float64 again within its band around 1, so the decisions are
+float64's while the other values carry float32's error) and reduced to running counts (stable, the
+smallest ``s``, a histogram), so nothing grows with the stream. Per chunk it records the solve
+time, the process's resident memory, on a GPU the device's bytes in use, how many LPs the certified
+path solved again (``solver.fallback_counts``), and in the mixed mode how many it re-checked in
+float64. It prints the throughput of the first, middle and last tenth of the stream and the memory
+growth after the first tenth, and draws both against LPs solved.
 
     python experiments/bench_streaming.py [--n 4194304] [--chunk 65536] [--draw host|device] [--quick]
         [--precision float64|mixed] [--max-seconds S] [--out PATH.json]
@@ -200,8 +200,8 @@ def main(argv=None):
     print(f"device: {device}")
     if n_lps < requested:
         print(f"stopped after {args.max_seconds:g} s (--max-seconds): {n_lps:,} of the {requested:,} LPs solved")
-    print(f"{n_lps:,} LPs ({args.precision}) in {len(records)} chunks of {chunk:,} drawn on the {draw}: LP/s first tenth "
-          f"{rate['first']:.4g}, middle {rate['middle']:.4g}, last {rate['last']:.4g} "
+    print(f"{n_lps:,} LPs ({args.precision}) in {len(records)} chunks of {chunk:,} drawn on the {draw}: LP/s "
+          f"first tenth {rate['first']:.4g}, middle {rate['middle']:.4g}, last {rate['last']:.4g} "
           f"(last / middle {summary['last_over_middle']:.3f})")
     device_peak = summary["device_mib_peak"]
     print(f"resident memory {summary['resident_mib_after_first_tenth']:.0f} MiB after the first tenth, peak "
@@ -215,12 +215,14 @@ def main(argv=None):
     print(f"solved again: {resolved['float64']:,} in float64, {resolved['highs']:,} of them by HiGHS "
           f"({resolved['highs_default_tolerances']:,} only at its default tolerances)")
     if args.precision == "mixed":
-        print(f"re-checked in float64 (mixed): {totals['rechecked']:,} of {n_lps:,} ({totals['rechecked'] / n_lps:.2%})")
+        share = totals["rechecked"] / n_lps
+        print(f"re-checked in float64 (mixed): {totals['rechecked']:,} of {n_lps:,} ({share:.2%})")
     plot(records, summary, device, out.figure(SCRIPT))
     common.write_json(out.json, {"script": SCRIPT, "device": device, "quick": bool(args.quick), "n": n_lps,
                                  "n_requested": requested, "max_seconds": args.max_seconds,
-                                 "chunk": chunk, "seed": args.seed, "draw": draw, "precision": args.precision, "summary": summary, "totals": totals,
-                                 "records": records, "figures": [out.figure(SCRIPT)]})
+                                 "chunk": chunk, "seed": args.seed, "draw": draw, "precision": args.precision,
+                                 "summary": summary, "totals": totals, "records": records,
+                                 "figures": [out.figure(SCRIPT)]})
     print(f"wrote {out.json} and {out.figure(SCRIPT)}")
     return summary
 
