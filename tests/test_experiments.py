@@ -165,21 +165,27 @@ def test_bench_scaling_quick_and_merge(tmp_path):
     _assert_pngs(merged["figures"])
 
 
+def _stream_by_highs(script, data, draw):
+    """The stream's chunks again, each from its own seed, solved one at a time by HiGHS."""
+    import bench_solver
+
+    chunks = [script.draw_chunk(draw, 0, k, r["lps"]) for k, r in enumerate(data["records"])]
+    P = {key: np.concatenate([np.asarray(c[key], np.float64) for c in chunks]) for key in chunks[0]}
+    reference, _ = bench_solver.bench_highspy(P, np.arange(data["n"]))
+    return reference
+
+
 @pytest.mark.parametrize("draw", ["host", "device"])
 def test_bench_streaming_counts_what_highs_counts(tmp_path, draw):
     import jax
 
-    import bench_solver
     import bench_streaming as script
 
     out = tmp_path / "not-yet" / "stream.json"  # a folder the run must create
     script.main(["--quick", "--no-progress", "--n", "1500", "--chunk", "512", "--draw", draw, "--out", str(out)])
     data = _load(out)
     assert [r["lps"] for r in data["records"]] == [512, 512, 476] and data["records"][-1]["lps_done"] == 1500
-    # the stream's chunks again, each from its own seed, solved one at a time by HiGHS
-    chunks = [script.draw_chunk(draw, 0, k, r["lps"]) for k, r in enumerate(data["records"])]
-    P = {key: np.concatenate([np.asarray(c[key], np.float64) for c in chunks]) for key in chunks[0]}
-    reference, _ = bench_solver.bench_highspy(P, np.arange(1500))
+    reference = _stream_by_highs(script, data, draw)
     totals = data["totals"]
     assert totals["stable"] == int(np.sum(reference >= 1.0)) and 0 < totals["stable"] < 1500
     assert sum(totals["histogram"]) == 1500
@@ -196,7 +202,6 @@ def test_bench_streaming_counts_what_highs_counts(tmp_path, draw):
 
 
 def test_bench_streaming_mixed_decides_as_highs_and_counts_its_rechecks(tmp_path):
-    import bench_solver
     import bench_streaming as script
     from jaxforce import solver
 
@@ -205,9 +210,7 @@ def test_bench_streaming_mixed_decides_as_highs_and_counts_its_rechecks(tmp_path
                  "--out", str(out)])
     data = _load(out)
     assert data["precision"] == "mixed"
-    chunks = [script.draw_chunk("host", 0, k, r["lps"]) for k, r in enumerate(data["records"])]
-    P = {key: np.concatenate([np.asarray(c[key], np.float64) for c in chunks]) for key in chunks[0]}
-    reference, _ = bench_solver.bench_highspy(P, np.arange(1000))
+    reference = _stream_by_highs(script, data, "host")
     totals = data["totals"]
     assert totals["stable"] == int(np.sum(reference >= 1.0)) and 0 < totals["stable"] < 1000
     # the band around 1 holds some of these LPs, so the mixed mode re-checks some and not all
