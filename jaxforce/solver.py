@@ -766,20 +766,32 @@ def _facts_on_device(arrays, unit):
     return jnp.stack([v.astype(dtype) for v in values])
 
 
-def _device_facts(named, unit=("normals",)):
-    """:func:`_facts_on_device` of :func:`_arrays_to_check_on_device`'s arrays, on the host:
-    name -> {fact: float} with :func:`_fact_layout`'s facts ("finite" is 1.0 or 0.0); ``{}``
-    where none are checked there."""
+def _dispatch_facts(named, unit=("normals",)):
+    """:func:`_facts_on_device` of :func:`_arrays_to_check_on_device`'s arrays, dispatched but not
+    fetched: ``(layout, vector)`` for :func:`_fetch_facts`, or ``None`` where none are checked
+    there."""
     arrays = _arrays_to_check_on_device(named)
     if not arrays:
-        return {}
+        return None
     unit = tuple(k for k in unit if k in arrays)
-    layout = _fact_layout(sorted(arrays), unit)
-    fetched = np.asarray(jax.device_get(_facts_on_device(arrays, unit=unit))).tolist()
+    return _fact_layout(sorted(arrays), unit), _facts_on_device(arrays, unit=unit)
+
+
+def _fetch_facts(pending):
+    """:func:`_dispatch_facts`'s facts on the host: name -> {fact: float} with
+    :func:`_fact_layout`'s facts ("finite" is 1.0 or 0.0); ``{}`` for ``None``."""
+    if pending is None:
+        return {}
+    layout, vector = pending
     facts = {}
-    for (name, fact), value in zip(layout, fetched):
+    for (name, fact), value in zip(layout, np.asarray(jax.device_get(vector)).tolist()):
         facts.setdefault(name, {})[fact] = value
     return facts
+
+
+def _device_facts(named, unit=("normals",)):
+    """:func:`_dispatch_facts`, fetched (:func:`_fetch_facts`)."""
+    return _fetch_facts(_dispatch_facts(named, unit))
 
 
 def _check_finite(name, value, facts=None):
@@ -848,6 +860,20 @@ def _is_point_contact(torsion):
 
 def _prepare(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, dtype):
     """Validate on the host and bring every argument to (batch..., per-problem...) form."""
+    *prepared, check_values = _prepare_deferred(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits,
+                                                dtype)
+    check_values()
+    return tuple(prepared)
+
+
+def _prepare_deferred(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, dtype):
+    """:func:`_prepare`'s outputs, its shape checks done, and a function that runs its value checks
+    (NaN or inf, unit normals, signs), raising as :func:`_prepare` would. For a large call on an
+    accelerator the checks' one reduction is dispatched here, before the solve, and fetched when the
+    function is called: called after the solve is dispatched, the fetch waits only for that
+    reduction, and the device runs on instead of idling through the host's round trip (an H100's
+    trace of 1,048,576 LPs, sixty-first session: 3.0 ms idle after the facts' transfer, before the
+    casts). Call it before using any output."""
     if dtype is None:
         dtype = np.float64
     dtype = np.dtype(dtype)
@@ -871,10 +897,8 @@ def _prepare(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, d
     if limits is not None:
         named["limits H"], named["limits h"] = limits
     named = {k: as_array(v) for k, v in named.items()}
-    facts = _device_facts(named)  # every accelerator array's checks in one reduction and transfer
+    pending = _dispatch_facts(named)  # every accelerator array's checks in one reduction and transfer
 
-    for name in ("points", "normals", "wrench"):
-        _check_finite(name, named[name], facts)
     points, normals, wrench = named["points"], named["normals"], named["wrench"]
     if points.ndim < 2 or points.shape[-1] != 3 or points.shape[-2] < 1:
         raise ValueError(f"points must be (..., C, 3) with C >= 1; got shape {points.shape}")
@@ -883,12 +907,8 @@ def _prepare(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, d
         raise ValueError(f"normals must be (..., C={C}, 3) like points; got shape {normals.shape}")
     if wrench.ndim < 1 or wrench.shape[-1] != 6:
         raise ValueError(f"wrench must be (..., 6) [force; torque]; got shape {wrench.shape}")
-    _check_unit("normals", normals, facts)
-    per_contact = {}
-    for name, positive in (("mu", True), ("fmax", True), ("torsion", False)):
-        if name in named:
-            per_contact[name] = _as_per_contact(name, named[name], C)
-            _check_sign(name, per_contact[name], positive=positive, facts=facts)
+    signs = {"mu": True, "fmax": True, "torsion": False}  # name -> must be > 0 (else >= 0)
+    per_contact = {name: _as_per_contact(name, named[name], C) for name in signs if name in named}
     mu, fmax = per_contact["mu"], per_contact["fmax"]
     torsion = per_contact["torsion"] if soft else np.zeros((1,))
     K = generators_per_contact(edges, soft)
@@ -897,16 +917,25 @@ def _prepare(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, d
         h = np.zeros((0,))
     else:
         H, h = named["limits H"], named["limits h"]
-        _check_finite("limits H", H, facts)
-        _check_finite("limits h", h, facts)
         if H.ndim < 2 or H.shape[-1] != C * K:
             raise ValueError(f"limits H must be (..., m, C*K={C * K}); got shape {H.shape}")
         if h.ndim < 1 or h.shape[-1] != H.shape[-2]:
             raise ValueError(f"limits h must be (..., m={H.shape[-2]}); got shape {h.shape}")
-        smallest_h = facts["limits h"]["min"] if "limits h" in facts else (
-            float(np.min(np.asarray(h))) if _is_concrete(h) and np.size(h) else 0.0)
-        if smallest_h < 0:
-            raise ValueError("limits h must be >= 0, so that lam = 0 (no load) stays feasible")
+
+    def check_values():
+        facts = _fetch_facts(pending)
+        for name in ("points", "normals", "wrench"):
+            _check_finite(name, named[name], facts)
+        _check_unit("normals", normals, facts)
+        for name, array in per_contact.items():
+            _check_sign(name, array, positive=signs[name], facts=facts)
+        if limits is not None:
+            _check_finite("limits H", H, facts)
+            _check_finite("limits h", h, facts)
+            smallest_h = facts["limits h"]["min"] if "limits h" in facts else (
+                float(np.min(np.asarray(h))) if _is_concrete(h) and np.size(h) else 0.0)
+            if smallest_h < 0:
+                raise ValueError("limits h must be >= 0, so that lam = 0 (no load) stays feasible")
 
     core = {"points": 2, "normals": 2, "wrench": 1, "mu": 1, "fmax": 1, "torsion": 1, "H": 2, "h": 1}
     arrays = {"points": points, "normals": normals, "wrench": wrench, "mu": mu, "fmax": fmax,
@@ -925,12 +954,12 @@ def _prepare(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, d
         shape = (1,) * (n_lead - len(lead)) + tuple(lead) + tuple(a.shape[a.ndim - core[k]:])
         shapes.append((shape, shape[:-1] + (C,) if k in ("mu", "fmax", "torsion") else shape))
     values = [a if isinstance(a, jax.Array) else np.asarray(a, dtype) for a in arrays.values()]
-    if facts:  # a large call on an accelerator: its casts, reshapes and broadcasts as one program
+    if pending is not None:  # a large call on an accelerator: its casts, reshapes and broadcasts as one program
         out = list(_cast_and_shape(values, shapes=tuple(shapes), dtype=dtype))
     else:  # one small op each, compiled once per shape and shared across calls
         out = [jnp.broadcast_to(jnp.reshape(jnp.asarray(a, dtype), shape), final)
                for a, (shape, final) in zip(values, shapes)]
-    return out, dict(edges=edges, soft=soft), batch, dtype
+    return out, dict(edges=edges, soft=soft), batch, dtype, check_values
 
 
 @functools.partial(jax.jit, static_argnames=("shapes", "dtype"))
