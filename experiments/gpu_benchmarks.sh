@@ -13,11 +13,12 @@
 #           operations each fusion holds); float32, then float64. About 40 s.
 #   candidates  the changes in experiments/candidates/*.diff (kernel and certificate changes
 #           written and tested on the CPU, not yet timed on a GPU), each applied to a copy of
-#           jaxforce/ and experiments/, and all of them together ("all"; not the alt_*.diff,
-#           each an alternative to another candidate that cannot stack with it), timed against this
-#           tree by gpu_probe.py's blocks-f32-device at $PROBE_N LPs (default 1,048,576; decisions
-#           of $PROBE_CHECK checked, default 4,096), interleaved, $ROUNDS rounds (default 2). A
-#           change goes into the library only where it wins here.
+#           jaxforce/, experiments/ and tests/ (a diff carries its tests), and all of them
+#           together ("all"; not the alt_*.diff, each an alternative to another candidate that
+#           cannot stack with it), timed against this tree by gpu_probe.py's blocks-f32-device
+#           at $PROBE_N LPs (default 1,048,576; decisions of $PROBE_CHECK checked, default 4,096),
+#           interleaved, $ROUNDS rounds (default 2). A change goes into the library only where it
+#           wins here.
 #   sweep   bench_solver.py at $SWEEP_BATCH LPs (default 262,144: at 1,048,576 the sweep did not
 #           finish within 200 s or 320 s on an H200; at 262,144, with one kernel setting, it
 #           took 113 s, compilations included): the naive vmapped IPM, the structured IPM
@@ -67,7 +68,7 @@ for stage in $stages; do
       names=()
       for diff in "$here"/candidates/*.diff all; do
         name=$(basename "$diff" .diff)
-        mkdir -p "$tmp/$name" && cp -r "$here/../jaxforce" "$here/../experiments" "$tmp/$name/"
+        mkdir -p "$tmp/$name" && cp -r "$here/../jaxforce" "$here/../experiments" "$here/../tests" "$tmp/$name/"
         for d in $([ "$name" = all ] && ls "$here"/candidates/*.diff | grep -v '/alt_' || echo "$diff"); do
           (cd "$tmp/$name" && patch -p1 -s <"$d") || { echo "$name: $(basename "$d") does not apply"; continue 2; }
         done

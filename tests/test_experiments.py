@@ -391,9 +391,10 @@ def test_the_candidate_changes_still_apply_one_by_one_and_together(tmp_path):
     diffs = sorted((ROOT / "experiments" / "candidates").glob("*.diff"))
     if not diffs:
         pytest.skip("no candidate changes wait in experiments/candidates/")
-    # what the stage copies and patches: the library and the scripts
+    # what the stage copies and patches: the library, the scripts and the tests
     shutil.copytree(ROOT / "jaxforce", tmp_path / "jaxforce")
     shutil.copytree(ROOT / "experiments", tmp_path / "experiments", ignore=shutil.ignore_patterns("results", "*.diff"))
+    shutil.copytree(ROOT / "tests", tmp_path / "tests")
 
     def apply(diff, *check):
         done = subprocess.run(["git", "apply", *check, str(diff)], cwd=tmp_path, capture_output=True, text=True)
