@@ -14,11 +14,11 @@
 #   candidates  the changes in experiments/candidates/*.diff (kernel and certificate changes
 #           written and tested on the CPU, not yet timed on a GPU), each applied to a copy of
 #           jaxforce/, experiments/ and tests/ (a diff carries its tests), and all of them
-#           together ("all"; not the alt_*.diff, each an alternative to another candidate that
-#           cannot stack with it), timed against this tree by gpu_probe.py's blocks-f32-device
-#           at $PROBE_N LPs (default 1,048,576; decisions of $PROBE_CHECK checked, default 4,096),
-#           interleaved, $ROUNDS rounds (default 2). A change goes into the library only where it
-#           wins here.
+#           together ("all", where two or more stack; not the alt_*.diff, each an alternative to
+#           another candidate that cannot stack with it), timed against this tree by gpu_probe.py's
+#           blocks-f32-device at $PROBE_N LPs (default 1,048,576; decisions of $PROBE_CHECK
+#           checked, default 4,096), interleaved, $ROUNDS rounds (default 2). A change goes into
+#           the library only where it wins here.
 #   sweep   bench_solver.py at $SWEEP_BATCH LPs (default 262,144: at 1,048,576 the sweep did not
 #           finish within 200 s or 320 s on an H200; at 262,144, with one kernel setting, it
 #           took 113 s, compilations included): the naive vmapped IPM, the structured IPM
@@ -66,7 +66,9 @@ for stage in $stages; do
       fi
       tmp=$(mktemp -d)
       names=()
-      for diff in "$here"/candidates/*.diff all; do
+      stacked=$(ls "$here"/candidates/*.diff | grep -vc '/alt_')
+      # "all" only where it differs from each candidate alone: device time is scarce
+      for diff in "$here"/candidates/*.diff $([ "$stacked" -ge 2 ] && echo all); do
         name=$(basename "$diff" .diff)
         mkdir -p "$tmp/$name" && cp -r "$here/../jaxforce" "$here/../experiments" "$here/../tests" "$tmp/$name/"
         for d in $([ "$name" = all ] && ls "$here"/candidates/*.diff | grep -v '/alt_' || echo "$diff"); do
