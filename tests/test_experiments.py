@@ -407,3 +407,72 @@ def test_the_candidate_changes_still_apply_one_by_one_and_together(tmp_path):
             apply(diff)
     for path in tmp_path.rglob("*.py"):  # the patched copy still parses, file by file
         compile(path.read_text(), str(path), "exec")
+
+
+_HLO = """HloModule piece
+
+%fused_slice_sum (param_0.1: f32[100,16,64]) -> f32[100] {
+  %param_0.1 = f32[100,16,64]{2,1,0} parameter(0)
+  %slice.1 = f32[100,6,40]{2,1,0} slice(%param_0.1), slice={[0:100], [0:6], [0:40]}
+  %constant_1 = f32[] constant(0)
+  ROOT %reduce.1 = f32[100]{0} reduce(%slice.1, %constant_1), dimensions={1,2}, to_apply=%add
+}
+
+%fused_scale (param_0.2: f32[100,16,64], param_1.1: f32[100]) -> (f32[100,16,64], s32[100]) {
+  %param_0.2 = f32[100,16,64]{2,1,0} parameter(0)
+  %slice.2 = f32[100,1,64]{2,1,0} slice(%param_0.2), slice={[0:100], [0:1], [0:64]}
+  %param_1.1 = f32[100]{0} parameter(1)
+  %broadcast.1 = f32[100,16,64]{2,1,0} broadcast(%param_1.1), dimensions={0}
+  %multiply.1 = f32[100,16,64]{2,1,0} multiply(%param_0.2, %broadcast.1)
+  %convert.1 = s32[100]{0} convert(%param_1.1)
+  ROOT %tuple.1 = (f32[100,16,64]{2,1,0}, s32[100]{0}) tuple(%multiply.1, %convert.1)
+}
+
+%fused_gather (param_0.3: f32[100,16,64], param_1.2: s32[100,5,3]) -> f32[100,5] {
+  %param_0.3 = f32[100,16,64]{2,1,0} parameter(0)
+  %param_1.2 = s32[100,5,3]{2,1,0} parameter(1)
+  ROOT %gather.1 = f32[100,5]{1,0} gather(%param_0.3, %param_1.2), offset_dims={}, collapsed_slice_dims={0,1,2}, start_index_map={0,1,2}, index_vector_dim=2, slice_sizes={1,1,1}
+}
+
+ENTRY %main.1 (tableau.1: f32[100,16,64], where.1: s32[100,5,3]) -> f32[100] {
+  %tableau.1 = f32[100,16,64]{2,1,0} parameter(0)
+  %where.1 = s32[100,5,3]{2,1,0} parameter(1)
+  %loop_gather_fusion = f32[100,5]{1,0} fusion(%tableau.1, %where.1), kind=kLoop, calls=%fused_gather
+  %input_reduce_fusion = f32[100]{0} fusion(%tableau.1), kind=kInput, calls=%fused_slice_sum
+  %loop_multiply_fusion = (f32[100,16,64]{2,1,0}, s32[100]{0}) fusion(%tableau.1, %input_reduce_fusion), kind=kLoop, calls=%fused_scale
+  ROOT %get-tuple-element.1 = f32[100]{0} get-tuple-element(%input_reduce_fusion), index=0
+}
+"""
+
+
+def test_fusion_bytes_counts_outputs_and_only_the_sliced_part_of_an_operand():
+    """experiments/fusion_bytes.py on a hand-written HLO module: what each fusion writes and reads."""
+    import fusion_bytes
+
+    rows = {r["name"]: r for r in fusion_bytes.fusion_traffic(_HLO)}
+    assert set(rows) == {"input_reduce_fusion", "loop_multiply_fusion", "loop_gather_fusion"}
+    # 500 single entries gathered: a 32-byte sector each, and all of the 6,000-byte index array
+    assert rows["loop_gather_fusion"]["read"] == 500 * 32 + 6_000 and rows["loop_gather_fusion"]["written"] == 2_000
+    # read only through a (100, 6, 40) slice: 96,000 bytes of the 409,600-byte tableau
+    assert rows["input_reduce_fusion"] == dict(name="input_reduce_fusion", kind="fusion", written=400, read=96_000)
+    # read through a slice AND elementwise: all of it, plus the (100,) vector; a tuple of two outputs
+    assert rows["loop_multiply_fusion"]["read"] == 409_600 + 400
+    assert rows["loop_multiply_fusion"]["written"] == 409_600 + 400
+
+
+def test_fusion_bytes_reads_the_hlo_of_a_real_compilation(tmp_path):
+    import fusion_bytes
+    import jax
+    import jax.numpy as jnp
+
+    def f(x):
+        return jnp.sum(jnp.exp(x[:, :6, :40]), axis=(1, 2)) + jnp.max(x, axis=(1, 2))
+
+    hlo = jax.jit(f).lower(jnp.ones((100, 16, 64), jnp.float32)).compile().as_text()
+    (tmp_path / "piece.txt").write_text(hlo)
+    result = fusion_bytes.main(["--from-hlo", str(tmp_path / "piece.txt"), "--out", str(tmp_path / "f.json")])
+    assert result["fusions"], hlo
+    # whatever XLA fused, the (100,) result is written and no fusion reads more than its operands hold
+    assert result["xla_written"] >= 400
+    assert all(r["read"] <= 2 * 409_600 for r in result["fusions"])
+    assert json.loads((tmp_path / "f.json").read_text())["xla_read"] == result["xla_read"]
