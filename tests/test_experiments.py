@@ -472,7 +472,8 @@ def test_fusion_bytes_reads_the_hlo_of_a_real_compilation(tmp_path):
     (tmp_path / "piece.txt").write_text(hlo)
     result = fusion_bytes.main(["--from-hlo", str(tmp_path / "piece.txt"), "--out", str(tmp_path / "f.json")])
     assert result["fusions"], hlo
-    # whatever XLA fused, the (100,) result is written and no fusion reads more than its operands hold
-    assert result["xla_written"] >= 400
-    assert all(r["read"] <= 2 * 409_600 for r in result["fusions"])
+    # whatever XLA fused: the (100,) result is written, x (409,600 bytes) is read whole somewhere (its
+    # maximum), and no fusion reads more than x and two (100,) vectors hold
+    assert result["xla_written"] >= 400 and result["xla_read"] >= 409_600
+    assert all(r["read"] <= 409_600 + 800 for r in result["fusions"])
     assert json.loads((tmp_path / "f.json").read_text())["xla_read"] == result["xla_read"]
