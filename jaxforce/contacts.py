@@ -82,28 +82,38 @@ def contact_generators(points, normals, mu, *, edges: int = 8, torsion=None):
       ``[n; p x n + gamma n]`` and ``[n; p x n - gamma n]``.
     """
     xp = _namespace(points, normals, mu, torsion)
+    return xp.stack(generator_components(points, normals, mu, edges=edges, torsion=torsion), axis=-1)
+
+
+def generator_components(points, normals, mu, *, edges: int = 8, torsion=None):
+    """:func:`contact_generators`' six wrench components, each ``(..., C, K)``: ``(f_x, f_y, f_z,
+    tau_x, tau_y, tau_z)``, the same values.
+
+    Written component by component, with the torsion columns as pyramid columns of zero friction
+    plus a signed spin, instead of a cross product and concatenations: so that a compiler can build
+    any layout of the generators (the simplex's tableau rows, the interior point's ``(6, C, K)``)
+    in one elementwise pass from the contact data, with nothing written in between.
+    """
+    xp = _namespace(points, normals, mu, torsion)
     points = xp.asarray(points)
     if not xp.issubdtype(points.dtype, xp.floating):
         points = points.astype(float)
     normals = xp.asarray(normals, dtype=points.dtype)
-    mu = xp.asarray(mu, dtype=points.dtype)
+    mu = xp.broadcast_to(xp.asarray(mu, dtype=points.dtype), normals.shape[:-1])[..., None]  # (..., C, 1)
     t1, t2 = tangent_basis(normals)
     angles = 2.0 * np.pi * np.arange(edges) / edges
-    cos_l = xp.asarray(np.cos(angles), dtype=points.dtype)
-    sin_l = xp.asarray(np.sin(angles), dtype=points.dtype)
-    mu_c = xp.broadcast_to(mu, normals.shape[:-1])[..., None, None]  # (..., C, 1, 1)
-    directions = normals[..., None, :] + mu_c * (
-        cos_l[:, None] * t1[..., None, :] + sin_l[:, None] * t2[..., None, :]
-    )  # (..., C, k, 3)
+    extra = 0 if torsion is None else 2
+    # the torsion columns: d = n + mu (0 t1 + 0 t2) = n exactly, and a spin of +-gamma n
+    cos_l = xp.asarray(np.r_[np.cos(angles), np.zeros(extra)], dtype=points.dtype)
+    sin_l = xp.asarray(np.r_[np.sin(angles), np.zeros(extra)], dtype=points.dtype)
+    d = [normals[..., i, None] + mu * (cos_l * t1[..., i, None] + sin_l * t2[..., i, None]) for i in range(3)]
+    p = [points[..., i, None] for i in range(3)]
+    torques = [p[1] * d[2] - p[2] * d[1], p[2] * d[0] - p[0] * d[2], p[0] * d[1] - p[1] * d[0]]
     if torsion is not None:
-        gamma = xp.broadcast_to(xp.asarray(torsion, dtype=points.dtype), normals.shape[:-1])
-        directions = xp.concatenate([directions, normals[..., None, :], normals[..., None, :]], -2)
-    torques = xp.cross(points[..., None, :], directions)
-    if torsion is not None:
-        spin = gamma[..., None] * normals  # (..., C, 3)
-        extra = xp.stack([spin, -spin], axis=-2)  # (..., C, 2, 3)
-        torques = torques + xp.concatenate([xp.zeros_like(torques[..., :edges, :]), extra], -2)
-    return xp.concatenate([directions, torques], axis=-1)
+        gamma = xp.broadcast_to(xp.asarray(torsion, dtype=points.dtype), normals.shape[:-1])[..., None]
+        sign = xp.asarray(np.r_[np.zeros(edges), 1.0, -1.0], dtype=points.dtype)
+        torques = [tau + sign * (gamma * normals[..., i, None]) for i, tau in enumerate(torques)]
+    return (*d, *torques)
 
 
 class ContactSet(NamedTuple):

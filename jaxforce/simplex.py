@@ -132,7 +132,7 @@ def _start(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, so
     L = _Layout(C, K, m)
     A, row_scale, _, _, rho, v, T = solver._scaling(points, normals, wrench, mu, fmax, torsion, s_max, edges=edges,
                                                     soft=soft)
-    A_eq = A.reshape(C * K, 6).T  # contact-major columns
+    A_eq = A.reshape(6, C * K)  # contact-major columns
     if m:
         Hs, hs, hnorm = solver._scaled_limits(H, h, fmax, C, K)
         Hs = Hs.reshape(m, C * K)
@@ -274,11 +274,13 @@ def _certificate(start, tableau, basis, improvable, blocked, data, s_max, L):
     # In the interior-point method's sign convention (solver._lp_kernel's residuals).
     y = prices[:6]
     pu, pr, pq = -prices[6:6 + L.C], -prices[6 + L.C:6 + L.C + L.m], -prices[R - 1]
-    budget = start[6:6 + L.C, :CK]
     A_eq, v, T, rho = data.A_eq, data.v, data.T, data.rho
     r_E = A_eq @ x + v * t
-    primal_infeasibility = _largest(jnp.abs(r_E), budget @ x - 1.0, data.Hs @ x - data.hs, -x, t - T, -t)
-    zx = pu @ budget + pr @ data.Hs - y @ A_eq
+    # The budget rows are ones over each contact's columns: as sums and repeats, not read from the
+    # start (on a GPU the reads of the start's budget rows were a pass of their own).
+    budget_use = jnp.sum(x.reshape(L.C, L.K), axis=1)
+    primal_infeasibility = _largest(jnp.abs(r_E), budget_use - 1.0, data.Hs @ x - data.hs, -x, t - T, -t)
+    zx = jnp.repeat(pu, L.K) + pr @ data.Hs - y @ A_eq
     zt = -1.0 - v @ y + pq
     dual_infeasibility = _largest(-zx, -zt, -pu, -pr, -pq)
     gap = jnp.abs(jnp.sum(pu) + data.hs @ pr + T * pq - t) / (1.0 + jnp.abs(t))

@@ -46,7 +46,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .contacts import contact_generators, generators_per_contact, tangent_basis
+from .contacts import contact_generators, generator_components, generators_per_contact, tangent_basis
 
 __all__ = [
     "METHODS",
@@ -225,12 +225,12 @@ def _to_leading(x, n_core):
 def _scaling(points, normals, wrench, mu, fmax, torsion, s_max, *, edges, soft):
     """The LP's scaling (module docstring) for configuration arrays of one lead shape.
 
-    Returns ``A (.., C, K, 6)`` (the scaled generators: ``lam = fmax_c x``, rows divided by
-    ``row_scale (.., 6)``), the mean ``F`` and the ``length`` behind ``row_scale``, and per LP
+    Returns ``A (.., 6, C, K)`` (the scaled generators' six rows: ``lam = fmax_c x``, rows divided
+    by ``row_scale (.., 6)``), the mean ``F`` and the ``length`` behind ``row_scale``, and per LP
     ``rho``, ``v = w_hat / rho (.., 6)`` and the bound ``T`` on ``t = s rho``. Shared by this
     kernel and :func:`jaxforce.fused.lane_features`, so that both solve the same scaled LP.
     """
-    G = contact_generators(points, normals, mu, edges=edges, torsion=torsion if soft else None)  # (.., C, K, 6)
+    G = generator_components(points, normals, mu, edges=edges, torsion=torsion if soft else None)  # 6 x (.., C, K)
     F = jnp.mean(fmax, axis=-1)
     length = jnp.max(jnp.linalg.norm(points, axis=-1), axis=-1)
     if soft:
@@ -238,15 +238,44 @@ def _scaling(points, normals, wrench, mu, fmax, torsion, s_max, *, edges, soft):
     length = jnp.where(length > 0, length, 1.0)
     ones3 = jnp.ones((3,), points.dtype)
     row_scale = jnp.concatenate([ones3 / F[..., None], ones3 / (F * length)[..., None]], axis=-1)  # (.., 6)
-    A = G * row_scale[..., None, None, :] * fmax[..., :, None, None]  # (.., C, K, 6)
+    A = jnp.stack([g * row_scale[..., i, None, None] * fmax[..., :, None] for i, g in enumerate(G)], axis=-3)
     w_hat = wrench * row_scale
     # |G' x|_2 <= cap for every feasible x, so t* <= cap: an upper bound on t above 2 cap never
     # binds, and replacing it keeps every variable O(1).
-    cap = jnp.sum(jnp.max(jnp.linalg.norm(A, axis=-1), axis=-1), axis=-1)
+    cap = jnp.sum(_largest_generator_norm(points, normals, mu, fmax, torsion, row_scale, edges=edges, soft=soft),
+                  axis=-1)
     rho = jnp.maximum(jnp.linalg.norm(w_hat, axis=-1), cap / s_max)
     v = w_hat / rho[..., None]
     T = jnp.minimum(s_max * rho, 2.0 * cap)
     return A, row_scale, F, length, rho, v, T
+
+
+def _largest_generator_norm(points, normals, mu, fmax, torsion, row_scale, *, edges, soft):
+    """Per contact ``(.., C)``, the largest norm of its scaled generator columns ``A_ck``, from
+    per-contact scalars: ``|d_l|^2 = 1 + mu^2`` and ``|p x d_l|^2 = |p|^2 |d_l|^2 - (p . d_l)^2``
+    for the pyramid's edges ``d_l = n + mu (cos t1 + sin t2)``, and ``|p x n +- gamma n|^2 =
+    |p|^2 - (p . n)^2 + gamma^2`` for a soft finger's torsion columns (``n`` unit, ``t1, t2``
+    orthonormal to it). Equal to ``max_k |A_ck|`` in exact arithmetic for unit normals (the
+    solver's are unit to ``_UNIT_TOL``; ``cap`` is a scale and, doubled, a bound with room to
+    spare), but it reads no ``(C, K, 6)`` array, so on a GPU the generators need not be written out
+    for a reduction of their own."""
+    t1, t2 = tangent_basis(normals)
+    angles = 2.0 * np.pi * np.arange(edges) / edges
+    cos_l = jnp.asarray(np.cos(angles), points.dtype)
+    sin_l = jnp.asarray(np.sin(angles), points.dtype)
+    pn = jnp.sum(points * normals, axis=-1)[..., None]
+    p1 = jnp.sum(points * t1, axis=-1)[..., None]
+    p2 = jnp.sum(points * t2, axis=-1)[..., None]
+    pp = jnp.sum(points * points, axis=-1)[..., None]
+    mu2 = (mu * mu)[..., None]
+    force_scale, torque_scale = row_scale[..., None, 0:1], row_scale[..., None, 3:4]  # (.., 1, 1)
+    pd = pn + mu[..., None] * (cos_l * p1 + sin_l * p2)
+    edge2 = (force_scale ** 2) * (1.0 + mu2) + (torque_scale ** 2) * jnp.maximum(pp * (1.0 + mu2) - pd * pd, 0.0)
+    largest2 = jnp.max(edge2, axis=-1)
+    if soft:
+        spin2 = (torque_scale[..., 0] ** 2) * (jnp.maximum(pp[..., 0] - pn[..., 0] ** 2, 0.0) + torsion ** 2)
+        largest2 = jnp.maximum(largest2, force_scale[..., 0] ** 2 + spin2)
+    return fmax * jnp.sqrt(largest2)
 
 
 def _scaled_limits(H, h, fmax, C, K):
@@ -294,7 +323,6 @@ def _lp_kernel(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges
     torsion = jnp.broadcast_to(torsion, lead_cfg + (C,))
     A, row_scale, _, _, rho, v, T = _scaling(points, normals, wrench, mu, fmax, torsion, s_max, edges=edges,
                                              soft=soft)
-    A = jnp.moveaxis(A, -1, -3)  # (.., 6, C, K)
     if m:
         Hs, hs, hnorm = _scaled_limits(H, h, fmax, C, K)
         A = jnp.concatenate([A, jnp.broadcast_to(Hs, lead_cfg + Hs.shape[-3:])], axis=-3)  # (.., 6 + m, C, K)

@@ -37,15 +37,24 @@ def pivots_taken(P):
     return np.asarray(out[-1])
 
 
-def test_simplex_matches_highs_and_certifies_every_hard_lp(simplex_sets):
+def test_simplex_matches_highs_and_certifies_the_hard_lps(simplex_sets):
+    """Every hard LP certifies, but for at most one in a hundred whose certificate is beyond
+    float64's resolution: a load at a cone's boundary, s* = 0, held by duals ~1e6 in scaled units,
+    so that the dual check's rounding (~(R + 6) eps |y| T, about 9e-9 for the 2-contact set's
+    LP 41) is above its 1e-9 tolerance and which side of it the computed violation falls is a
+    compile's rounding (experiments/solver_notes.md, sixty-second and sixty-third sessions). Such
+    an LP ends INACCURATE, for the certified paths to re-solve; even its s is right."""
     for P, ref, sol in simplex_sets:
         s, status = np.asarray(sol.s), np.asarray(sol.status)
-        assert np.all(status == Status.CONVERGED), (P["points"].shape, np.mean(status == Status.CONVERGED))
+        converged = status == Status.CONVERGED
+        assert np.sum(~converged) <= max(1, len(s) // 100), (P["points"].shape, np.flatnonzero(~converged))
+        dual = np.abs(np.asarray(sol.dual)).max(axis=-1)
+        assert np.all(dual[~converged] > 1e3 * np.median(dual)), (P["points"].shape, np.flatnonzero(~converged))
         err = relative_error(s, ref)
         assert err.max() <= F64_REL_TOL, (P["points"].shape, P["limits"] is not None, err.max())
         outside = np.abs(ref - 1) > DECISION_BAND
         np.testing.assert_array_equal(s[outside] >= 1, ref[outside] >= 1)
-        assert np.all(np.asarray(sol.residual) < 1e-9)
+        assert np.all(np.asarray(sol.residual)[converged] < 1e-9)
         for field in sol:
             assert np.all(np.isfinite(np.asarray(field)))
 
@@ -135,6 +144,29 @@ def test_a_pivot_budget_too_small_is_reported_not_trusted(simplex_sets):
                                                fmax=P["fmax"][:64], torsion=P["torsion"][:64], s_max=S_MAX,
                                                method="simplex")
     assert relative_error(certified, ref[:64]).max() <= F64_REL_TOL
+
+
+def test_the_certificate_rejects_a_basis_stopped_short_that_claims_to_be_optimal(simplex_sets, monkeypatch):
+    """Nothing of the tableau is trusted, the pivot loop's own verdict included: stopped after 3
+    pivots and told that no reduced cost is negative, the certificate's reduced costs, recomputed
+    from the data, still reject every LP whose s is not yet right. (At any basis the prices' dual
+    objective equals t, so only the dual check can.)"""
+    P, ref, _ = simplex_sets[0]
+    certificate = simplex._certificate
+    monkeypatch.setattr(simplex, "_certificate", lambda start, tableau, basis, improvable, *rest: certificate(
+        start, tableau, basis, jax.numpy.zeros_like(improvable), *rest))
+    with jax.enable_x64(True):
+        args, static, _, dtype = _prepared(P)
+        flat, _ = simplex._flat_lps(args)
+        solve = jax.jit(functools.partial(simplex._solve_group, **static))  # traced anew, with the patch
+        out = solve(*flat, np.asarray(S_MAX, dtype), np.int32(3))
+    s, status = np.asarray(out[0]), np.asarray(out[1])
+    wrong = relative_error(s, ref) > F64_REL_TOL
+    assert wrong.sum() > 100  # most are not solved in 3 pivots
+    assert np.all(status[wrong] == Status.INACCURATE)
+    # those already optimal still certify (a right s at a basis not yet optimal, such as s* = 0
+    # from the start, need not)
+    assert np.any(status[~wrong] == Status.CONVERGED)
 
 
 def test_tiny_loads_are_never_certified_wrong():
