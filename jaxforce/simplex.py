@@ -689,7 +689,12 @@ def _block_piece(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edg
                                        soft=soft)
     pivoted = _pallas_blocks(padded, L=L, tols=tols, max_pivots=max_pivots, block=block, num_warps=num_warps,
                              interpret=interpret)
-    return _block_certificate(start, *pivoted, data, s_max, L=L)
+    # The certificate's generators computed again from the contact data, behind a barrier so that
+    # XLA keeps the two computations apart: written out once for both, they were the piece's
+    # slowest fusion for its bytes (246 MB in 0.27 ms on an H100) and were read twice more.
+    again = jax.lax.optimization_barrier((points, normals, wrench, mu, fmax, torsion, H, h))
+    _, data_again = _starts(*again, s_max, edges=edges, soft=soft)
+    return _block_certificate(start, *pivoted, data._replace(A_eq=data_again.A_eq), s_max, L=L)
 
 
 def _kernel_backend(backend, cpu_stand_in):
