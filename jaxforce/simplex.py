@@ -682,19 +682,20 @@ def _block_certificate(start, final, basis, improvable, blocked, pivots, data, s
 def _block_piece(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, max_pivots, block,
                  num_warps, interpret):
     """One flat piece of LPs through the start, the pivot loop and the certificate, as one
-    program: one dispatch instead of three, and the starting tableaus are written once, padded
-    (``start`` is a slice of them)."""
+    program: one dispatch instead of three; the starting tableaus are written once, padded, for
+    the kernel, and the certificate computes its own."""
     L, tols = _layout_and_tolerances(points, H, edges, soft)
-    start, padded, data = _block_start(points, normals, wrench, mu, fmax, torsion, H, h, s_max, edges=edges,
-                                       soft=soft)
+    _, padded, _ = _block_start(points, normals, wrench, mu, fmax, torsion, H, h, s_max, edges=edges,
+                                soft=soft)
     pivoted = _pallas_blocks(padded, L=L, tols=tols, max_pivots=max_pivots, block=block, num_warps=num_warps,
                              interpret=interpret)
-    # The certificate's generators computed again from the contact data, behind a barrier so that
-    # XLA keeps the two computations apart: written out once for both, they were the piece's
-    # slowest fusion for its bytes (246 MB in 0.27 ms on an H100) and were read twice more.
+    # The certificate's starting tableaus and data computed again from the contact data, behind a
+    # barrier so that XLA keeps the two computations apart: read back from the padded tableaus,
+    # the basis columns are a gather of scattered sectors (243 MB for 131,072 LPs on an H100), and
+    # the generators written out for it were the piece's slowest fusion for its bytes.
     again = jax.lax.optimization_barrier((points, normals, wrench, mu, fmax, torsion, H, h))
-    _, data_again = _starts(*again, s_max, edges=edges, soft=soft)
-    return _block_certificate(start, *pivoted, data._replace(A_eq=data_again.A_eq), s_max, L=L)
+    start_again, data_again = _starts(*again, s_max, edges=edges, soft=soft)
+    return _block_certificate(start_again, *pivoted, data_again, s_max, L=L)
 
 
 def _kernel_backend(backend, cpu_stand_in):
