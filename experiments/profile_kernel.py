@@ -7,8 +7,8 @@ on its own over one piece of LPs, already on the device, with ``block_until_read
 Stages: the preparation (``solver._prepare``: the input checks, and the copy to the device
 where ``--inputs host``; with ``--inputs device`` the LPs are on the device already), the XLA
 start (``_block_start``: the starting tableaus, padded), the Pallas pivot loop
-(``_pallas_blocks``) and the XLA certificate (``_block_certificate``); then the three as the one
-program that ``solve_blocks`` runs per piece (``_block_piece``). For the pivot loop it
+(``_pallas_blocks``) and the XLA certificate (``_block_certify``, which computes its own start);
+then the three as the one program that ``solve_blocks`` runs per piece (``_block_piece``). For the pivot loop it
 prints the bytes each LP's padded tableau moves (read once, written once) and the HBM bandwidth
 that would imply, and the lane operations of its pivots, so one can see whether the loop is
 bound by memory, arithmetic, or neither (latency and occupancy). Off a GPU the loop runs in
@@ -67,7 +67,7 @@ def profile(P, n, dtype, block, num_warps, repeats, interpret, inputs):
         prepared, static, dt = prepare()
         s_max = jnp.asarray(bench.S_MAX, dt)
         L, tols = simplex._layout_and_tolerances(prepared[0], prepared[6], static["edges"], static["soft"])
-        start, padded, data = jax.block_until_ready(simplex._block_start(*prepared, s_max, **static))
+        _, padded, _ = jax.block_until_ready(simplex._block_start(*prepared, s_max, **static))
         t_start = best_seconds(lambda: simplex._block_start(*prepared, s_max, **static), repeats)
 
         def pivots():
@@ -76,7 +76,7 @@ def profile(P, n, dtype, block, num_warps, repeats, interpret, inputs):
 
         t_pivots = best_seconds(pivots, repeats)
         pivoted = pivots()
-        t_cert = best_seconds(lambda: simplex._block_certificate(start, *pivoted, data, s_max, L=L), repeats)
+        t_cert = best_seconds(lambda: simplex._block_certify(*prepared, s_max, *pivoted, **static), repeats)
         t_piece = best_seconds(lambda: simplex._block_piece(
             *prepared, s_max, **static, max_pivots=simplex.MAX_PIVOTS, block=block, num_warps=num_warps,
             interpret=interpret), repeats)

@@ -689,13 +689,23 @@ def _block_piece(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edg
                                 soft=soft)
     pivoted = _pallas_blocks(padded, L=L, tols=tols, max_pivots=max_pivots, block=block, num_warps=num_warps,
                              interpret=interpret)
-    # The certificate's starting tableaus and data computed again from the contact data, behind a
-    # barrier so that XLA keeps the two computations apart: read back from the padded tableaus,
-    # the basis columns are a gather of scattered sectors (243 MB for 131,072 LPs on an H100), and
-    # the generators written out for it were the piece's slowest fusion for its bytes.
+    return _block_certify(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *pivoted, edges=edges, soft=soft)
+
+
+@functools.partial(jax.jit, static_argnames=("edges", "soft"))
+def _block_certify(points, normals, wrench, mu, fmax, torsion, H, h, s_max, final, basis, improvable, blocked,
+                   pivots, *, edges, soft):
+    """The certificate of one flat piece's final tableaus (:func:`_pallas_blocks`' outputs), with its
+    starting tableaus and data computed again from the contact data, behind a barrier so that XLA
+    keeps the two computations apart: read back from the padded tableaus, the basis columns were a
+    gather of scattered sectors (243 MB for 131,072 LPs on an H100), and the generators written
+    out for it the piece's slowest fusion for its bytes. Computed again, first the generators, then
+    the whole start, 4M-LP calls on H100s ran 3% and then 5% faster (experiments/solver_notes.md,
+    sixty-third session)."""
+    L, _ = _layout_and_tolerances(points, H, edges, soft)
     again = jax.lax.optimization_barrier((points, normals, wrench, mu, fmax, torsion, H, h))
-    start_again, data_again = _starts(*again, s_max, edges=edges, soft=soft)
-    return _block_certificate(start_again, *pivoted, data_again, s_max, L=L)
+    start, data = _starts(*again, s_max, edges=edges, soft=soft)
+    return _block_certificate(start, final, basis, improvable, blocked, pivots, data, s_max, L=L)
 
 
 def _kernel_backend(backend, cpu_stand_in):
