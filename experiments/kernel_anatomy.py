@@ -52,7 +52,7 @@ def budget_rows(P, n, dtype, budgets, repeats, interpret):
                                                   bench.S_MAX, None, dtype)
         flat, _ = simplex._flat_lps(prepared)
         L, tols = simplex._layout_and_tolerances(flat[0], flat[6], static["edges"], static["soft"])
-        _, padded, _ = jax.block_until_ready(simplex._block_start(*flat, jnp.asarray(bench.S_MAX, dt), **static))
+        padded = jax.block_until_ready(simplex._block_start(*flat, jnp.asarray(bench.S_MAX, dt), **static))
         for budget in budgets:
             def loop():
                 return simplex._pallas_blocks(padded, L=L, tols=tols, max_pivots=budget, block=1, num_warps=1,

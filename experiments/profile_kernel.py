@@ -67,7 +67,7 @@ def profile(P, n, dtype, block, num_warps, repeats, interpret, inputs):
         prepared, static, dt = prepare()
         s_max = jnp.asarray(bench.S_MAX, dt)
         L, tols = simplex._layout_and_tolerances(prepared[0], prepared[6], static["edges"], static["soft"])
-        _, padded, _ = jax.block_until_ready(simplex._block_start(*prepared, s_max, **static))
+        padded = jax.block_until_ready(simplex._block_start(*prepared, s_max, **static))
         t_start = best_seconds(lambda: simplex._block_start(*prepared, s_max, **static), repeats)
 
         def pivots():

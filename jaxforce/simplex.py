@@ -661,13 +661,13 @@ def _pallas_blocks(padded, *, L, tols, max_pivots, block, num_warps, interpret):
 
 @functools.partial(jax.jit, static_argnames=("edges", "soft"))
 def _block_start(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft):
-    """The starting tableaus ``(n, rows + 1, n_cols + 1)``, the same padded to
-    :func:`_padded_shape` (written as such: on an H200 padding them after took as long as writing
-    them), and the scaled data, of one flat piece of LPs."""
+    """The starting tableaus of one flat piece of LPs, padded to :func:`_padded_shape` (written as
+    such: on an H200 padding them after took as long as writing them), for the block kernel; the
+    certificate computes its own (:func:`_block_certify`)."""
     L, _ = _layout_and_tolerances(points, H, edges, soft)
-    padded, data = _starts(points, normals, wrench, mu, fmax, torsion, H, h, s_max, edges=edges, soft=soft,
-                           shape=_padded_shape(L))
-    return padded[:, :L.rows + 1, :L.n_cols + 1], padded, data
+    padded, _ = _starts(points, normals, wrench, mu, fmax, torsion, H, h, s_max, edges=edges, soft=soft,
+                        shape=_padded_shape(L))
+    return padded
 
 
 @functools.partial(jax.jit, static_argnames=("L",))
@@ -685,8 +685,7 @@ def _block_piece(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edg
     program: one dispatch instead of three; the starting tableaus are written once, padded, for
     the kernel, and the certificate computes its own."""
     L, tols = _layout_and_tolerances(points, H, edges, soft)
-    _, padded, _ = _block_start(points, normals, wrench, mu, fmax, torsion, H, h, s_max, edges=edges,
-                                soft=soft)
+    padded = _block_start(points, normals, wrench, mu, fmax, torsion, H, h, s_max, edges=edges, soft=soft)
     pivoted = _pallas_blocks(padded, L=L, tols=tols, max_pivots=max_pivots, block=block, num_warps=num_warps,
                              interpret=interpret)
     return _block_certify(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *pivoted, edges=edges, soft=soft)
