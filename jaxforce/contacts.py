@@ -60,6 +60,13 @@ def outer_pyramid_mu(mu, edges: int):
     return mu / math.cos(math.pi / edges)
 
 
+def edge_angles(edges: int):
+    """``(cos, sin)`` of the pyramid's edge angles ``2 pi l / edges``, NumPy ``(edges,)`` each: edge
+    ``l`` of a contact's pyramid is ``n + mu (cos_l t1 + sin_l t2)`` (:func:`tangent_basis`)."""
+    angles = 2.0 * np.pi * np.arange(edges) / edges
+    return np.cos(angles), np.sin(angles)
+
+
 def generators_per_contact(edges: int, soft: bool) -> int:
     """Number of generator columns per contact: ``edges`` (+2 for a soft finger)."""
     return edges + (2 if soft else 0)
@@ -101,11 +108,11 @@ def generator_components(points, normals, mu, *, edges: int = 8, torsion=None):
     normals = xp.asarray(normals, dtype=points.dtype)
     mu = xp.broadcast_to(xp.asarray(mu, dtype=points.dtype), normals.shape[:-1])[..., None]  # (..., C, 1)
     t1, t2 = tangent_basis(normals)
-    angles = 2.0 * np.pi * np.arange(edges) / edges
+    cos_l, sin_l = edge_angles(edges)
     extra = 0 if torsion is None else 2
     # the torsion columns: d = n + mu (0 t1 + 0 t2) = n exactly, and a spin of +-gamma n
-    cos_l = xp.asarray(np.r_[np.cos(angles), np.zeros(extra)], dtype=points.dtype)
-    sin_l = xp.asarray(np.r_[np.sin(angles), np.zeros(extra)], dtype=points.dtype)
+    cos_l = xp.asarray(np.r_[cos_l, np.zeros(extra)], dtype=points.dtype)
+    sin_l = xp.asarray(np.r_[sin_l, np.zeros(extra)], dtype=points.dtype)
     d = [normals[..., i, None] + mu * (cos_l * t1[..., i, None] + sin_l * t2[..., i, None]) for i in range(3)]
     p = [points[..., i, None] for i in range(3)]
     torques = [p[1] * d[2] - p[2] * d[1], p[2] * d[0] - p[0] * d[2], p[0] * d[1] - p[1] * d[0]]

@@ -46,7 +46,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .contacts import contact_generators, generator_components, generators_per_contact, tangent_basis
+from .contacts import contact_generators, edge_angles, generator_components, generators_per_contact, tangent_basis
 
 __all__ = [
     "METHODS",
@@ -260,9 +260,7 @@ def _largest_generator_norm(points, normals, mu, fmax, torsion, row_scale, *, ed
     spare), but it reads no ``(C, K, 6)`` array, so on a GPU the generators need not be written out
     for a reduction of their own."""
     t1, t2 = tangent_basis(normals)
-    angles = 2.0 * np.pi * np.arange(edges) / edges
-    cos_l = jnp.asarray(np.cos(angles), points.dtype)
-    sin_l = jnp.asarray(np.sin(angles), points.dtype)
+    cos_l, sin_l = (jnp.asarray(a, points.dtype) for a in edge_angles(edges))
     pn = jnp.sum(points * normals, axis=-1)[..., None]
     p1 = jnp.sum(points * t1, axis=-1)[..., None]
     p2 = jnp.sum(points * t2, axis=-1)[..., None]
@@ -1331,8 +1329,8 @@ def _dual_bound_jit(points, normals, wrench, y, mu, fmax, torsion, *, edges, sof
     y_f, y_tau = y[..., None, :3], y[..., None, 3:]
     z = y_f + jnp.cross(y_tau, points)  # (..., C, 3)
     along, a, b = (jnp.sum(e * z, axis=-1) for e in (normals, t1, t2))
-    angles = 2.0 * np.pi * np.arange(edges) / edges
-    sideways = jnp.max(np.cos(angles) * a[..., None] + np.sin(angles) * b[..., None], axis=-1)
+    cos_l, sin_l = edge_angles(edges)
+    sideways = jnp.max(cos_l * a[..., None] + sin_l * b[..., None], axis=-1)
     reach = along + mu * sideways  # (..., C)
     if soft:
         twist = jnp.abs(jnp.sum(normals * y_tau, axis=-1))
