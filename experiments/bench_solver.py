@@ -259,19 +259,29 @@ def bench_simplex(P, batch, repeats):
     return batch / time_best(run, repeats)
 
 
-def kernel_solve(P, idx, dtype, form, **options):
+def kernel_solve(P, idx, dtype, form, pivots=True, **options):
     """(s, status, pivots) of one of the simplex's Pallas kernels, ``form`` "blocks"
-    (jaxforce.simplex.solve_blocks) or "lanes" (solve_lanes), the host-side preparation included;
-    ``options`` go to the kernel (``block``, ``num_warps``). Off a GPU they run in their CPU
-    stand-ins (Pallas's interpreter, or op by op)."""
+    (jaxforce.simplex.solve_blocks) or "lanes" (solve_lanes), the host-side preparation included,
+    as NumPy arrays; ``options`` go to the kernel (``block``, ``num_warps``). Off a GPU they run in
+    their CPU stand-ins (Pallas's interpreter, or op by op). ``pivots=False``: (s, status) alone,
+    what a certified decision needs, as the timings fetch it (the pivot counts are a diagnostic:
+    on an H100, fetching them too took 3.9 ms more of a 4,194,304-LP call's ~89 ms)."""
     from jaxforce import simplex
 
     solve = {"blocks": simplex.solve_blocks, "lanes": simplex.solve_lanes}[form]
     args, kw = jax_inputs(P, idx)
     with jax.enable_x64(True):
-        prepared, static, _, dt = solver._prepare(*args, kw["mu"], kw["fmax"], EDGES, kw["torsion"], S_MAX, None, dtype)
-        out = solve(*prepared, jnp.asarray(S_MAX, dt), n_iter=simplex.MAX_PIVOTS, **static, **options)
-        return tuple(np.asarray(o) for o in jax.device_get((out[0], out[1], out[-1])))  # the copies at once
+        prepared, static, _, dt, check_values = solver._prepare_deferred(*args, kw["mu"], kw["fmax"], EDGES,
+                                                                         kw["torsion"], S_MAX, None, dtype)
+        to_host = (0, 1, 7) if pivots else (0, 1)  # s, status, pivots (the kernels' last output)
+        if form == "blocks":  # as the library's accelerator path: each piece's copies overlap the next pieces
+            fetch = solve(*prepared, jnp.asarray(S_MAX, dt), n_iter=simplex.MAX_PIVOTS, **static, **options,
+                          to_host=to_host)
+        else:
+            out = solve(*prepared, jnp.asarray(S_MAX, dt), n_iter=simplex.MAX_PIVOTS, **static, **options)
+            fetch = simplex._fetcher(out, to_host)
+        check_values()  # as the library's solves: once the kernel is dispatched
+        return fetch()
 
 
 def simplex_pivots(P, idx):
@@ -460,7 +470,8 @@ def main(argv=None):
                 # LPs in host memory, copied in by every call; then the same LPs already on the
                 # device, as a pipeline that builds its LPs there has them (the issue's target)
                 for lps, where in ((P, ""), (P_device, ", LPs on the device")):
-                    t = time_best(lambda: kernel_solve(lps, slice(0, b), np.dtype(name), form, **options), repeats)
+                    t = time_best(lambda: kernel_solve(lps, slice(0, b), np.dtype(name), form, pivots=False, **options),
+                                  repeats)
                     add(dict(method=f"simplex {label} {name} ({'Pallas' if on_gpu else 'CPU stand-in'}{where})",
                              batch=b, lps=b / t, err=err_k, mean_pivots=kernel_info[f"{label} {name}"]["pivots_mean"]))
     nb = batches[0] if jax.devices()[0].platform == "gpu" else min(batches[0], 4096)

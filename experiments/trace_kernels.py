@@ -1,7 +1,7 @@
 """Where a call's device time goes, kernel by kernel: the simplex's block-kernel path run under
 ``jax.profiler``, its device events summed by kernel name.
 
-    python experiments/trace_kernels.py [--n 1048576] [--piece 131072] [--dtype float32] [--out F.json]
+    python experiments/trace_kernels.py [--n 1048576] [--piece 262144] [--dtype float32] [--out F.json]
         [--hlo piece_hlo.txt]
 
 Two calls are traced, each warm, ``--repeats`` times, on bench_solver.py's LPs already on the
@@ -44,10 +44,10 @@ import jax.numpy as jnp  # noqa: E402
 from jaxforce import simplex, solver  # noqa: E402
 
 
-def _kernel_events(xplane_path):
-    """``(plane kind, line names, [(name, start_ns, end_ns)])``: the device planes' kernel events,
-    or off a GPU those of the host's XLA threads (every line but Python's)."""
-    profile = jax.profiler.ProfileData.from_file(xplane_path)
+def _kernel_events(profile):
+    """``(plane kind, line names, [(name, start_ns, end_ns)])``: a ``jax.profiler.ProfileData``'s
+    device planes' kernel events, or off a GPU those of the host's XLA threads (every line but
+    Python's)."""
     device_planes = [p for p in profile.planes if p.name.startswith("/device:")]
     if device_planes:
         lines = [line for p in device_planes for line in p.lines]
@@ -61,6 +61,28 @@ def _kernel_events(xplane_path):
     events = [(e.name, e.start_ns, e.end_ns) for line in lines for e in line.events
               if e.duration_ns > 0 and not e.name.startswith(("ThreadpoolListener", "SlinkyThreadPool"))]
     return kind, sorted({line.name for line in lines}), events
+
+
+def _host_events(profile):
+    """The host's traced events ``[(name, start_ns, end_ns)]``: Python's calls (``$file:line
+    function``) and the runtime's annotations, every host line but XLA's CPU threads."""
+    host = profile.find_plane_with_name("/host:CPU")
+    return [(e.name, e.start_ns, e.end_ns) for line in (host.lines if host else []) if not line.name.startswith("tf_XLA")
+            for e in line.events if e.duration_ns > 0]
+
+
+def _host_during_gaps(device_events, host_events, top, per_gap=6):
+    """For each of the ``top`` longest device idle gaps, the innermost host events that cover at
+    least a third of it (shortest first): what the host was doing while the device waited."""
+    _, gaps = _idle_gaps(device_events)
+    first = min(e[1] for e in device_events) if device_events else 0
+    rows = []
+    for length, at, previous, following in sorted(gaps, key=lambda g: -g[0])[:top]:
+        covering = [(stop - start, name) for name, start, stop in host_events
+                    if min(stop, at + length) - max(start, at) >= length / 3]
+        rows.append(dict(ms=length / 1e6, at_ms=(at - first) / 1e6, after=previous[:60], before=following[:60],
+                         host=[dict(name=name[:100], ms=d / 1e6) for d, name in sorted(covering)[:per_gap]]))
+    return rows
 
 
 def _idle_gaps(events):
@@ -93,10 +115,10 @@ def _gaps(events, top):
             for length, at, previous, following in sorted(gaps, key=lambda g: -g[0])[:top]]
 
 
-def trace(fn, repeats, top):
+def trace(fn, repeats, top, host=False):
     """``fn`` (warm) run ``repeats`` times under the profiler: the per-call wall, device busy and
     idle milliseconds, the ``top`` kernels by total time (per call) and the ``top`` longest idle
-    gaps."""
+    gaps; with ``host``, also the host's events during the longest gaps."""
     jax.block_until_ready(fn())
     with tempfile.TemporaryDirectory() as tmp:
         with jax.profiler.trace(tmp):
@@ -104,7 +126,9 @@ def trace(fn, repeats, top):
             for _ in range(repeats):
                 jax.block_until_ready(fn())
             wall = (time.perf_counter() - t0) / repeats
-        kind, line_names, events = _kernel_events(glob.glob(f"{tmp}/**/*.xplane.pb", recursive=True)[0])
+        profile = jax.profiler.ProfileData.from_file(glob.glob(f"{tmp}/**/*.xplane.pb", recursive=True)[0])
+        kind, line_names, events = _kernel_events(profile)
+        host_rows = _host_during_gaps(events, _host_events(profile), top) if host else None
     per_name = collections.defaultdict(lambda: [0, 0.0])
     for name, start, stop in events:
         per_name[name][0] += 1
@@ -113,17 +137,20 @@ def trace(fn, repeats, top):
     kernels = sorted(per_name.items(), key=lambda kv: -kv[1][1])[:top]
     return dict(events_from=kind, lines=line_names[:20], wall_ms=1e3 * wall, busy_ms=busy, idle_ms=1e3 * wall - busy,
                 kernels=[dict(name=name[:160], calls=count / repeats, ms=total / repeats / 1e6)
-                         for name, (count, total) in kernels], gaps=_gaps(events, top))
+                         for name, (count, total) in kernels], gaps=_gaps(events, top),
+                **({} if host_rows is None else dict(host_during_gaps=host_rows)))
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", type=int, default=1 << 20, help="LPs of the traced solve")
-    ap.add_argument("--piece", type=int, default=simplex.LANE_PIECE, help="LPs of the traced piece")
+    ap.add_argument("--piece", type=int, default=simplex.BLOCK_PIECE, help="LPs of the traced piece")
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--top", type=int, default=12, help="kernels listed per call")
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--host", action="store_true",
+                    help="also list what the host was doing (Python's calls, the runtime's events) in the longest gaps")
     ap.add_argument("--hlo", type=Path, default=None,
                     help="write the piece's optimized HLO here: which operations each fusion named above holds")
     args = ap.parse_args(argv)
@@ -155,10 +182,10 @@ def main(argv=None):
             args.hlo.write_text(simplex._block_piece.lower(*flat, s_max, **piece_options).compile().as_text())
         calls = {
             "piece": lambda: simplex._block_piece(*flat, s_max, **piece_options),
-            "solve": lambda: bench.kernel_solve(P, slice(0, args.n), dtype, "blocks")[0],
+            "solve": lambda: bench.kernel_solve(P, slice(0, args.n), dtype, "blocks", pivots=False)[0],
         }
         for name, fn in calls.items():
-            row = trace(fn, args.repeats, args.top)
+            row = trace(fn, args.repeats, args.top, host=args.host)
             lps = args.piece if name == "piece" else args.n
             row.update(lps=lps, lps_per_s=lps / (row["wall_ms"] / 1e3))
             result["calls"][name] = row
@@ -170,6 +197,11 @@ def main(argv=None):
             for g in row["gaps"]:
                 print(f"  {g['ms']:8.3f} ms at {g['at_ms']:8.2f} ms, after {g['after'][:50]}, before {g['before'][:50]}",
                       flush=True)
+            for g in row.get("host_during_gaps", []):
+                print(f"  gap {g['ms']:.3f} ms at {g['at_ms']:.2f} ms ({g['after'][:30]} -> {g['before'][:30]}), host:",
+                      flush=True)
+                for h in g["host"]:
+                    print(f"      {h['ms']:8.3f} ms  {h['name']}", flush=True)
             if args.out:  # after each call: a run cut short keeps what it traced
                 common.write_json(args.out, result)
     return result

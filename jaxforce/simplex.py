@@ -395,12 +395,13 @@ def _solve_batched_jit(points, normals, wrench, mu, fmax, torsion, H, h, s_max, 
 
 
 def solve_batched(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, n_iter, group=None,
-                  n_real=None):
+                  n_real=None, to_host=None):
     """``solver._solve_batched``'s contract (``n_iter`` is the pivot budget), by the simplex; with
     ``n_real``, only the first ``n_real`` flat LPs are solved (see :func:`_solve_batched_jit`: the
     CPU pieces' padding). On a GPU, other concrete batches of at least :data:`LANE_BLOCK` LPs take
     the Pallas kernel that :data:`GPU_KERNEL` names (:func:`solve_blocks` or :func:`solve_lanes`),
-    if any."""
+    if any. ``to_host``: indices of the outputs wanted as NumPy arrays; then a function that
+    returns them (the block kernel's copies overlap its later pieces, see :func:`solve_blocks`)."""
     arrays = (points, normals, wrench, mu, fmax, torsion, H, h)
     kernels = {"blocks": solve_blocks, "lanes": solve_lanes, "xla": None, "": None}
     if GPU_KERNEL not in kernels:
@@ -408,10 +409,20 @@ def solve_batched(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, ed
     kernel = kernels[GPU_KERNEL]
     if kernel and n_real is None and jax.default_backend() == "gpu" and all(solver._is_concrete(a) for a in arrays):
         if math.prod(_batch_shape(arrays)) >= LANE_BLOCK:
-            return kernel(*arrays, s_max, edges=edges, soft=soft, n_iter=n_iter)[:7]
+            if to_host is not None and kernel is solve_blocks:
+                return kernel(*arrays, s_max, edges=edges, soft=soft, n_iter=n_iter, to_host=to_host)
+            return _fetcher(kernel(*arrays, s_max, edges=edges, soft=soft, n_iter=n_iter)[:7], to_host)
     n_real = None if n_real is None else np.int32(n_real)
-    return _solve_batched_jit(points, normals, wrench, mu, fmax, torsion, H, h, s_max, np.int32(n_iter), n_real,
-                              edges=edges, soft=soft, group=group)[:7]
+    return _fetcher(_solve_batched_jit(points, normals, wrench, mu, fmax, torsion, H, h, s_max, np.int32(n_iter),
+                                       n_real, edges=edges, soft=soft, group=group)[:7], to_host)
+
+
+def _fetcher(out, to_host):
+    """``out`` itself, or with ``to_host`` a function that returns those of its arrays as NumPy
+    arrays (one ``jax.device_get``: every copy started before the first is waited on)."""
+    if to_host is None:
+        return out
+    return lambda: tuple(np.asarray(o) for o in jax.device_get(tuple(out[k] for k in to_host)))
 
 
 # --------------------------------------------------------------------------------------------
@@ -446,6 +457,11 @@ MAX_BLOCK_WARPS = 4
 # LPs it ran 2.3e6 LP/s in float64 and 2.8e6 in float32 against the XLA loop's 2.1e6, and the
 # 1,000-grasp plan warm in 6.0 s against 7.1 s (experiments/solver_notes.md).
 GPU_KERNEL = os.environ.get("JAXFORCE_GPU_SIMPLEX", "blocks")
+# The block kernel's largest piece (LPs a program of start, pivot loop and certificate solves):
+# on H100s at 4,194,304 float32 LPs, pieces of 262,144 ran 0.5-3.4% faster than of 131,072 in six
+# interleaved pairs (fewer programs, and a kernel's last wave of LPs a smaller part of each), and
+# 524,288 no faster (sixty-fourth session). A piece holds ~2.5 GB of float32 tableaus.
+BLOCK_PIECE = 1 << 18
 
 
 def _padded_shape(L):
@@ -716,33 +732,83 @@ def _kernel_backend(backend, cpu_stand_in):
     return backend
 
 
-def _in_pieces(flat, lead, piece, block, solve_piece):
+def _in_pieces(flat, lead, piece, block, solve_piece, to_host=None):
     """``solve_piece`` (arrays of ``piece`` LPs -> a tuple of per-LP outputs) over a flat batch in
     padded pieces (the last repeats its last LP), the outputs reshaped to the batch ``lead``.
-    ``piece``: a multiple of ``block``; ``None``, the whole batch rounded up to a whole block."""
+    ``piece``: a multiple of ``block``; ``None``, the whole batch rounded up to a whole block.
+    ``to_host``: see :func:`_on_host`; then a function that returns those outputs."""
     n_lps = math.prod(lead)
     if piece is None:
         piece = -(-max(n_lps, 1) // block) * block
     if piece % block:
         raise ValueError(f"block ({block}) must divide piece ({piece})")
-    pieces = [list(flat)] if n_lps == piece else _split_into_pieces(tuple(flat), piece=piece)
-    return _join_pieces([solve_piece(list(arrays)) for arrays in pieces], lead=lead)
+    if to_host is not None:
+        return _on_host(flat, lead, piece, solve_piece, to_host)
+    return _join_pieces(_pieces(flat, n_lps, piece, solve_piece), lead=lead)
 
 
-# Cutting the batch into pieces and joining their outputs are one program each. Sliced one array
-# and piece at a time with jnp indexing, they were ~50 dispatches for 1,048,576 LPs, each with its
-# start index copied from the host, and the GPU sat idle between them (trace_kernels.py on an
-# H200: busy 25 ms of a 68 ms traced call; one program each, 26 ms of 39).
+def _pieces(flat, n_lps, piece, solve_piece, started=lambda out: out):
+    """``solve_piece``'s outputs per piece of ``piece`` LPs, each passed through ``started`` as
+    soon as it is dispatched."""
+    if n_lps == piece:
+        return [started(solve_piece(list(flat)))]
+    n_pieces = -(-n_lps // piece)
+    flat = tuple(flat)
+    if n_lps != n_pieces * piece:
+        flat = tuple(_padded_to(flat, n=n_pieces * piece))
+    # Each piece's LPs are sliced by a program of its own, dispatched just before the piece, so
+    # that pieces come one by one for _on_host. Against one program cutting every piece at once
+    # (193 copies for 4,194,304 LPs, busy 2.3 ms on an H100) it was a tie (sixty-fourth session).
+    # The start indices are device scalars: as Python ints each was a copy from the host, and the
+    # device idled between pieces (forty-third session).
+    firsts = _piece_firsts(n_pieces=n_pieces, piece=piece)
+    return [started(solve_piece(_piece_of(flat, first, piece=piece))) for first in firsts]
+
+
+def _on_host(flat, lead, piece, solve_piece, to_host):
+    """The outputs ``to_host`` (indices into a piece's outputs) of :func:`_in_pieces`, as NumPy
+    arrays shaped to the batch ``lead``, returned by a function: each piece's copies to the host
+    start as soon as the piece is dispatched, so they run while the device solves the pieces after
+    it, and the function only waits for the last. Joined on the device and fetched after, the
+    copies waited for the whole batch, and the host's copy out of the transfer's staging buffer
+    (~6 GB/s) left the device idle: on an H100, 7-8 ms of a 4,194,304-LP call that solves in ~80
+    (sixty-fourth session). Call the function before anything else waits on the device."""
+    n_lps = math.prod(lead)
+
+    def started(out):
+        kept = tuple(out[k] for k in to_host)
+        for array in kept:
+            array.copy_to_host_async()
+        return kept
+
+    parts = _pieces(flat, n_lps, piece, solve_piece, started)
+
+    def fetch():
+        host = [np.empty((len(parts) * piece,) + a.shape[1:], a.dtype) for a in parts[0]]
+        for i, part in enumerate(parts):  # in order: each piece's copy has likely arrived
+            for joined, array in zip(host, part):
+                joined[i * piece:(i + 1) * piece] = np.asarray(array)
+        return tuple(joined[:n_lps].reshape(lead + joined.shape[1:]) for joined in host)
+
+    return fetch
+
+
+@functools.partial(jax.jit, static_argnames="n")
+def _padded_to(flat, n):
+    """The flat arrays padded to ``n`` LPs with copies of their last LP."""
+    return [jnp.concatenate([a, jnp.broadcast_to(a[-1:], (n - a.shape[0],) + a.shape[1:])]) for a in flat]
+
+
+@functools.partial(jax.jit, static_argnames=("n_pieces", "piece"))
+def _piece_firsts(n_pieces, piece):
+    """Each piece's first LP, as device scalars from one program."""
+    return tuple(jnp.int32(k * piece) for k in range(n_pieces))
 
 
 @functools.partial(jax.jit, static_argnames="piece")
-def _split_into_pieces(flat, piece):
-    """Per piece of ``piece`` LPs, the flat arrays' slices; the last piece padded with copies of
-    the last LP."""
-    n = flat[0].shape[0]
-    n_pieces = -(-n // piece)
-    padded = [jnp.concatenate([a, jnp.broadcast_to(a[-1:], (n_pieces * piece - n,) + a.shape[1:])]) for a in flat]
-    return [[a[first:first + piece] for a in padded] for first in range(0, n_pieces * piece, piece)]
+def _piece_of(flat, first, piece):
+    """The ``piece`` LPs of the flat arrays from LP ``first`` (a device scalar)."""
+    return [jax.lax.dynamic_slice_in_dim(a, first, piece) for a in flat]
 
 
 @functools.partial(jax.jit, static_argnames="lead")
@@ -753,7 +819,7 @@ def _join_pieces(parts, lead):
 
 
 def solve_blocks(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, n_iter, backend=None,
-                 block=None, num_warps=None, piece=None):
+                 block=None, num_warps=None, piece=None, to_host=None):
     """:func:`solve_batched`'s contract (``n_iter`` is the pivot budget), plus the pivots per LP
     last, with the pivot loop in block form. ``backend``: "pallas" (the Triton kernel; GPUs, the
     default there) or "interpret" (the same kernel in Pallas's interpreter: tests on a CPU).
@@ -761,8 +827,9 @@ def solve_blocks(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edg
     at least one; a power of two); ``num_warps``: Triton's warps per program (default
     :func:`_block_warps` of the program's entries). The flattened batch runs in padded pieces of
     ``piece`` LPs, a multiple of ``block`` (default for the kernel: the batch rounded up to a
-    power of two, at most :data:`LANE_PIECE`; for "interpret": the batch rounded up to a whole
-    block)."""
+    power of two, at most :data:`BLOCK_PIECE`; for "interpret": the batch rounded up to a whole
+    block). ``to_host``: indices of the outputs wanted as NumPy arrays; then the return value is a
+    function that returns them, their copies to the host overlapping the later pieces' solves."""
     backend = _kernel_backend(backend, "interpret")
     flat, lead = _flat_lps((points, normals, wrench, mu, fmax, torsion, H, h))
     n_lps = math.prod(lead)
@@ -772,14 +839,14 @@ def solve_blocks(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edg
     if num_warps is None:
         num_warps = _block_warps(block * math.prod(_padded_shape(L)))
     if piece is None and backend == "pallas":
-        # a power of two up to LANE_PIECE: few shapes, so few compilations, and little padding
-        piece = min(LANE_PIECE, 1 << (max(n_lps, block) - 1).bit_length())
+        # a power of two up to BLOCK_PIECE: few shapes, so few compilations, and little padding
+        piece = min(BLOCK_PIECE, 1 << (max(n_lps, block) - 1).bit_length())
 
     def solve_piece(arrays):
         return _block_piece(*arrays, s_max, edges=edges, soft=soft, max_pivots=int(n_iter), block=block,
                             num_warps=num_warps, interpret=backend == "interpret")
 
-    return _in_pieces(flat, lead, piece, block, solve_piece)
+    return _in_pieces(flat, lead, piece, block, solve_piece, to_host)
 
 
 # --------------------------------------------------------------------------------------------

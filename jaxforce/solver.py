@@ -599,7 +599,7 @@ def _batched_solver(method, group=None):
     return _solve_batched
 
 
-def _solve_chunked(*args, edges, soft, n_iter, method="structured", outputs=None):
+def _solve_chunked(*args, edges, soft, n_iter, method="structured", outputs=None, check_values=None):
     """The batched kernel of ``method`` where it is fastest: on the CPU (the default one, or the
     host's for a small batch on an accelerator, see :func:`host_device_for`) in
     :func:`_solve_pieces`; a large batch on an accelerator, or traced arrays, in one call.
@@ -608,14 +608,29 @@ def _solve_chunked(*args, edges, soft, n_iter, method="structured", outputs=None
     Returns the kernel's seven outputs as JAX arrays, or with ``outputs`` (indices into them)
     only those, as NumPy arrays: the contact forces and the budget and limit multipliers are
     about 90% of the outputs' bytes (with joint limits), and a caller that needs only ``s`` and
-    the status should not copy them (copying them all took 3.6 s of a 30 s CPU plan)."""
+    the status should not copy them (copying them all took 3.6 s of a 30 s CPU plan).
+
+    ``check_values``: :func:`_prepare_deferred`'s value checks, run once the kernel is dispatched
+    on an accelerator (before any output is fetched or returned), else before it runs."""
     arrays = args[:8]
     batch = tuple(np.broadcast_shapes(*(a.shape[:a.ndim - n] for a, n in zip(arrays, _CORE_NDIM))))
     n_lps = math.prod(batch)
     keep = tuple(range(7)) if outputs is None else tuple(outputs)
 
+    def checked():
+        if check_values is not None:
+            check_values()
+
     def whole():
+        if outputs is not None and method == "simplex":
+            from . import simplex
+
+            # its block kernel copies each piece's outputs to the host while it solves the next
+            fetch = simplex.solve_batched(*args, edges=edges, soft=soft, n_iter=n_iter, to_host=keep)
+            checked()  # a bad input raises here, its facts fetched while the kernel runs
+            return fetch()
         out = _batched_solver(method)(*args, edges=edges, soft=soft, n_iter=n_iter)
+        checked()
         if outputs is None:
             return out
         # One device_get starts every copy to the host before it waits on the first: fetched one
@@ -624,6 +639,7 @@ def _solve_chunked(*args, edges, soft, n_iter, method="structured", outputs=None
         return tuple(np.asarray(o) for o in jax.device_get(tuple(out[k] for k in keep)))
 
     def pieces():
+        checked()
         out = _solve_pieces(batch, *args, edges=edges, soft=soft, n_iter=n_iter, method=method, outputs=keep)
         return tuple(jnp.asarray(o) for o in out) if outputs is None else out
 
@@ -1041,10 +1057,10 @@ def _solve_lps(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits,
 
         n_iter = simplex.MAX_PIVOTS if method == "simplex" else N_ITERATIONS
     with jax.enable_x64(True):
-        args, static, batch, dtype = _prepare(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits,
-                                              dtype)
+        args, static, batch, dtype, check_values = _prepare_deferred(points, normals, wrench, mu, fmax, edges,
+                                                                     torsion, s_max, limits, dtype)
         return _solve_chunked(*args, jnp.asarray(s_max, dtype), n_iter=int(n_iter), method=method, outputs=outputs,
-                              **static)
+                              check_values=check_values, **static)
 
 
 def safety_factor(points, normals, wrench, *, mu, fmax, edges=8, torsion=0.0, s_max=10.0, limits=None,

@@ -357,7 +357,7 @@ def test_trace_kernels_sums_the_traced_events_of_both_calls(tmp_path):
     out = tmp_path / "trace.json"
     hlo = tmp_path / "piece.hlo"
     result = script.main(["--n", "48", "--piece", "32", "--repeats", "1", "--top", "5", "--out", str(out),
-                          "--hlo", str(hlo)])
+                          "--hlo", str(hlo), "--host"])
     assert json.loads(out.read_text()) == result
     assert "ENTRY" in hlo.read_text()
     assert set(result["calls"]) == {"piece", "solve"}
@@ -368,6 +368,7 @@ def test_trace_kernels_sums_the_traced_events_of_both_calls(tmp_path):
         ms = [k["ms"] for k in call["kernels"]]
         assert ms == sorted(ms, reverse=True)
         assert len(call["gaps"]) <= 5 and all(g["ms"] > 0 for g in call["gaps"])
+        assert len(call["host_during_gaps"]) == len(call["gaps"])
 
 
 def test_busy_time_and_idle_gaps_come_from_the_union_of_intervals():
@@ -379,6 +380,16 @@ def test_busy_time_and_idle_gaps_come_from_the_union_of_intervals():
     gaps = script._gaps(events, top=5)
     assert [(g["ms"] * 1e6, g["at_ms"] * 1e6, g["after"], g["before"]) for g in gaps] == [
         (8, 12, "b", "c"), (1, 25, "c", "e")]
+
+
+def test_host_events_during_a_gap_are_those_covering_a_third_of_it_innermost_first():
+    import trace_kernels as script
+
+    device = [("a", 0, 10), ("b", 20, 30)]  # one gap, 10 ns from 10 to 20
+    host = [("outer", 0, 40), ("inner", 11, 19), ("brief", 12, 13), ("before", 2, 9)]
+    (gap,) = script._host_during_gaps(device, host, top=3)
+    assert (gap["after"], gap["before"]) == ("a", "b")
+    assert [h["name"] for h in gap["host"]] == ["inner", "outer"]  # brief covers 1 ns of 10, before none
 
 
 def test_the_candidate_changes_still_apply_one_by_one_and_together(tmp_path):

@@ -285,6 +285,25 @@ def test_block_form_reports_a_short_budget_and_pads_the_last_piece():
     np.testing.assert_allclose(np.asarray(full[0]), np.asarray(grouped[0]), rtol=1e-12, atol=1e-14)
 
 
+def test_block_form_streams_the_outputs_asked_for_to_the_host_piece_by_piece():
+    """``to_host``: the outputs named come back as NumPy arrays, shaped to the batch, from a
+    function (each piece's copies started as it is dispatched), bit for bit those of the joined
+    device outputs, with the last piece's padding cut off."""
+    P = random_problems(np.random.default_rng(9), 21, 3, soft=True)
+    with jax.enable_x64(True):
+        args, static, _, dtype = _prepared(P)
+        solve = functools.partial(simplex.solve_blocks, s_max=np.asarray(S_MAX, dtype), backend="interpret", block=4,
+                                  piece=8, n_iter=simplex.MAX_PIVOTS, **static)
+        joined = solve(*args)
+        as_batch = [a.reshape((3, 7) + a.shape[1:]) if a.shape[0] == 21 else a for a in args]  # a 3 x 7 batch
+        fetch = solve(*as_batch, to_host=(0, 1, 7))
+        assert callable(fetch)
+        s, status, pivots = fetch()
+    for host, device in zip((s, status, pivots), (joined[0], joined[1], joined[-1])):
+        assert isinstance(host, np.ndarray) and host.shape == (3, 7)
+        np.testing.assert_array_equal(host.reshape(21), np.asarray(device))
+
+
 @pytest.mark.parametrize("kernel", ["blocks", "lanes"])
 def test_gpu_batches_take_the_named_kernel_only(monkeypatch, kernel):
     """``simplex.solve_batched`` routes a GPU batch of at least a lane block to the kernel that

@@ -548,6 +548,37 @@ def test_device_facts_are_numpys_facts_for_every_array(monkeypatch):
     assert "smallest squared norm" not in facts["mu"] and facts["points"]["finite"] == 0.0
 
 
+def test_an_accelerator_calls_value_checks_wait_for_its_kernel_dispatch_not_the_reverse(monkeypatch):
+    """On an accelerator a solve's value checks are fetched once its kernel is dispatched, so that
+    the device runs on through the host's round trip, and a bad input still raises, naming its
+    first bad entry, before any output is returned. Here the accelerator is pretended: every
+    jax.Array is checked on its device, the backend is not "cpu" (so the batch runs whole, not in
+    the CPU's pieces), and no batch is small enough for the host."""
+    monkeypatch.setattr(solver, "_arrays_to_check_on_device",
+                        lambda named: {k: v for k, v in named.items() if isinstance(v, jax.Array) and v.size})
+    monkeypatch.setattr(solver.jax, "default_backend", lambda: "accelerator")
+    monkeypatch.setattr(solver, "HOST_MAX_LPS", 0)
+    events = []
+    fetch, kernel = solver._fetch_facts, solver._solve_batched
+    monkeypatch.setattr(solver, "_fetch_facts", lambda pending: events.append("fetch") or fetch(pending))
+    monkeypatch.setattr(solver, "_solve_batched", lambda *a, **k: events.append("kernel") or kernel(*a, **k))
+    points = np.tile(GOOD["points"], (5, 1, 1))
+    normals = np.tile(GOOD["normals"], (5, 1, 1))
+    wrench = np.tile(GOOD["wrench"], (5, 1))
+    kw = dict(mu=0.5, fmax=20.0, method="structured")
+    put = jax.numpy.asarray
+    with jax.enable_x64(True):
+        s = solver.certified_safety_factor(put(points), put(normals), put(wrench), **kw)
+        assert events == ["kernel", "fetch"]
+        assert np.array_equal(s, solver.certified_safety_factor(points, normals, wrench, **kw))  # NumPy's checks
+        bad = points.copy()
+        bad[2, 0, 1] = np.nan
+        events.clear()
+        with pytest.raises(ValueError, match=r"points contains NaN or inf \(first at index \(2, 0, 1\)\)"):
+            solver.certified_safety_factor(put(bad), put(normals), put(wrench), **kw)
+        assert events == ["kernel", "fetch"]
+
+
 @pytest.mark.parametrize("on_device", [False, True])
 def test_input_checks_name_the_first_bad_entry_for_host_and_device_arrays(monkeypatch, on_device):
     """NaN/inf, unit-normal and sign checks run on the device, in one fused reduction per call, for
