@@ -772,7 +772,7 @@ def _on_host(flat, lead, piece, solve_piece, to_host):
     it, and the function only waits for the last. Joined on the device and fetched after, the
     copies waited for the whole batch, and the host's copy out of the transfer's staging buffer
     (~6 GB/s) left the device idle: on an H100, 7-8 ms of a 4,194,304-LP call that solves in ~80
-    (sixty-fourth session). Call the function before anything else waits on the device."""
+    (sixty-fourth session). The function blocks until the last piece's copies have arrived."""
     n_lps = math.prod(lead)
 
     def started(out):
