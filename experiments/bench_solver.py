@@ -279,7 +279,7 @@ def kernel_solve(P, idx, dtype, form, pivots=True, **options):
                           to_host=to_host)
         else:
             out = solve(*prepared, jnp.asarray(S_MAX, dt), n_iter=simplex.MAX_PIVOTS, **static, **options)
-            fetch = simplex._fetcher(out, to_host)
+            fetch = solver._fetcher(out, to_host)
         check_values()  # as the library's solves: once the kernel is dispatched
         return fetch()
 

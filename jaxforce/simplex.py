@@ -411,18 +411,11 @@ def solve_batched(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, ed
         if math.prod(_batch_shape(arrays)) >= LANE_BLOCK:
             if to_host is not None and kernel is solve_blocks:
                 return kernel(*arrays, s_max, edges=edges, soft=soft, n_iter=n_iter, to_host=to_host)
-            return _fetcher(kernel(*arrays, s_max, edges=edges, soft=soft, n_iter=n_iter)[:7], to_host)
+            return solver._fetcher(kernel(*arrays, s_max, edges=edges, soft=soft, n_iter=n_iter)[:7], to_host)
     n_real = None if n_real is None else np.int32(n_real)
-    return _fetcher(_solve_batched_jit(points, normals, wrench, mu, fmax, torsion, H, h, s_max, np.int32(n_iter),
-                                       n_real, edges=edges, soft=soft, group=group)[:7], to_host)
-
-
-def _fetcher(out, to_host):
-    """``out`` itself, or with ``to_host`` a function that returns those of its arrays as NumPy
-    arrays (one ``jax.device_get``: every copy started before the first is waited on)."""
-    if to_host is None:
-        return out
-    return lambda: tuple(np.asarray(o) for o in jax.device_get(tuple(out[k] for k in to_host)))
+    return solver._fetcher(_solve_batched_jit(points, normals, wrench, mu, fmax, torsion, H, h, s_max,
+                                              np.int32(n_iter), n_real, edges=edges, soft=soft, group=group)[:7],
+                           to_host)
 
 
 # --------------------------------------------------------------------------------------------
@@ -686,14 +679,6 @@ def _block_start(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edg
     return padded
 
 
-@functools.partial(jax.jit, static_argnames=("L",))
-def _block_certificate(start, final, basis, improvable, blocked, pivots, data, s_max, *, L):
-    final = final[:, :L.rows + 1, :L.n_cols + 1]
-    out = jax.vmap(lambda *a: _certificate(*a, s_max, L))(start, final, basis[:, :L.rows], improvable > 0,
-                                                           blocked > 0, data)
-    return out + (pivots,)
-
-
 @functools.partial(jax.jit, static_argnames=("edges", "soft", "max_pivots", "block", "num_warps", "interpret"))
 def _block_piece(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, max_pivots, block,
                  num_warps, interpret):
@@ -720,7 +705,10 @@ def _block_certify(points, normals, wrench, mu, fmax, torsion, H, h, s_max, fina
     L, _ = _layout_and_tolerances(points, H, edges, soft)
     again = jax.lax.optimization_barrier((points, normals, wrench, mu, fmax, torsion, H, h))
     start, data = _starts(*again, s_max, edges=edges, soft=soft)
-    return _block_certificate(start, final, basis, improvable, blocked, pivots, data, s_max, L=L)
+    final = final[:, :L.rows + 1, :L.n_cols + 1]
+    out = jax.vmap(lambda *a: _certificate(*a, s_max, L))(start, final, basis[:, :L.rows], improvable > 0,
+                                                           blocked > 0, data)
+    return out + (pivots,)
 
 
 def _kernel_backend(backend, cpu_stand_in):

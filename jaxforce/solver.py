@@ -530,12 +530,25 @@ def _solve_batched_jit(points, normals, wrench, mu, fmax, torsion, H, h, s_max, 
                       n_iter=n_iter)
 
 
-def _solve_batched(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, n_iter):
+def _solve_batched(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, n_iter, to_host=None):
+    """The interior-point kernel's seven outputs; with ``to_host``, see :func:`_fetcher`."""
     # The iteration budget is a traced argument (it only bounds the while loop): a re-solve with
     # more iterations reuses the compiled solver (compiles take seconds on 2 cores). A NumPy
     # scalar, not jnp.int32: that is an eager JAX op, 0.2 ms a call, 12 s of a 1,000-grasp CPU plan.
-    return _solve_batched_jit(points, normals, wrench, mu, fmax, torsion, H, h, s_max, np.int32(n_iter),
-                              edges=edges, soft=soft)
+    return _fetcher(_solve_batched_jit(points, normals, wrench, mu, fmax, torsion, H, h, s_max, np.int32(n_iter),
+                                       edges=edges, soft=soft), to_host)
+
+
+def _fetcher(out, to_host):
+    """``out`` itself, or with ``to_host`` (indices into it) a function that returns those of its
+    arrays as NumPy arrays: the batched solvers' contract, so that a caller dispatches the solve,
+    does other host work, and only then waits. One ``jax.device_get`` starts every copy to the
+    host before it waits on the first: fetched one by one, each array's host-side copy left the
+    GPU idle (trace_kernels.py on an H100: 2.1-2.7 ms gaps between the fetches of a 1,048,576-LP
+    call)."""
+    if to_host is None:
+        return out
+    return lambda: tuple(np.asarray(o) for o in jax.device_get(tuple(out[k] for k in to_host)))
 
 
 # On CPU the batch is solved in pieces of exactly this many LPs: a piece's iteration state stays in
@@ -622,21 +635,12 @@ def _solve_chunked(*args, edges, soft, n_iter, method="structured", outputs=None
             check_values()
 
     def whole():
-        if outputs is not None and method == "simplex":
-            from . import simplex
-
-            # its block kernel copies each piece's outputs to the host while it solves the next
-            fetch = simplex.solve_batched(*args, edges=edges, soft=soft, n_iter=n_iter, to_host=keep)
-            checked()  # a bad input raises here, its facts fetched while the kernel runs
-            return fetch()
-        out = _batched_solver(method)(*args, edges=edges, soft=soft, n_iter=n_iter)
-        checked()
-        if outputs is None:
-            return out
-        # One device_get starts every copy to the host before it waits on the first: fetched one
-        # by one, each array's host-side copy left the GPU idle (trace_kernels.py on an H100:
-        # 2.1-2.7 ms gaps between the fetches of a 1,048,576-LP call).
-        return tuple(np.asarray(o) for o in jax.device_get(tuple(out[k] for k in keep)))
+        # With outputs, a function that fetches them (the simplex's block kernel copies each
+        # piece's outputs to the host while it solves the next).
+        out = _batched_solver(method)(*args, edges=edges, soft=soft, n_iter=n_iter,
+                                      to_host=None if outputs is None else keep)
+        checked()  # a bad input raises here, its facts fetched while the kernel runs
+        return out if outputs is None else out()
 
     def pieces():
         checked()
