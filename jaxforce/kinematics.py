@@ -21,11 +21,12 @@ import functools
 import hashlib
 import json
 import math
-import os
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
+
+from .cache import default_cache_dir, read_arrays, write_arrays
 
 __all__ = [
     "DEFAULT_URDF",
@@ -320,12 +321,6 @@ class Reachability(NamedTuple):
         return self.reachable_left.shape[1]
 
 
-def default_cache_dir() -> Path:
-    """``$JAXFORCE_CACHE`` if set, else ``~/.cache/jaxforce``."""
-    env = os.environ.get("JAXFORCE_CACHE")
-    return Path(env) if env else Path.home() / ".cache" / "jaxforce"
-
-
 _FLIP = np.diag([-1.0, -1.0, 1.0, 1.0])  # 180 deg about the gripper's approach (z) axis
 
 
@@ -366,9 +361,9 @@ def reachability(
 
     key = _cache_key(robot, object_poses, grasp_poses, settings)
     path = Path(cache_dir if cache_dir is not None else default_cache_dir()) / f"{key}.npz"
-    if use_cache and path.is_file():
-        with np.load(path) as data:
-            return Reachability(**{name: data[name] for name in Reachability._fields})
+    cached = read_arrays(path, Reachability._fields) if use_cache else None
+    if cached is not None:
+        return Reachability(**cached)
 
     # target of every (pose, grasp): the gripper frame in the world
     targets = np.einsum("pij,gjk->pgik", object_poses, grasp_poses)
@@ -390,10 +385,7 @@ def reachability(
         out[f"tau_max_{arm}"] = robot.arm(arm)[3].copy()
     result = Reachability(**out)
     if use_cache:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez_compressed(tmp, **result._asdict())
-        os.replace(tmp, path)  # atomic: a concurrent reader never sees half a file
+        write_arrays(path, result._asdict())
     return result
 
 
