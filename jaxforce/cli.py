@@ -1,65 +1,177 @@
-"""The ``jaxforce`` command line: ``jaxforce plan [TASK.toml]``."""
+"""The ``jaxforce`` command line: ``jaxforce plan [TASK.toml]`` and ``jaxforce cache clear|info``.
+
+A user's mistake (a bad task file, an infeasible task, an unusable ``--out``) is one line on
+stderr plus a hint, with exit status 2; Ctrl-C prints "interrupted" and exits 130. ``--debug``
+adds the traceback. Progress goes to stderr: bars and a live stage line on a terminal, one line
+per finished stage otherwise (a log).
+"""
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
+import os
 import sys
+import threading
 import time
+import traceback
+import warnings
 from pathlib import Path
 
 __all__ = ["main"]
 
+EXIT_USER_ERROR = 2
+EXIT_INTERRUPTED = 130
+
+TASK_HINT = "see the README's task-file section, or jaxforce/task_files/*.toml for examples"
+INFEASIBLE_HINT = "try more candidates (--grasps, --poses), smaller forces, or --model ideal"
+
 
 def _parser():
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--debug", action="store_true", help="show the traceback of any error")
     parser = argparse.ArgumentParser(
         prog="jaxforce",
         description="Plan how a dual-arm robot holds an object under forceful operations.",
     )
     sub = parser.add_subparsers(dest="command", required=True)
-    plan = sub.add_parser("plan", help="plan grasps and regrasps for a task (default: the built-in circular cut)")
-    plan.add_argument("task", nargs="?", help="TOML task file; omit for the built-in circular cut on a board")
-    plan.add_argument("--out", default="jaxforce-out", help="output folder for plan JSON and figure (default: %(default)s)")
+    plan = sub.add_parser("plan", parents=[common], help="plan grasps and regrasps for a task "
+                          "(default: the built-in circular cut)")
+    plan.add_argument("task", nargs="?",
+                      help="TOML task file; omit for the built-in circular cut on a board")
+    plan.add_argument("--out", default="jaxforce-out",
+                      help="output folder for plan JSON and figure (default: %(default)s)")
     plan.add_argument("--grasps", type=int, help="candidate grasps per arm (overrides the task)")
     plan.add_argument("--poses", type=int, help="candidate object poses (overrides the task)")
-    plan.add_argument("--model", choices=("conic", "ideal"), help="force model (overrides the task)")
+    plan.add_argument("--model", choices=("conic", "ideal"),
+                      help="force model (overrides the task)")
     plan.add_argument("--seed", type=int, help="sampling seed (overrides the task)")
     plan.add_argument("--no-figure", action="store_true", help="skip the plan figure")
-    plan.add_argument("--quiet", action="store_true", help="no progress bars")
+    plan.add_argument("--quiet", action="store_true", help="no progress output")
     plan.add_argument("--no-compile-cache", action="store_true",
                       help="do not keep XLA compilations on disk (default: $JAXFORCE_CACHE/xla, "
                            "or ~/.cache/jaxforce/xla)")
+    cache = sub.add_parser("cache", parents=[common], help="the IK and XLA cache "
+                           "($JAXFORCE_CACHE, or ~/.cache/jaxforce)")
+    cache.add_argument("action", choices=("clear", "info"),
+                       help="clear: remove every entry; info: count them")
     return parser
+
+
+class UserError(ValueError):
+    """A mistake of the user's that the command reports with a hint."""
+
+    def __init__(self, message, hint=TASK_HINT):
+        super().__init__(message)
+        self.hint = hint
 
 
 # Cache every compilation, however quick: besides the solvers a plan compiles ~50 small programs,
 # and at a 0.5 s minimum each new process compiled those again. On the 2-core CPU a repeated
 # `jaxforce plan` took 9.6 s instead of 12.3 (four interleaved rounds), and the cache holds 56
-# programs in 820 KB instead of 5 in 516 KB (experiments/solver_notes.md, fifty-eighth session).
+# programs in 820 KB instead of 5 in 516 KB (experiments/solver_notes.md).
 COMPILE_CACHE_MIN_SECONDS = 0.0
 
 
 def _enable_compile_cache():
     """Keep XLA's compiled solvers on disk between runs: on a small CPU compiling takes a good
     share of a plan's time. Only the command does this; the library leaves the user's JAX
-    configuration alone. A cache the user configured (``JAX_COMPILATION_CACHE_DIR``) wins."""
+    configuration alone. A cache the user configured (``JAX_COMPILATION_CACHE_DIR``) wins.
+    Entries that cannot be decoded are removed first, so that they are compiled and rewritten."""
     import jax
 
-    from .kinematics import default_cache_dir
+    from .cache import check_compile_cache, default_cache_dir
 
-    if jax.config.jax_compilation_cache_dir:
-        return
-    jax.config.update("jax_compilation_cache_dir", str(default_cache_dir() / "xla"))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", COMPILE_CACHE_MIN_SECONDS)
+    if not jax.config.jax_compilation_cache_dir:
+        jax.config.update("jax_compilation_cache_dir", str(default_cache_dir() / "xla"))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", COMPILE_CACHE_MIN_SECONDS)
+    check_compile_cache(jax.config.jax_compilation_cache_dir)
+
+
+def _check_out(out: Path) -> Path:
+    """The output folder, created and writable, before any work starts."""
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {str(out)!r} is an existing file, not a folder",
+                        "name a new or existing folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UserError(f"--out {str(out)!r} cannot be created: {e.strerror or e}",
+                        "name a folder you can write to") from None
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise UserError(f"--out {str(out)!r} is not writable", "name a folder you can write to")
+    return out
 
 
 def _load(args):
     from .tasks import default_task, load_task
 
     task = load_task(args.task) if args.task else default_task()
-    overrides = {k: v for k, v in (("n_grasps", args.grasps), ("n_poses", args.poses), ("model", args.model),
-                                   ("seed", args.seed)) if v is not None}
+    overrides = {k: v for k, v in (("n_grasps", args.grasps), ("n_poses", args.poses),
+                                   ("model", args.model), ("seed", args.seed)) if v is not None}
+    for flag, key in (("--grasps", "n_grasps"), ("--poses", "n_poses")):
+        if key in overrides and overrides[key] < 1:
+            raise UserError(f"{flag} must be >= 1, got {overrides[key]}", f"e.g. {flag} 20")
+    if args.seed is not None and args.seed < 0:
+        raise UserError(f"--seed must be >= 0, got {args.seed}", "e.g. --seed 0")
     return task.replace(**overrides) if overrides else task
+
+
+class Stages:
+    """Progress of the stages of a plan on stderr.
+
+    On a terminal a live line names the running stage and its elapsed time (stages with their own
+    progress bars, ``bars``, are left to those); otherwise one line per finished stage.
+    Call :meth:`done` when a stage ends; ``next_of`` names the stage that usually follows.
+    """
+
+    next_of = {None: "sampling", "sampling": "ik", "ik": "configurations",
+               "configurations": "stability", "stability": "dp", "dp": "transitions",
+               "transitions": "joint_limits", "joint_limits": "baseline_check",
+               "baseline_check": "writing", "writing": "figure"}
+    bars = ("ik", "stability")
+
+    def __init__(self, enabled: bool, stream=None):
+        self.stream = stream or sys.stderr
+        self.enabled = enabled
+        self.live = enabled and self.stream.isatty()
+        self.current, self.start = self.next_of[None], time.perf_counter()
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._thread = None
+        if self.live:
+            self._thread = threading.Thread(target=self._tick, daemon=True)
+            self._thread.start()
+
+    def _tick(self):
+        while not self._stop.wait(0.25):
+            with self._lock:
+                elapsed = time.perf_counter() - self.start
+                if elapsed > 1.0 and self.current not in self.bars:
+                    self.stream.write(f"\r\033[K  {self.current} ... {elapsed:.1f} s")
+                    self.stream.flush()
+
+    def done(self, name, seconds=None):
+        with self._lock:
+            seconds = time.perf_counter() - self.start if seconds is None else seconds
+            if self.live:
+                self.stream.write("\r\033[K")
+            elif self.enabled:
+                self.stream.write(f"jaxforce: {name} done in {seconds:.1f} s\n")
+            self.stream.flush()
+            self.current, self.start = self.next_of.get(name, "working"), time.perf_counter()
+
+    def begin(self, name):
+        with self._lock:
+            self.current, self.start = name, time.perf_counter()
+
+    def close(self):
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+            self.stream.write("\r\033[K")
+            self.stream.flush()
 
 
 def format_plan(task, summary: dict) -> str:
@@ -72,8 +184,8 @@ def format_plan(task, summary: dict) -> str:
     for i, c in enumerate(summary["configurations"]):
         key = (c["pose"], c["left"], c["right"])
         mark = "" if previous is None or key == previous else "  <- regrasp"
-        lines.append(f"{i:>3} {task.operations.kinds[i]:<9} {c['pose']:>4} {c['left']:>5} {c['right']:>5} "
-                     f"{c['margin']:>7.3f}{mark}")
+        lines.append(f"{i:>3} {task.operations.kinds[i]:<9} {c['pose']:>4} {c['left']:>5} "
+                     f"{c['right']:>5} {c['margin']:>7.3f}{mark}")
         previous = key
     lines.append("")
     base = summary.get("baselines", {})
@@ -81,7 +193,8 @@ def format_plan(task, summary: dict) -> str:
     executable = summary.get("baselines_executable", {})
     if base:
         moves += ", " + ", ".join(
-            f"{k} {v}" + ("" if executable.get(k, True) else " (not executable: a regrasp in the air fails)")
+            f"{k} {v}" + ("" if executable.get(k, True)
+                          else " (not executable: a regrasp in the air fails)")
             for k, v in base.items())
     lines.append(moves)
     for t in summary["transitions"]:
@@ -97,37 +210,87 @@ def _plan(args) -> int:
     from . import planner
 
     start = time.perf_counter()
+    out = _check_out(Path(args.out))
     if not args.no_compile_cache:
         _enable_compile_cache()
     task = _load(args)
-    plan = planner.plan_task(task, progress=not args.quiet)
-    summary = plan.to_dict()
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "plan.json").write_text(json.dumps(summary, indent=2))
-    if not args.no_figure:
-        from . import plots
+    stages = Stages(not args.quiet)
+    try:
+        plan = planner.plan_task(task, progress=stages.live, on_stage=stages.done)
+        summary = plan.to_dict()
+        stages.begin("writing")
+        (out / "plan.json").write_text(json.dumps(summary, indent=2))
+        stages.done("writing")
+        if not args.no_figure:
+            from . import plots
 
-        baselines = {k: plan.sequences[k].configs for k in ("greedy", "naive")} if plan.sequences else None
-        plots.save_plan_figure(task, plan, out / "plan.png", plan.stable, margin=plan.margin, sequences=baselines)
+            baselines = ({k: plan.sequences[k].configs for k in ("greedy", "naive")}
+                         if plan.sequences else None)
+            plots.save_plan_figure(task, plan, out / "plan.png", plan.stable, margin=plan.margin,
+                                   sequences=baselines)
+            stages.done("figure")
+    finally:
+        stages.close()
     print(format_plan(task, summary))
     print(f"total {time.perf_counter() - start:.1f} s; wrote {out / 'plan.json'}"
           + ("" if args.no_figure else f" and {out / 'plan.png'}"))
     return 0
 
 
-def main(argv=None) -> int:
-    args = _parser().parse_args(argv)
-    try:
-        if args.command == "plan":
-            return _plan(args)
-    except ValueError as e:  # bad input of any kind: a clear message, no traceback
-        from .planner import InfeasibleTaskError
+def _cache(args) -> int:
+    from .cache import cache_info, clear_cache
 
-        kind = "infeasible task" if isinstance(e, InfeasibleTaskError) else "error"
-        print(f"jaxforce: {kind}: {e}", file=sys.stderr)
-        return 2
-    return 1
+    info = clear_cache() if args.action == "clear" else cache_info()
+    verb = "removed" if args.action == "clear" else "holds"
+    print(f"{info.folder}: {verb} {info.ik_entries} IK entries ({info.ik_bytes / 1e6:.1f} MB) and "
+          f"{info.xla_entries} XLA programs ({info.xla_bytes / 1e6:.1f} MB)")
+    return 0
+
+
+COMMANDS = {"plan": _plan, "cache": _cache}
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None, show=None):
+    if category.__module__.startswith("jaxforce"):  # ours: one line, no source location
+        print(f"jaxforce: warning: {message}", file=sys.stderr)
+    else:
+        show(message, category, filename, lineno, file, line)
+
+
+def _report(e: BaseException, debug: bool) -> int:
+    if debug:
+        traceback.print_exception(e)
+    if isinstance(e, KeyboardInterrupt):
+        print("jaxforce: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    from .planner import InfeasibleTaskError
+
+    if isinstance(e, InfeasibleTaskError):
+        kind, hint = "infeasible task", INFEASIBLE_HINT
+    elif isinstance(e, (ValueError, OSError)):
+        kind, hint = "error", getattr(e, "hint", TASK_HINT)
+        if isinstance(e, OSError) and not isinstance(e, UserError):
+            hint = "check the file or folder named above"
+    else:
+        print(f"jaxforce: internal error: {type(e).__name__}: {e}", file=sys.stderr)
+        print("  hint: rerun with --debug and report the traceback", file=sys.stderr)
+        return 1
+    message = " ".join(str(e).split("\n"))
+    print(f"jaxforce: {kind}: {message}", file=sys.stderr)
+    print(f"  hint: {hint}", file=sys.stderr)
+    return EXIT_USER_ERROR
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)  # argparse itself exits 2 with a usage line
+    previous = warnings.showwarning
+    warnings.showwarning = functools.partial(_show_warning, show=previous)
+    try:
+        return COMMANDS[args.command](args)
+    except (Exception, KeyboardInterrupt) as e:
+        return _report(e, args.debug)
+    finally:
+        warnings.showwarning = previous
 
 
 if __name__ == "__main__":

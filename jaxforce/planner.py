@@ -375,7 +375,10 @@ def min_regrasp_sequence(stable, margin=None, initial=None, *, poses: bool = Fal
     states = np.asarray(states).astype(np.int64)
     configs = _states_to_configs(states, poses, n_arms)
     moves, pose_changes = divmod(key, W)
-    result = RegraspSequence(configs, int(moves), None if margin4 is None else float(best), int(pose_changes))
+    # the DP compares margins in JAX's float32; the sequence's margin is read at input precision
+    best = (None if margin4 is None
+            else min(float(margin4[i][tuple(s)]) for i, s in enumerate(states)))
+    result = RegraspSequence(configs, int(moves), best, int(pose_changes))
     # Exact by construction; the cross-check guards the backtrack against silent indexing bugs.
     check_moves, check_poses = count_moves(configs, initial, poses=poses)
     if (check_moves, check_poses) != (result.cost, result.pose_changes):
@@ -491,10 +494,11 @@ def feasibility_tensor(margin, pose_index, left, right, *, n_poses: int, n_left:
       stable: optional ``(n_ops, n_configs)`` bool; default ``margin >= 1``.
 
     Returns:
-      ``(stable, margin)``: bool and float32 ``(n_ops, n_poses, n_left, n_right)``. Memory is
-      ``5 n_ops n_poses n_left n_right`` bytes (20 ops x 1000 x 1000 grasps: 100 MB per pose).
+      ``(stable, margin)``: bool and float64 ``(n_ops, n_poses, n_left, n_right)`` (margins keep
+      the LPs' precision). Memory is ``9 n_ops n_poses n_left n_right`` bytes (20 ops x 1000 x
+      1000 grasps: 180 MB per pose).
     """
-    margin = np.asarray(margin, dtype=np.float32)
+    margin = np.asarray(margin, dtype=np.float64)
     if margin.ndim != 2:
         raise ValueError(f"margin must be (n_ops, n_configs), got shape {margin.shape}")
     if not np.all(np.isfinite(margin)):
@@ -518,7 +522,7 @@ def feasibility_tensor(margin, pose_index, left, right, *, n_poses: int, n_left:
     if np.unique(flat).size != flat.size:
         raise ValueError("the configuration list contains duplicate (pose, left, right) entries")
     dense_s = np.zeros((n_ops, n_poses * n_left * n_right), dtype=bool)
-    dense_m = np.zeros((n_ops, n_poses * n_left * n_right), dtype=np.float32)
+    dense_m = np.zeros((n_ops, n_poses * n_left * n_right), dtype=np.float64)
     dense_s[:, flat] = stable
     dense_m[:, flat] = margin
     shape = (n_ops, n_poses, n_left, n_right)
@@ -693,7 +697,8 @@ def _verify_joint_limits(task, obj, grasps, reach, configs, verified, stable, ma
     return any(not stable[i, p, a, b] for i, (p, a, b) in enumerate(configs))
 
 
-def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=None) -> Plan:
+def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=None,
+              on_stage=None) -> Plan:
     """Plan a task end to end: grasp sampling -> IK -> dual-arm configurations -> stability ->
     DP (+ baselines) -> regrasps in the air.
 
@@ -702,6 +707,7 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
       progress: show progress bars.
       max_replans: bound on DP re-runs when a regrasp in the air is impossible.
       cache_dir: IK cache folder (default ``kinematics.default_cache_dir()``).
+      on_stage: ``f(name, seconds)`` called as each stage (a key of ``Plan.timings``) ends.
 
     Raises:
       InfeasibleTaskError: an operation has no stable configuration, or no executable plan.
@@ -718,6 +724,8 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
         nonlocal clock
         now = time.perf_counter()
         timings[name] = timings.get(name, 0.0) + now - clock
+        if on_stage is not None:
+            on_stage(name, now - clock)
         clock = now
 
     ops, obj = task.operations, task.object
