@@ -1,14 +1,21 @@
-"""Rigid objects: a watertight mesh, its mass and centre of mass, and gravity at a pose."""
+"""Rigid objects: a watertight mesh, its mass and centre of mass, and gravity at a pose.
+
+Meshes from files or from the caller are repaired where that is safe (:func:`repair_mesh`: seam
+duplicates merged, winding and normals made consistent, triangle and quad holes filled), with a
+:class:`MeshRepairWarning` saying what was done; a mesh that stays open is rejected with a hint.
+"""
 
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from pathlib import Path
 
 import numpy as np
 import trimesh
 
-__all__ = ["GRAVITY", "Object", "gravity_wrench", "rotation_matrix", "make_pose"]
+__all__ = ["GRAVITY", "MeshRepairWarning", "Object", "gravity_wrench", "make_pose", "repair_mesh",
+           "rotation_matrix"]
 
 GRAVITY = np.array([0.0, 0.0, -9.81])  # world frame, m/s^2
 
@@ -34,26 +41,33 @@ class Object:
 
     def __post_init__(self):
         _check_mesh(self.mesh, self.name)
-        if not np.isfinite(self.mass) or self.mass <= 0:
-            raise ValueError(f"object {self.name!r}: mass must be finite and > 0, got {self.mass!r}")
+        _positive(self.mass, f"object {self.name!r}: mass", "kg")
         com = np.asarray(self.com, dtype=float)
         if com.shape != (3,) or not np.all(np.isfinite(com)):
-            raise ValueError(f"object {self.name!r}: com must be a finite (3,) vector, got {self.com!r}")
+            raise ValueError(f"object {self.name!r}: com must be a finite (3,) vector in m, "
+                             f"got {self.com!r}")
         object.__setattr__(self, "com", com)
 
     @staticmethod
     def from_mesh(mesh, *, mass=None, density=None, com=None, name="object") -> "Object":
         """An object from a ``trimesh.Trimesh``; give ``mass`` or ``density`` (kg/m^3), not both.
 
-        The centre of mass defaults to that of a uniform solid.
+        The centre of mass defaults to that of a uniform solid. A mesh that is not watertight or
+        not consistently wound is repaired on a copy (:func:`repair_mesh`, with a
+        :class:`MeshRepairWarning`).
         """
+        if isinstance(mesh, trimesh.Trimesh) and len(mesh.faces) and not _is_sound(mesh):
+            mesh, actions = repair_mesh(mesh)
+            if actions and _is_sound(mesh):  # an unrepaired mesh is rejected below instead
+                warnings.warn(f"mesh of {name!r} repaired: {'; '.join(actions)}",
+                              MeshRepairWarning, stacklevel=2)
         _check_mesh(mesh, name)
         if (mass is None) == (density is None):
             raise ValueError(f"object {name!r}: give exactly one of mass or density")
         if density is not None:
-            if not np.isfinite(density) or density <= 0:
-                raise ValueError(f"object {name!r}: density must be finite and > 0, got {density!r}")
+            _positive(density, f"object {name!r}: density", "kg/m^3")
             mass = float(density) * float(mesh.volume)
+        _positive(mass, f"object {name!r}: mass", "kg")
         com = mesh.center_mass if com is None else com
         return Object(mesh=mesh, mass=float(mass), com=np.asarray(com, dtype=float), name=name)
 
@@ -63,7 +77,14 @@ class Object:
         path = Path(path)
         if not path.is_file():
             raise ValueError(f"mesh file {str(path)!r} does not exist")
-        mesh = trimesh.load(path, force="mesh")
+        try:
+            mesh = trimesh.load(path, force="mesh", process=True)
+        except Exception as e:  # noqa: BLE001 - trimesh raises many kinds for a bad file
+            raise ValueError(f"mesh file {str(path)!r} cannot be read: {type(e).__name__}: {e}"
+                             ) from None
+        if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+            raise ValueError(f"mesh file {str(path)!r} holds no triangles")
+        _positive(scale, f"mesh file {str(path)!r}: scale", "")
         if scale != 1.0:
             mesh.apply_scale(scale)
         return Object.from_mesh(mesh, mass=mass, density=density, com=com, name=name or path.stem)
@@ -71,16 +92,22 @@ class Object:
     @staticmethod
     def box(extents, *, mass=None, density=None, name="box") -> "Object":
         """A box centred on the origin with side lengths ``extents (3,)`` [m]."""
-        extents = np.asarray(extents, dtype=float)
+        try:
+            extents = np.asarray(extents, dtype=float)
+        except (TypeError, ValueError):
+            extents = np.zeros(0)
         if extents.shape != (3,) or not np.all(np.isfinite(extents)) or np.any(extents <= 0):
-            raise ValueError(f"box {name!r}: extents must be three positive lengths, got {extents!r}")
-        return Object.from_mesh(trimesh.creation.box(extents), mass=mass, density=density, name=name)
+            raise ValueError(f"box {name!r}: extents must be three positive lengths in m, "
+                             f"got {extents!r}")
+        mesh = trimesh.creation.box(extents)
+        return Object.from_mesh(mesh, mass=mass, density=density, name=name)
 
     @staticmethod
-    def cylinder(radius, height, *, mass=None, density=None, sections=48, name="cylinder") -> "Object":
-        """A cylinder centred on the origin, axis along z."""
-        if not (np.isfinite(radius) and np.isfinite(height)) or radius <= 0 or height <= 0:
-            raise ValueError(f"cylinder {name!r}: radius and height must be > 0, got {radius!r}, {height!r}")
+    def cylinder(radius, height, *, mass=None, density=None, sections=48,
+                 name="cylinder") -> "Object":
+        """A cylinder centred on the origin, axis along z; ``radius``, ``height`` in m."""
+        _positive(radius, f"cylinder {name!r}: radius", "m")
+        _positive(height, f"cylinder {name!r}: height", "m")
         mesh = trimesh.creation.cylinder(radius=radius, height=height, sections=sections)
         return Object.from_mesh(mesh, mass=mass, density=density, name=name)
 
@@ -88,6 +115,60 @@ class Object:
     def board(extents=(0.40, 0.30, 0.02), *, density=WOOD_DENSITY, name="board") -> "Object":
         """The default task's wooden board: 40 x 30 x 2 cm of wood (about 1.4 kg)."""
         return Object.box(extents, density=density, name=name)
+
+
+def _positive(value, what, unit):
+    ok = isinstance(value, (int, float, np.number)) and not isinstance(value, bool)
+    if not (ok and np.isfinite(value) and value > 0):
+        raise ValueError(f"{what} must be a finite number > 0{' ' + unit if unit else ''}, "
+                         f"got {value!r}")
+
+
+class MeshRepairWarning(UserWarning):
+    """A mesh was repaired on loading; the message says what was done."""
+
+
+_HINT = ("use its convex hull (trimesh: mesh.convex_hull) or repair it in a mesh tool "
+         "(MeshLab, Blender's 3D-Print toolbox, PyMeshFix)")
+
+
+def _is_sound(mesh) -> bool:
+    return mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0
+
+
+def repair_mesh(mesh: trimesh.Trimesh):
+    """Repair a copy of ``mesh`` where that is safe; return ``(mesh, actions)``.
+
+    In order: duplicate vertices merged (also those split only by texture coordinates or
+    normals, as at a textured model's seams), degenerate and duplicate faces dropped, triangle
+    and quad holes filled, face winding made consistent, inverted normals flipped outward.
+    ``actions`` lists what changed, in words (empty: nothing did). The result may still be open
+    (a larger hole): :class:`Object` then rejects it with a hint.
+    """
+    mesh = mesh.copy()
+    actions = []
+    n_vertices, n_faces = len(mesh.vertices), len(mesh.faces)
+    mesh.remove_unreferenced_vertices()
+    n_vertices = len(mesh.vertices)
+    mesh.merge_vertices(merge_tex=True, merge_norm=True)
+    if len(mesh.vertices) < n_vertices:
+        actions.append(f"merged {n_vertices - len(mesh.vertices)} duplicate vertices")
+    mesh.update_faces(mesh.nondegenerate_faces() & mesh.unique_faces())
+    mesh.remove_unreferenced_vertices()
+    if len(mesh.faces) < n_faces:
+        actions.append(f"dropped {n_faces - len(mesh.faces)} degenerate or duplicate faces")
+    if not mesh.is_watertight:
+        before = len(mesh.faces)
+        trimesh.repair.fill_holes(mesh)
+        if len(mesh.faces) > before:
+            actions.append(f"filled small holes with {len(mesh.faces) - before} faces")
+    if not mesh.is_winding_consistent:
+        trimesh.repair.fix_winding(mesh)
+        actions.append("made the face winding consistent")
+    if mesh.is_watertight and mesh.volume < 0:
+        trimesh.repair.fix_inversion(mesh)
+        actions.append("turned inverted normals outward")
+    return mesh, actions
 
 
 def _check_mesh(mesh, name):
@@ -98,9 +179,14 @@ def _check_mesh(mesh, name):
     if not np.all(np.isfinite(mesh.vertices)):
         raise ValueError(f"object {name!r}: mesh vertices contain NaN or inf")
     if not mesh.is_watertight:
-        raise ValueError(f"object {name!r}: mesh is not watertight (it has holes or open edges)")
+        n_open = len(trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1))
+        raise ValueError(f"object {name!r}: mesh is not watertight ({n_open} open edges, holes "
+                         f"larger than a quad are not filled automatically); {_HINT}")
+    if not mesh.is_winding_consistent:
+        raise ValueError(f"object {name!r}: mesh faces are not consistently wound; {_HINT}")
     if not mesh.volume > 1e-12:
-        raise ValueError(f"object {name!r}: mesh encloses zero or negative volume ({mesh.volume:.3g} m^3)")
+        raise ValueError(f"object {name!r}: mesh encloses zero or negative volume "
+                         f"({mesh.volume:.3g} m^3); {_HINT}")
 
 
 def rotation_matrix(axis, angle):
