@@ -161,6 +161,8 @@ def sample_grasps(
     approach_weight: float = 0.03,
     pool_factor: int = 4,
     max_rounds: int = 8,
+    max_fruitless_checks: int = 4000,
+    max_fruitless_rounds: int = 3,
 ) -> Grasps:
     """Collision-free antipodal grasps spread evenly over an object's surface.
 
@@ -169,10 +171,11 @@ def sample_grasps(
     contact. A pair is kept when it fits the opening and both inward normals lie inside the
     friction cone (``atan(mu)``) of the line between them. Each pair gets ``n_approach`` approach
     directions around its closing axis (evenly spaced, random phase); a grasp survives when no
-    gripper box penetrates the object. Candidates are checked in random order until
-    ``pool_factor * n_grasps`` survive, and farthest-point sampling on ``[centre, approach_weight
-    * approach]`` picks ``n_grasps`` of them, so a board gets grasps all along its edges.
-    Deterministic for a ``seed``.
+    gripper box penetrates the object. Candidates (pair and approach) are checked in random
+    order, a batch at a time, until ``pool_factor * n_grasps`` survive, and farthest-point
+    sampling on ``[centre, approach_weight * approach]`` picks ``n_grasps`` of them, so a board
+    gets grasps all along its edges. The collision test dominates the cost, so candidates beyond
+    a full pool are never tested. Deterministic for a ``seed``.
 
     Args:
       obj: an ``objects.Object``.
@@ -186,6 +189,11 @@ def sample_grasps(
       approach_weight: metres per unit of approach-direction difference in the spread metric.
       pool_factor: collision-free candidates gathered per grasp wanted before the spread step.
       max_rounds: rounds of ``n_rays`` rays at most, while the pool is not full.
+      max_fruitless_checks: give up (no collision-free grasp) once this many candidates were
+        tested without one surviving: on a hollow shell every ray gives a pair across its wall,
+        and testing all of them took minutes to find none.
+      max_fruitless_rounds: give up as well after this many rounds that found antipodal pairs
+        but no collision-free approach (a grasp hidden between large parts).
 
     Returns:
       :class:`Grasps` with ``min(n_grasps, found)`` grasps.
@@ -208,24 +216,18 @@ def sample_grasps(
     target = pool_factor * n_grasps
     checker = _ObjectCollision(mesh)
     pools = {"poses": [], "p0": [], "p1": [], "n0": [], "n1": [], "width": []}
-    n_pool, n_pairs = 0, 0
+    n_pool, n_pairs, n_checked, fruitless_rounds = 0, 0, 0, 0
     # rounds of rays until the pool is full: a thin board keeps only grasps near its edges
     for _ in range(max_rounds):
         found = _antipodal_candidates(mesh, gripper, n_rays, n_approach, cone_fraction, rng)
         if found["poses"] is None:
             continue
         n_pairs += len(found["width"])
-        poses, width = found["poses"], found["width"]
-        n_cand, n_app = poses.shape[:2]
-        flat_poses = poses.reshape(-1, 4, 4)
-        flat_width = np.repeat(width, n_app)
-        free = ~checker.in_collision(gripper, flat_poses, flat_width)
-        pair = np.repeat(np.arange(n_cand), n_app)[free]
-        pools["poses"].append(flat_poses[free])
-        for name in ("p0", "p1", "n0", "n1", "width"):
-            pools[name].append(found[name][pair])
-        n_pool += int(free.sum())
-        if n_pool >= target:
+        n_pool, n_checked = _collect_free(checker, gripper, found, pools, target, n_pool,
+                                          n_checked, max_fruitless_checks, rng)
+        fruitless_rounds += n_pool == 0
+        if n_pool >= target or (n_pool == 0 and (n_checked >= max_fruitless_checks
+                                                 or fruitless_rounds >= max_fruitless_rounds)):
             break
     if n_pairs == 0:
         thin = _thickness(mesh, rng)
@@ -238,8 +240,8 @@ def sample_grasps(
     if n_pool == 0:
         raise ValueError(
             f"no collision-free grasp on object {obj.name!r}: {n_pairs} antipodal pairs were found but "
-            f"every approach of the gripper (finger length {gripper.finger_length} m, palm "
-            f"{gripper.palm_size}) penetrates the object"
+            f"all {n_checked} approaches of the gripper tested (finger length "
+            f"{gripper.finger_length} m, palm {gripper.palm_size}) penetrate the object"
         )
     pool = {name: np.concatenate(parts)[:target] for name, parts in pools.items()}
 
@@ -252,6 +254,31 @@ def sample_grasps(
         normals=np.stack([pool["n0"][chosen], pool["n1"][chosen]], axis=1),
         widths=pool["width"][chosen],
     )
+
+
+def _collect_free(checker, gripper, found, pools, target, n_pool, n_checked, max_fruitless, rng):
+    """Test one round's candidates in random order, a batch at a time, and add the collision-free
+    ones to ``pools`` until ``target`` are pooled (or, with none yet, ``max_fruitless`` were
+    tested). Returns the new ``(n_pool, n_checked)``."""
+    poses, width = found["poses"], found["width"]
+    n_cand, n_app = poses.shape[:2]
+    flat_poses = poses.reshape(-1, 4, 4)
+    order = rng.permutation(len(flat_poses))
+    start = 0
+    while start < len(order) and n_pool < target:
+        if n_pool == 0 and n_checked >= max_fruitless:
+            break
+        # twice the missing count (at least 256): few batches where most survive, small ones
+        # where few do
+        batch = order[start:start + max(256, 2 * (target - n_pool))]
+        start += len(batch)
+        free = batch[~checker.in_collision(gripper, flat_poses[batch], width[batch // n_app])]
+        n_checked += len(batch)
+        pools["poses"].append(flat_poses[free])
+        for name in ("p0", "p1", "n0", "n1", "width"):
+            pools[name].append(found[name][free // n_app])
+        n_pool += len(free)
+    return n_pool, n_checked
 
 
 def _antipodal_candidates(mesh, gripper, n_rays, n_approach, cone_fraction, rng):
