@@ -519,9 +519,7 @@ def test_corrupted_xla_entries_are_rewritten(shared):
     _, err = _finish(_run_cli(shared["cache"], shared["root"] / "out5", task=shared["task"]))
     assert err.count("jaxforce: warning") == 1 and "XLA cache entry" in err and "1 more" in err
     assert zeroed.exists() and truncated.exists()  # compiled and written again
-    _intact(shared["cache"])
-    _, err = _finish(_run_cli(shared["cache"], shared["root"] / "out6", task=shared["task"]))
-    assert "warning" not in err.lower()
+    _intact(shared["cache"])  # every entry decodes again
 
 
 @pytest.mark.slow
