@@ -12,6 +12,7 @@ grasp" within 20 s.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -68,20 +69,23 @@ def main(argv=None):
     rows, records = [], []
     for make, n, target in cases:
         obj = make()
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         try:
             found, outcome = len(G.sample_grasps(obj, G.Gripper(), n, seed=args.seed)), "grasps"
         except ValueError as e:
             found, outcome = 0, str(e).split(":")[0]
-        seconds = time.perf_counter() - start
-        rows.append([obj.name, len(obj.mesh.vertices), n, found, outcome, seconds, target,
+        seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
+        rows.append([obj.name, len(obj.mesh.vertices), n, found, outcome, seconds, cpu, target,
                      seconds / target])
         records.append(dict(zip(("mesh", "vertices", "wanted", "found", "outcome", "seconds",
-                                 "target_s", "ratio_to_target"), rows[-1])))
-    print(f"device: {device_string()}")
-    print(format_table(["mesh", "vertices", "wanted", "found", "outcome", "s", "target s",
-                        "s / target"], rows))
-    write_json(out.json, {"device": device_string(), "seed": args.seed, "cases": records})
+                                 "cpu_seconds", "target_s", "ratio_to_target"), rows[-1])))
+    load = os.getloadavg()[0]
+    print(f"device: {device_string()}; load average {load:.1f} (wall times inflate on a shared "
+          "machine; CPU seconds less so)")
+    print(format_table(["mesh", "vertices", "wanted", "found", "outcome", "wall s", "CPU s",
+                        "target s", "wall / target"], rows))
+    write_json(out.json, {"device": device_string(), "seed": args.seed, "load_average": load,
+                          "cases": records})
     print(f"json: {out.json}")
 
 

@@ -256,6 +256,12 @@ def sample_grasps(
     )
 
 
+# Candidates per call of the jitted convex test, which pads batches to powers of two: varying
+# batches compiled more shapes than they saved (a first 100-grasp board sampling took 8 s with
+# batches of 256, 2.2 s with whole rounds).
+_CHECK_BATCH = 4096
+
+
 def _collect_free(checker, gripper, found, pools, target, n_pool, n_checked, max_fruitless, rng):
     """Test one round's candidates in random order, a batch at a time, and add the collision-free
     ones to ``pools`` until ``target`` are pooled (or, with none yet, ``max_fruitless`` were
@@ -264,15 +270,19 @@ def _collect_free(checker, gripper, found, pools, target, n_pool, n_checked, max
     n_cand, n_app = poses.shape[:2]
     flat_poses = poses.reshape(-1, 4, 4)
     order = rng.permutation(len(flat_poses))
+    jitted = checker._polytope is not None  # the convex test: jitted, one batch shape
     start = 0
     while start < len(order) and n_pool < target:
         if n_pool == 0 and n_checked >= max_fruitless:
             break
-        # twice the missing count (at least 256): few batches where most survive, small ones
-        # where few do
-        batch = order[start:start + max(256, 2 * (target - n_pool))]
+        if jitted:
+            batch = order[start:start + _CHECK_BATCH]
+            tested = np.resize(batch, _CHECK_BATCH)  # one shape for every call
+        else:  # box by box: twice the missing count, so that little is tested beyond a full pool
+            batch = tested = order[start:start + max(256, 2 * (target - n_pool))]
         start += len(batch)
-        free = batch[~checker.in_collision(gripper, flat_poses[batch], width[batch // n_app])]
+        hit = checker.in_collision(gripper, flat_poses[tested], width[tested // n_app])
+        free = batch[~hit[:len(batch)]]
         n_checked += len(batch)
         pools["poses"].append(flat_poses[free])
         for name in ("p0", "p1", "n0", "n1", "width"):
