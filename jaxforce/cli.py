@@ -90,17 +90,20 @@ def _enable_compile_cache():
 
 
 def _check_out(out: Path) -> Path:
-    """The output folder, created and writable, before any work starts."""
+    """The output folder, checked before any work starts: a folder, or one that can be made (it
+    is made when the plan is written)."""
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {str(out)!r} is an existing file, not a folder",
                         "name a new or existing folder")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise UserError(f"--out {str(out)!r} cannot be created: {e.strerror or e}",
-                        "name a folder you can write to") from None
-    if not os.access(out, os.W_OK | os.X_OK):
-        raise UserError(f"--out {str(out)!r} is not writable", "name a folder you can write to")
+    existing = out.absolute()
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        raise UserError(f"--out {str(out)!r} lies inside {str(existing)!r}, which is a file",
+                        "name a new or existing folder")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise UserError(f"--out {str(out)!r}: {str(existing)!r} is not writable",
+                        "name a folder you can write to")
     return out
 
 
@@ -219,6 +222,7 @@ def _plan(args) -> int:
         plan = planner.plan_task(task, progress=stages.live, on_stage=stages.done)
         summary = plan.to_dict()
         stages.begin("writing")
+        out.mkdir(parents=True, exist_ok=True)
         (out / "plan.json").write_text(json.dumps(summary, indent=2))
         stages.done("writing")
         if not args.no_figure:

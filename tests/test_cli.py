@@ -1,4 +1,4 @@
-"""``jaxforce plan``: the default task end to end at a small size, and bad input as a clear error."""
+"""``jaxforce plan``: the default task end to end at a small size, bad input as a clear error."""
 
 import json
 import os
@@ -45,13 +45,15 @@ def test_plan_default_task_end_to_end(tmp_path, cache, capsys):
 
 def test_bad_task_file_is_a_clear_error(tmp_path, cache, capsys):
     task = tmp_path / "bad.toml"
-    task.write_text('name = "bad"\n[object]\nshape = "box"\nextents = [0.4, 0.3, 0.02]\ndensity = 600.0\n'
-                    '[gripper]\nmu = 0.0\n[[operations]]\ntype = "puncture"\npoints = [[0, 0, 0.01]]\n')
+    task.write_text('name = "bad"\n[object]\nshape = "box"\nextents = [0.4, 0.3, 0.02]\n'
+                    'density = 600.0\n[gripper]\nmu = 0.0\n[[operations]]\ntype = "puncture"\n'
+                    'points = [[0, 0, 0.01]]\n')
     rc = cli.main(["plan", str(task), "--out", str(tmp_path / "out"), "--quiet"])
     err = capsys.readouterr().err
     assert rc == 2
-    assert err.startswith("jaxforce: error:") and "mu" in err
-    assert not (tmp_path / "out" / "plan.json").exists()
+    assert err.startswith("jaxforce: error:") and "[gripper] mu" in err
+    assert err.splitlines()[1].startswith("  hint: ") and "Traceback" not in err
+    assert not (tmp_path / "out").exists()  # checked, not made, before the task is read
 
 
 def test_the_compile_cache_keeps_quick_programs(tmp_path):
@@ -61,5 +63,6 @@ def test_the_compile_cache_keeps_quick_programs(tmp_path):
     code = ("import jax, jax.numpy as jnp; from jaxforce import cli; cli._enable_compile_cache(); "
             "jax.jit(lambda x: 2 * x + 1)(jnp.arange(3.0)).block_until_ready()")
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
-    subprocess.run([sys.executable, "-c", code], env={**env, "JAXFORCE_CACHE": str(tmp_path)}, check=True)
+    subprocess.run([sys.executable, "-c", code], env={**env, "JAXFORCE_CACHE": str(tmp_path)},
+                   check=True)
     assert len(list((tmp_path / "xla").iterdir())) >= 1
