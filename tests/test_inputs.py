@@ -63,7 +63,7 @@ def _with(path, value=None, *, delete=False):
 
 OP = ("operations", 0)
 CUT = {"type": "circular_cut", "center": [0.0, 0.0, 0.01], "radius": 0.05, "n_forces": 4}
-URDF = str(K.DEFAULT_URDF)
+URDF = "robot.urdf"  # the links are checked before the file
 
 # (case, task document, words the message must contain)
 BAD_TASKS = [
@@ -206,8 +206,8 @@ BAD_CALLS = [
     ("gripper with negative friction", lambda: G.Gripper(mu=-1.0), ValueError, ["mu"]),
     ("zero grasps sampled", lambda: G.sample_grasps(_board(), G.Gripper(), 0), ValueError,
      ["n_grasps"]),
-    ("object poses of the wrong shape", lambda: K.reachability(
-        K.default_robot(lazy=True), np.eye(3), np.eye(4)[None]), ValueError, ["object_poses"]),
+    ("object poses of the wrong shape", lambda: K.reachability(None, np.eye(3), np.eye(4)[None]),
+     ValueError, ["object_poses"]),
     ("stable of floats", lambda: P.min_regrasp_sequence(np.full((2, 3), 0.5)), ValueError,
      ["stable"]),
     ("margin of another shape", lambda: P.min_regrasp_sequence(
