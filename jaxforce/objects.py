@@ -56,7 +56,9 @@ class Object:
         not consistently wound is repaired on a copy (:func:`repair_mesh`, with a
         :class:`MeshRepairWarning`).
         """
-        if isinstance(mesh, trimesh.Trimesh) and len(mesh.faces) and not _is_sound(mesh):
+        repairable = (isinstance(mesh, trimesh.Trimesh) and len(mesh.faces)
+                      and np.all(np.isfinite(mesh.vertices)))  # NaN is rejected, not "repaired"
+        if repairable and not _is_sound(mesh):
             mesh, actions = repair_mesh(mesh)
             if actions and _is_sound(mesh):  # an unrepaired mesh is rejected below instead
                 warnings.warn(f"mesh of {name!r} repaired: {'; '.join(actions)}",
@@ -120,7 +122,7 @@ class Object:
 def _positive(value, what, unit):
     ok = isinstance(value, (int, float, np.number)) and not isinstance(value, bool)
     if not (ok and np.isfinite(value) and value > 0):
-        raise ValueError(f"{what} must be a finite number > 0{' ' + unit if unit else ''}, "
+        raise ValueError(f"{what} must be finite and > 0{' ' + unit if unit else ''}, "
                          f"got {value!r}")
 
 

@@ -87,7 +87,8 @@ def test_objects_mass_com_and_errors():
     with pytest.raises(ValueError, match="extents"):
         Object.box([0.1, 0.0, 0.1], mass=1.0)
     open_mesh = trimesh.creation.box([0.1, 0.1, 0.1])
-    open_mesh.faces = open_mesh.faces[:-2]
+    sides = (open_mesh.face_normals[:, 0] > 0.5) | (open_mesh.face_normals[:, 1] > 0.5)
+    open_mesh.faces = open_mesh.faces[~sides]  # two sides: a hole larger than repair fills
     with pytest.raises(ValueError, match="not watertight"):
         Object.from_mesh(open_mesh, mass=1.0)
     flat = trimesh.Trimesh(vertices=[[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]],
