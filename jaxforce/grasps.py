@@ -191,7 +191,7 @@ def sample_grasps(
       max_rounds: rounds of ``n_rays`` rays at most, while the pool is not full.
       max_fruitless_checks: give up (no collision-free grasp) once this many candidates were
         tested without one surviving: on a hollow shell every ray gives a pair across its wall,
-        and testing all of them took minutes to find none.
+        and testing all of them takes minutes to find none.
       max_fruitless_rounds: give up as well after this many rounds that found antipodal pairs
         but no collision-free approach (a grasp hidden between large parts).
 
