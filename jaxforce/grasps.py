@@ -1,6 +1,6 @@
 """Parallel-jaw grasps: the gripper model, antipodal grasp sampling, dual-arm configurations.
 
-Frames (DESIGN.md, kinematics.py):
+Frames (the README's model section, kinematics.py):
   * a grasp pose is the gripper frame in the object frame: origin midway between the two pad
     contacts, x the closing axis (from contact 0 to contact 1), z the approach direction (from the
     palm towards the object, along the fingers), y = z x x;

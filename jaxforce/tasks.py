@@ -60,6 +60,12 @@ class Task:
       gripper: a ``jaxforce.grasps.Gripper``.
       robot: path of a URDF, or ``None`` for the built-in dual-arm robot.
       robot_links: ``(left, right)`` end-effector link names of a user URDF.
+      robot_srdf: path of the user URDF's SRDF (its disabled collision pairs), or ``None``.
+      robot_root: root link of a user URDF (default: its root).
+      robot_bases: ``{"left": (xyz, rpy), "right": (xyz, rpy)}`` base poses of the built-in
+        robot's arms [m, rad], ``None`` for the default placement.
+      table: ``(center (3,), size (2,))`` of a table top under the object [m], or ``None``.
+      tool_radius, tool_length: the keep-out cylinder around each operation's tool axis [m].
       n_grasps: candidate grasps per arm.
       n_poses: candidate object poses when ``object_poses`` is ``None``.
       object_poses: ``(n_poses, 4, 4)`` world poses of the object, or ``None`` for the default.
@@ -74,6 +80,12 @@ class Task:
     gripper: Any = None
     robot: str | None = None
     robot_links: tuple[str, str] | None = None
+    robot_srdf: str | None = None
+    robot_root: str | None = None
+    robot_bases: dict | None = None
+    table: tuple | None = None
+    tool_radius: float = 0.03
+    tool_length: float = 0.30
     n_grasps: int = 200
     n_poses: int = 1
     object_poses: np.ndarray | None = None
@@ -84,6 +96,10 @@ class Task:
             raise ValueError(f"task {self.name!r}: model must be 'conic' or 'ideal', got {self.model!r}")
         if self.n_grasps <= 0 or self.n_poses <= 0:
             raise ValueError(f"task {self.name!r}: n_grasps and n_poses must be > 0")
+        for key in ("tool_radius", "tool_length"):
+            value = getattr(self, key)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"task {self.name!r}: [scene] {key} must be > 0, got {value!r}")
         if self.gripper is None:
             from .grasps import Gripper
 
@@ -98,10 +114,11 @@ class Task:
         from . import kinematics as K
 
         if self.robot is None:
-            return K.default_robot(lazy=lazy)
+            return K.default_robot(lazy=lazy, bases=self.robot_bases)
         if self.robot_links is None:
             raise ValueError(f"task {self.name!r}: a robot URDF needs robot_links (left, right)")
-        return K.load_robot(self.robot, *self.robot_links, lazy=lazy)
+        return K.load_robot(self.robot, *self.robot_links, srdf=self.robot_srdf,
+                            root_link=self.robot_root, lazy=lazy)
 
 
 def _vec(section, key, default=None, name="value"):
@@ -173,7 +190,44 @@ def task_from_dict(d: dict, base: Path | None = None) -> Task:
         fields = ", ".join(f.name for f in dataclasses.fields(Gripper))
         raise ValueError(f"[gripper]: {e}; known fields: {fields}") from None
     robot = d.get("robot", {})
+    robot_keys = {"urdf", "srdf", "left_link", "right_link", "root_link"}
+    base_keys = {f"{side}_base_{k}" for side in ("left", "right") for k in ("xyz", "rpy")}
+    unknown = set(robot) - robot_keys - base_keys
+    if unknown:
+        raise ValueError(f"[robot]: unknown keys {sorted(unknown)}; known: "
+                         f"{sorted(robot_keys | base_keys)}")
+    if "urdf" in robot and set(robot) & base_keys:
+        raise ValueError(f"[robot]: {sorted(set(robot) & base_keys)} place the built-in Panda "
+                         "station's arms; a user URDF places its own")
+    if "urdf" in robot and not {"left_link", "right_link"} <= set(robot):
+        raise ValueError("[robot]: a urdf needs left_link and right_link")
     links = (robot["left_link"], robot["right_link"]) if "urdf" in robot else None
+    bases = None
+    if set(robot) & base_keys:
+        from .kinematics import DEFAULT_BASES
+
+        bases = {side: tuple(robot.get(f"{side}_base_{k}", default[i])
+                             for i, k in enumerate(("xyz", "rpy")))
+                 for side, default in DEFAULT_BASES.items()}
+    scene = d.get("scene", {})
+    scene_keys = {"table", "table_center", "table_size", "tool_radius", "tool_length"}
+    if set(scene) - scene_keys:
+        raise ValueError(f"[scene]: unknown keys {sorted(set(scene) - scene_keys)}; known: "
+                         f"{sorted(scene_keys)}")
+    table = None
+    if scene.get("table", False):
+        center = _vec(scene, "table_center", (0.55, 0.0, 0.70), name="[scene]")
+        size = _vec(scene, "table_size", (0.6, 0.8), name="[scene]")
+        if center.shape != (3,) or size.shape != (2,) or np.any(size <= 0):
+            raise ValueError(f"[scene]: table_center needs 3 values and table_size 2 positive ones; "
+                             f"got {center.tolist()}, {size.tolist()}")
+        table = (tuple(center), tuple(size))
+    elif "table_center" in scene or "table_size" in scene:
+        raise ValueError("[scene]: table_center / table_size given without table = true")
+
+    def resolve(name):
+        value = robot.get(name)
+        return str(base / value) if value is not None and base else value
     return Task(
         name=d.get("name", "task"),
         object=obj,
@@ -181,8 +235,14 @@ def task_from_dict(d: dict, base: Path | None = None) -> Task:
         model=planner.get("model", "conic"),
         n_primitives=int(planner.get("n_primitives", 4)),
         gripper=gripper,
-        robot=str(base / robot["urdf"]) if "urdf" in robot and base else robot.get("urdf"),
+        robot=resolve("urdf"),
         robot_links=links,
+        robot_srdf=resolve("srdf"),
+        robot_root=robot.get("root_link"),
+        robot_bases=bases,
+        table=table,
+        tool_radius=float(scene.get("tool_radius", 0.03)),
+        tool_length=float(scene.get("tool_length", 0.30)),
         n_grasps=int(planner.get("n_grasps", 200)),
         n_poses=int(planner.get("n_poses", 1)),
         seed=int(planner.get("seed", 0)),

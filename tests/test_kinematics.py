@@ -28,8 +28,10 @@ def board_scene(robot, tmp_path_factory):
     return obj, grasps, poses, reach, cache
 
 
-def _dh_panda(q, base_y):
-    """Panda FK from Franka's published modified-DH table (Craig), written independently of the URDF."""
+def _dh_panda(q, base_y, base=None):
+    """Panda FK from Franka's published modified-DH table (Craig), independent of the URDF.
+
+    ``base``: (4, 4) pose of the arm's base, default upright at (0, base_y, 0.8)."""
     a = [0, 0, 0, 0.0825, -0.0825, 0, 0.088]
     d = [0.333, 0, 0.316, 0, 0.384, 0, 0]
     alpha = [0, -math.pi / 2, math.pi / 2, math.pi / 2, -math.pi / 2, math.pi / 2, math.pi / 2]
@@ -47,7 +49,7 @@ def _dh_panda(q, base_y):
         T[:3, 3] = (x, y, z)
         return T
 
-    T = trans(0, base_y, 0.8)
+    T = trans(0, base_y, 0.8) if base is None else base
     for i in range(7):
         T = T @ rot_x(alpha[i]) @ trans(a[i], 0, 0) @ rot_z(q[i]) @ trans(0, 0, d[i])
     # flange, hand (-45 deg), TCP 0.1034 m, then the grasp convention's +90 deg (x = closing axis)
@@ -61,32 +63,105 @@ def test_urdf_matches_published_panda_dh(robot):
     np.testing.assert_array_equal(robot.tau_max_right, [87, 87, 87, 87, 12, 12, 12])
     for arm, y in (("left", 0.3), ("right", -0.3)):
         _, low, high, _ = robot.arm(arm)
-        np.testing.assert_allclose(low, [-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973], atol=1e-6)
-        np.testing.assert_allclose(high, [2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973], atol=1e-6)
+        np.testing.assert_allclose(
+            low, [-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973], atol=1e-6)
+        np.testing.assert_allclose(
+            high, [2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973], atol=1e-6)
         q = rng.uniform(low, high, size=(5, 7))
         fk = robot.forward_kinematics(arm, q)
         for qi, T in zip(q, fk):
             np.testing.assert_allclose(T, _dh_panda(qi, y), atol=FK_TOL)
 
 
-def test_load_robot_errors(tmp_path):
+@pytest.fixture(scope="module")
+def station_urdf(robot, tmp_path_factory):
+    return robot.write_urdf(tmp_path_factory.mktemp("robot") / "station.urdf")
+
+
+def test_station_names_bases_and_written_urdf(robot, station_urdf):
+    arm = [f"panda_joint{i}" for i in range(1, 8)]
+    assert robot.joint_names == tuple(f"left_{j}" for j in arm) + tuple(f"right_{j}" for j in arm)
+    assert robot.finger_joint_names == tuple(f"{s}_panda_finger_joint{i}" for s in ("left", "right")
+                                             for i in (1, 2))
+    for arm_name, y in (("left", 0.3), ("right", -0.3)):
+        expected = np.eye(4)
+        expected[:3, 3] = (0, y, 0.8)
+        np.testing.assert_allclose(robot.base_pose(arm_name), expected, atol=1e-12)
+    assert ("left_panda_link0", "left_panda_link1") in robot.disabled_collision_pairs
+    assert ("right_panda_hand", "right_panda_leftfinger") in robot.disabled_collision_pairs
+    assert not any(a.startswith("left") != b.startswith("left")
+                   for a, b in robot.disabled_collision_pairs)
+    # the written file loads alone: absolute mesh paths, the same kinematics
+    text = station_urdf.read_text()
+    assert text.count("<mesh") == 18 and "package://" not in text
+    import xml.etree.ElementTree as ET
+
+    for mesh in ET.fromstring(text).iter("mesh"):
+        assert K.Path(mesh.get("filename")).is_absolute()
+        assert K.Path(mesh.get("filename")).is_file()
+    loaded = K.load_robot(station_urdf, "left_gripper", "right_gripper")
+    q = np.random.default_rng(5).uniform(robot.q_low_left, robot.q_high_left, size=(4, 7))
+    np.testing.assert_allclose(loaded.forward_kinematics("right", q),
+                               robot.forward_kinematics("right", q), atol=1e-12)
+
+
+def test_base_poses_move_the_arms():
+    from jaxforce.objects import make_pose, rotation_matrix
+    from jaxforce.tasks import task_from_dict
+
+    d = {"object": {"extents": [0.4, 0.3, 0.02]},
+         "operations": [{"type": "drill", "points": [[0, 0, 0.01]]}],
+         "robot": {"left_base_xyz": [0.1, 0.4, 0.7], "left_base_rpy": [0.0, 0.0, 0.5]}}
+    robot = task_from_dict(d).load_robot(lazy=False)
+    q = np.random.default_rng(6).uniform(robot.q_low_left, robot.q_high_left, size=(3, 7))
+    base = make_pose(rotation_matrix((0, 0, 1), 0.5), (0.1, 0.4, 0.7))
+    for qi, T in zip(q, robot.forward_kinematics("left", q)):
+        np.testing.assert_allclose(T, _dh_panda(qi, None, base), atol=FK_TOL)
+    for qi, T in zip(q, robot.forward_kinematics("right", q)):  # the right arm stays put
+        np.testing.assert_allclose(T, _dh_panda(qi, -0.3), atol=FK_TOL)
+    with pytest.raises(ValueError, match="rpy"):
+        K.default_robot(bases={"left": ((0, 0, 0), (0, 0))})
+    with pytest.raises(ValueError, match="unknown keys"):
+        task_from_dict({**d, "robot": {"left_base": [0, 0, 0]}})
+    with pytest.raises(ValueError, match="user URDF places its own"):
+        task_from_dict({**d, "robot": {"urdf": "r.urdf", "left_link": "a", "right_link": "b",
+                                       "right_base_xyz": [0, 0, 0]}})
+
+
+def test_load_robot_with_srdf(station_urdf, tmp_path):
+    srdf = tmp_path / "r.srdf"
+    srdf.write_text('<robot name="r"><disable_collisions link1="left_panda_link7" '
+                    'link2="left_panda_link5" reason="Default"/></robot>')
+    robot = K.load_robot(station_urdf, "left_gripper", "right_gripper", srdf=srdf, lazy=True)
+    assert robot.disabled_collision_pairs == {("left_panda_link5", "left_panda_link7")}
+    plain = K.load_robot(station_urdf, "left_gripper", "right_gripper", lazy=True)
+    assert plain.disabled_collision_pairs == set()
+    with pytest.raises(ValueError, match="SRDF file"):
+        K.load_robot(station_urdf, "left_gripper", "right_gripper", srdf=tmp_path / "none.srdf")
+    srdf.write_text("<robot")
+    with pytest.raises(ValueError, match="could not be parsed"):
+        K.load_robot(station_urdf, "left_gripper", "right_gripper", srdf=srdf)
+
+
+def test_load_robot_errors(tmp_path, station_urdf):
     with pytest.raises(ValueError, match="left_hand_tcp"):
-        K.load_robot(K.DEFAULT_URDF, "left_hand_tcp", "right_gripper")
+        K.load_robot(station_urdf, "left_hand_tcp", "right_gripper")
     with pytest.raises(ValueError, match="right_tool"):
-        K.load_robot(K.DEFAULT_URDF, "left_gripper", "right_tool")
+        K.load_robot(station_urdf, "left_gripper", "right_tool")
     with pytest.raises(ValueError, match="does not exist"):
         K.load_robot(tmp_path / "missing.urdf", "a", "b")
     one_arm = tmp_path / "one_arm.urdf"
     one_arm.write_text(
         '<robot name="r"><link name="base"/><link name="tool"/>'
-        '<joint name="j" type="revolute"><parent link="base"/><child link="tool"/><axis xyz="0 0 1"/>'
+        '<joint name="j" type="revolute"><parent link="base"/><child link="tool"/>'
+        '<axis xyz="0 0 1"/>'
         '<limit lower="-1" upper="1" effort="5" velocity="1"/></joint></robot>'
     )
     with pytest.raises(ValueError, match="right_link 'right_gripper'"):
         K.load_robot(one_arm, "tool", "right_gripper")
 
 
-def test_lazy_robot_reads_the_urdf_on_first_use(robot, tmp_path):
+def test_lazy_robot_reads_the_urdf_on_first_use(robot, tmp_path, station_urdf):
     lazy = K.default_robot(lazy=True)
     assert "_arms" not in lazy.__dict__
     np.testing.assert_array_equal(lazy.tau_max_left, robot.tau_max_left)
@@ -94,14 +169,16 @@ def test_lazy_robot_reads_the_urdf_on_first_use(robot, tmp_path):
         for mine, eager in zip(lazy.arm(arm)[1:], robot.arm(arm)[1:]):
             np.testing.assert_array_equal(mine, eager)
     q = np.linspace(-0.5, 0.5, 7)
-    np.testing.assert_array_equal(lazy.forward_kinematics("left", q), robot.forward_kinematics("left", q))
+    np.testing.assert_array_equal(lazy.forward_kinematics("left", q),
+                                  robot.forward_kinematics("left", q))
     # a bad link name is found at the first use, with the same message as an eager load's
-    typo = K.load_robot(K.DEFAULT_URDF, "left_gripper", "right_tool", root_link="world", lazy=True)
+    typo = K.load_robot(station_urdf, "left_gripper", "right_tool", root_link="world", lazy=True)
     with pytest.raises(ValueError, match="right_link 'right_tool' is not a link"):
         typo.tau_max_left
     # without a root link the root is read from the XML alone; a broken file is reported at once
     one_arm = tmp_path / "one_arm.urdf"
-    one_arm.write_text('<robot name="r"><link name="base"/><link name="tool"/><joint name="j" type="fixed">'
+    one_arm.write_text('<robot name="r"><link name="base"/><link name="tool"/>'
+                       '<joint name="j" type="fixed">'
                        '<parent link="base"/><child link="tool"/></joint></robot>')
     assert K.load_robot(one_arm, "tool", "tool", lazy=True).root_link == "base"
     broken = tmp_path / "broken.urdf"
@@ -110,13 +187,13 @@ def test_lazy_robot_reads_the_urdf_on_first_use(robot, tmp_path):
         K.load_robot(broken, "a", "b", lazy=True)
 
 
-def test_task_load_robot(robot):
+def test_task_load_robot(robot, station_urdf):
     from jaxforce.tasks import default_task
 
     task = default_task()
     built_in = task.load_robot()
     assert "_arms" not in built_in.__dict__ and built_in.urdf_text == robot.urdf_text
-    own = task.replace(robot=str(K.DEFAULT_URDF), robot_links=("left_gripper", "right_gripper"))
+    own = task.replace(robot=str(station_urdf), robot_links=("left_gripper", "right_gripper"))
     mine = own.load_robot()
     assert mine.root_link == "world"  # the root read from the XML matches the built-in robot's
     np.testing.assert_array_equal(mine.q_high_right, robot.q_high_right)
@@ -144,7 +221,8 @@ def test_jacobian_matches_finite_differences(robot):
             plus, minus = q[n].copy(), q[n].copy()
             plus[j] += eps
             minus[j] -= eps
-            T1, T0 = robot.forward_kinematics("right", plus), robot.forward_kinematics("right", minus)
+            T1 = robot.forward_kinematics("right", plus)
+            T0 = robot.forward_kinematics("right", minus)
             v = (T1[:3, 3] - T0[:3, 3]) / (2 * eps)
             W = (T1[:3, :3] @ T0[:3, :3].T - np.eye(3)) / (2 * eps)  # skew(omega) to first order
             w = 0.5 * np.array([W[2, 1] - W[1, 2], W[0, 2] - W[2, 0], W[1, 0] - W[0, 1]])
@@ -198,7 +276,8 @@ def test_far_pose_is_unreachable(robot, board_scene, tmp_path):
     assert not reach.reachable_left.any() and not reach.reachable_right.any()
     # also with pruning off, so the IK itself (not the bound) has to fail
     reach = K.reachability(
-        robot, far, grasps.subset(np.arange(4)), settings=K.IKSettings(prune=False, n_restarts=2, max_iterations=10),
+        robot, far, grasps.subset(np.arange(4)),
+        settings=K.IKSettings(prune=False, n_restarts=2, max_iterations=10),
         use_cache=False, progress=False,
     )
     assert not reach.reachable_left.any() and not reach.reachable_right.any()
