@@ -43,6 +43,7 @@ __all__ = [
     "CollisionScene",
     "Table",
     "collision_scene",
+    "configuration_report",
 ]
 
 CATEGORIES = ("arm_object", "arm_arm", "self_collision", "table", "tool",
@@ -745,3 +746,20 @@ def collision_scene(robot, obj, operations, *, table=None, tool_radius: float = 
     """
     return CollisionScene(robot, obj, operations, table=table, tool_radius=tool_radius,
                           tool_length=tool_length, gripper=gripper)
+
+
+def configuration_report(scene: CollisionScene, configs, grasps, reach) -> CollisionReport:
+    """:meth:`CollisionScene.configuration_collisions` of dual-arm configurations.
+
+    Args:
+      configs: ``grasps.Configurations`` (pose, left grasp, right grasp) triples.
+      grasps: the ``grasps.Grasps`` they index (their widths open the fingers).
+      reach: the ``kinematics.Reachability`` whose IK solutions place the arms.
+    """
+    p, left, right = configs.pose_index, configs.left, configs.right
+    if len(p) == 0:
+        empty = np.zeros(0, dtype=bool)
+        return CollisionReport(*([empty] * 6), np.zeros((0, scene.n_ops), dtype=bool), empty)
+    widths = np.stack([grasps.widths[left], grasps.widths[right]], axis=1)
+    return scene.configuration_collisions(reach.q_left[p, left], reach.q_right[p, right],
+                                          reach.object_poses[p], widths)

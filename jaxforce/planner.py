@@ -554,8 +554,8 @@ class Plan:
         can be made in the air (naive's many regrasps are not checked).
       n_configurations: number of valid dual-arm configurations considered.
       replans: DP re-runs caused by infeasible regrasps.
-      timings: seconds per stage (sampling, ik, configurations, stability, dp, transitions,
-        joint_limits, baseline_check).
+      timings: seconds per stage (sampling, ik, configurations, collisions, stability, dp,
+        transitions, joint_limits, baseline_check).
       stable, margin: ``(n_ops, n_task_poses, n_grasps, n_grasps)`` the feasibility tensor the
         DP ran on (figures, studies); not part of the JSON summary.
       sequences: ``{"dp", "greedy", "naive": RegraspSequence}`` on that tensor before regrasps
@@ -708,6 +708,7 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
     """
     from . import grasps as G
     from . import kinematics as K
+    from .collisions import collision_scene, configuration_report
     from .stability import configuration_margins
     from .transitions import TransitionPlanner
 
@@ -731,10 +732,21 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
     configs = G.dual_arm_configurations(obj, task.gripper, grasps, reach)
     n_poses, n_grasps = reach.reachable_left.shape
     lap("configurations")
+    # Arm links in collision rule a configuration out; an arm or a finger in an operation's
+    # keep-out cylinder rules it out for that operation only (``blocked``, applied below).
+    scene = collision_scene(robot, obj, ops, table=task.table, tool_radius=task.tool_radius,
+                            tool_length=task.tool_length, gripper=task.gripper)
+    report = configuration_report(scene, configs, grasps, reach)
+    free = ~(report.arm_object | report.arm_arm | report.self_collision | report.table)
+    n_colliding = int(np.count_nonzero(~free))
+    configs = G.Configurations(configs.pose_index[free], configs.left[free], configs.right[free])
+    blocked = report.blocked_operations[free].T  # (n_ops, n_configs)
+    lap("collisions")
     if len(configs) == 0:
         raise InfeasibleTaskError(
             f"task {task.name!r}: no valid dual-arm configuration (reachable grasps per pose: left "
-            f"{reach.reachable_left.sum(1).tolist()}, right {reach.reachable_right.sum(1).tolist()} of {n_grasps})",
+            f"{reach.reachable_left.sum(1).tolist()}, right {reach.reachable_right.sum(1).tolist()} of {n_grasps}; "
+            f"{n_colliding} configurations in collision)",
             range(n_ops), [0.0] * n_ops,
         )
     # Joint-torque limits only shrink the LP's feasible set, so margins without them bound the
@@ -746,7 +758,8 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
     result = configuration_margins(contacts, ops, obj, rotations, model=task.model,
                                    n_primitives=task.n_primitives, progress=None if progress else False)
     stable, margin = feasibility_tensor(result.margin, configs.pose_index, configs.left, configs.right,
-                                        n_poses=n_poses, n_left=n_grasps, n_right=n_grasps, stable=result.stable)
+                                        n_poses=n_poses, n_left=n_grasps, n_right=n_grasps,
+                                        stable=result.stable & ~blocked)
     lap("stability")
     hopeless = np.flatnonzero(~stable.reshape(n_ops, -1).any(axis=1))
     if hopeless.size:

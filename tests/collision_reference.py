@@ -19,8 +19,9 @@ class MujocoScene:
     """The robot (from its written URDF), the object, the table and the keep-out cylinders.
 
     The object, its cylinders and the table are free bodies, so that MuJoCo's filter of welded
-    bodies keeps their contacts; its parent-child filter is off: the excluded link pairs (joined
-    by a joint, rigidly attached, or in the SRDF) are dropped here from the URDF's joint list.
+    bodies keeps their contacts; its parent-child filter is off, and the link pairs that are not
+    checked (joined by a joint, rigidly attached, or in the SRDF; derived here from the URDF's
+    joint list) are MuJoCo ``exclude`` pairs.
     """
 
     def __init__(self, robot, obj, scene, folder: Path):
@@ -52,6 +53,11 @@ class MujocoScene:
                            size=[size[0] / 2, size[1] / 2, 0.02], pos=[0, 0, -0.02])
             self._table_center = np.asarray(scene.table.center)
         spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_FILTERPARENT
+        bodies = {b.name for b in spec.bodies}
+        self._excluded = _excluded_pairs(robot)
+        for a, b in sorted(self._excluded):
+            if a in bodies and b in bodies:
+                spec.add_exclude(bodyname1=a, bodyname2=b)
         self.model = spec.compile()
         self.data = mujoco.MjData(self.model)
         self.robot, self.clearance = robot, scene.gripper.clearance
@@ -66,7 +72,6 @@ class MujocoScene:
                                         if j.startswith(arm)]) for arm in ("left", "right")}
         self._object_qpos = address("object_free")
         self._table_qpos = address("table_free") if scene.table is not None else None
-        self._excluded = _excluded_pairs(robot)
         self._geom_role = []
         for g in range(m.ngeom):
             body = m.body(m.geom_bodyid[g]).name
