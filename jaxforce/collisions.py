@@ -106,21 +106,27 @@ class _TreeKinematics:
     root: str
 
     @staticmethod
-    def from_urdf(text: str, root: str, source: str) -> "_TreeKinematics":
-        from pytorch_kinematics.urdf_parser_py.urdf import URDF
-
-        from .kinematics import rpy_matrix
-
-        model = _quiet(URDF.from_xml_string, text, source)
+    def from_spec(spec, root: str) -> "_TreeKinematics":
+        """The joints below link ``root`` of a URDF parsed by MuJoCo (links = bodies; a body
+        without a joint hangs from its parent by a fixed joint)."""
+        kinds = {"mjJNT_HINGE": "revolute", "mjJNT_SLIDE": "prismatic"}
         by_parent = {}
-        for joint in model.joints:
-            origin = np.eye(4)
-            if joint.origin is not None:
-                origin[:3, :3] = rpy_matrix(joint.origin.rpy or (0, 0, 0))
-                origin[:3, 3] = joint.origin.xyz or (0, 0, 0)
-            axis = np.asarray(joint.axis if joint.axis is not None else (1, 0, 0), dtype=float)
-            by_parent.setdefault(joint.parent, []).append(
-                _Joint(joint.name, joint.type, joint.parent, joint.child, origin, axis))
+        for body in spec.bodies:
+            if body.parent is None or body.name == body.parent.name:
+                continue
+            origin = _pose(body.pos, body.quat)
+            joints = list(body.joints)
+            if len(joints) > 1 or (joints and joints[0].type.name not in kinds):
+                raise ValueError(f"link {body.name!r}: only revolute, prismatic and fixed joints "
+                                 "are supported")
+            if joints:
+                j = joints[0]
+                joint = _Joint(j.name, kinds[j.type.name], body.parent.name, body.name, origin,
+                               np.asarray(j.axis, dtype=float))
+            else:
+                joint = _Joint(f"fixed:{body.name}", "fixed", body.parent.name, body.name, origin,
+                               np.array([1.0, 0, 0]))
+            by_parent.setdefault(joint.parent, []).append(joint)
         ordered, todo = [], [root]
         while todo:
             link = todo.pop()
@@ -156,16 +162,34 @@ def _axis_angle(axis, angle):
     return np.eye(3) + s * K + (1 - c) * (K @ K)
 
 
-def _quiet(parse, text, source):
-    """Run the URDF parser without its warnings about attributes URDF does not define."""
-    import contextlib
-    import io
+def _pose(pos, quat) -> np.ndarray:
+    """``(4, 4)`` transform of a position and a unit quaternion ``(w, x, y, z)``."""
+    w, x, y, z = np.asarray(quat, dtype=float) / np.linalg.norm(quat)
+    T = np.eye(4)
+    T[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                 [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                 [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
+    T[:3, 3] = pos
+    return T
 
-    with contextlib.redirect_stderr(io.StringIO()):
-        try:
-            return parse(text)
-        except Exception as exc:
-            raise ValueError(f"URDF {source!r} could not be parsed: {exc}") from exc
+
+def _parse_urdf(robot):
+    """The robot's URDF parsed by MuJoCo (``mujoco.MjSpec``; links kept as bodies, mesh files
+    resolved), without compiling it."""
+    import xml.etree.ElementTree as ET
+
+    import mujoco
+
+    tree = ET.fromstring(robot.resolved_urdf())
+    for extension in tree.findall("mujoco"):
+        tree.remove(extension)
+    extension = ET.SubElement(tree, "mujoco")
+    ET.SubElement(extension, "compiler", fusestatic="false", discardvisual="true",
+                  strippath="false")
+    try:
+        return mujoco.MjSpec.from_string(ET.tostring(tree, encoding="unicode"))
+    except Exception as exc:  # MuJoCo reports malformed URDF as a generic error
+        raise ValueError(f"URDF {robot.source!r} could not be parsed: {exc}") from exc
 
 
 def _convex(vertices, faces):
@@ -196,39 +220,36 @@ def _sphere_of(points):
     return centre, float(np.max(np.linalg.norm(points - centre, axis=1)))
 
 
-def _robot_geoms(robot, model, source):
-    """Every collision element of the URDF as a :class:`_Geom`."""
+def _robot_geoms(spec, source):
+    """Every collision element of the URDF (parsed by MuJoCo) as a :class:`_Geom`."""
     import fcl
 
-    from .kinematics import rpy_matrix
-
+    meshes = {m.name: m for m in spec.meshes}
     geoms = []
-    for link in model.links:
-        for element in link.collisions:
-            local = np.eye(4)
-            if element.origin is not None:
-                local[:3, :3] = rpy_matrix(element.origin.rpy or (0, 0, 0))
-                local[:3, 3] = element.origin.xyz or (0, 0, 0)
-            g = element.geometry
-            kind = type(g).__name__
-            if kind == "Mesh":
-                mesh = _load_mesh(robot.mesh_path(g.filename))
-                if g.scale is not None:
-                    mesh.apply_scale(np.asarray(g.scale, dtype=float))
+    for body in spec.bodies:
+        for g in body.geoms:
+            local = _pose(g.pos, g.quat)
+            kind = g.type.name
+            if kind == "mjGEOM_MESH":
+                spec_mesh = meshes[g.meshname]
+                mesh = _load_mesh(spec_mesh.file)
+                mesh.apply_scale(np.asarray(spec_mesh.scale, dtype=float))
                 shape, vertices = _mesh_geometry(mesh)
                 centre, radius = _sphere_of(vertices)
-            elif kind == "Box":
-                size = np.asarray(g.size, dtype=float)
+            elif kind == "mjGEOM_BOX":
+                size = 2 * np.asarray(g.size, dtype=float)
                 shape, centre, radius = fcl.Box(*size), np.zeros(3), float(np.linalg.norm(size) / 2)
-            elif kind == "Cylinder":
-                shape = fcl.Cylinder(float(g.radius), float(g.length))
-                centre, radius = np.zeros(3), float(np.hypot(g.radius, g.length / 2))
-            elif kind == "Sphere":
-                shape, centre, radius = fcl.Sphere(float(g.radius)), np.zeros(3), float(g.radius)
+            elif kind == "mjGEOM_CYLINDER":
+                r, half = float(g.size[0]), float(g.size[1])
+                shape, centre = fcl.Cylinder(r, 2 * half), np.zeros(3)
+                radius = float(np.hypot(r, half))
+            elif kind == "mjGEOM_SPHERE":
+                r = float(g.size[0])
+                shape, centre, radius = fcl.Sphere(r), np.zeros(3), r
             else:
-                raise ValueError(f"URDF {source!r}: link {link.name!r} has an unsupported "
+                raise ValueError(f"URDF {source!r}: link {body.name!r} has an unsupported "
                                  f"collision geometry {kind}")
-            geoms.append(_Geom(link.name, shape, local, centre, radius))
+            geoms.append(_Geom(body.name, shape, local, centre, radius))
     return geoms
 
 
@@ -304,7 +325,6 @@ class CollisionScene:
     def __init__(self, robot, obj, operations, *, table=None, tool_radius=0.03, tool_length=0.30,
                  gripper=None):
         import fcl
-        from pytorch_kinematics.urdf_parser_py.urdf import URDF
 
         from .grasps import Gripper
 
@@ -314,14 +334,14 @@ class CollisionScene:
             raise ValueError(f"tool_length must be > 0, got {tool_length!r}")
         self.robot = robot
         self.gripper = gripper if gripper is not None else Gripper()
-        model = _quiet(URDF.from_xml_string, robot.urdf_text, robot.source)
-        self._kin = _TreeKinematics.from_urdf(robot.urdf_text, robot.root_link, robot.source)
-        geoms = _robot_geoms(robot, model, robot.source)
+        spec = _parse_urdf(robot)
+        self._kin = _TreeKinematics.from_spec(spec, robot.root_link)
+        geoms = _robot_geoms(spec, robot.source)
         self._geoms = geoms
         self.link_names = tuple(dict.fromkeys(g.link for g in geoms))
         self._objects = [fcl.CollisionObject(g.shape, fcl.Transform()) for g in geoms]
         self._request = fcl.CollisionRequest()
-        limits = {j.name: j.limit for j in model.joints}
+        limits = {j.name: tuple(j.range) for j in spec.joints if j.range[0] < j.range[1]}
         joint_by_name = {j.name: j for j in self._kin.joints}
 
         # each arm owns the subtree below the link its chain's first movable joint moves; links
@@ -351,10 +371,8 @@ class CollisionScene:
             for name in robot.finger_joint_names:
                 joint = joint_by_name[name]
                 if owner.get(joint.parent) == arm and joint.kind == "prismatic":
-                    limit = limits.get(name)
-                    lo = -np.inf if limit is None or limit.lower is None else float(limit.lower)
-                    hi = np.inf if limit is None or limit.upper is None else float(limit.upper)
-                    fingers.append((name, lo, hi))
+                    lo, hi = limits.get(name, (-np.inf, np.inf))
+                    fingers.append((name, float(lo), float(hi)))
             self._arms[arm] = _Arm(
                 geoms=idx,
                 centres=np.array([geoms[i].centre for i in idx]).reshape(-1, 3),

@@ -182,17 +182,21 @@ class Robot:
         raise ValueError(f"mesh {filename!r} of URDF {self.source!r} not found (looked in "
                          f"{str(candidates[0].parent)!r} and {len(candidates) - 1} other places)")
 
-    def write_urdf(self, path) -> Path:
-        """Write the URDF (both arms) to ``path`` with absolute mesh filenames; returns the path."""
+    def resolved_urdf(self) -> str:
+        """The URDF text with every mesh filename made absolute (:meth:`mesh_path`)."""
         import copy
         import xml.etree.ElementTree as ET
 
         tree = copy.deepcopy(self._tree)
         for mesh in tree.iter("mesh"):
             mesh.set("filename", str(self.mesh_path(mesh.get("filename"))))
-        path = Path(path)
         ET.indent(tree)
-        path.write_text(ET.tostring(tree, encoding="unicode") + "\n")
+        return ET.tostring(tree, encoding="unicode") + "\n"
+
+    def write_urdf(self, path) -> Path:
+        """Write the URDF (both arms) to ``path`` with absolute mesh filenames; returns the path."""
+        path = Path(path)
+        path.write_text(self.resolved_urdf())
         return path
 
     def base_pose(self, arm: str) -> np.ndarray:
