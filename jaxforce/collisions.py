@@ -94,8 +94,16 @@ class _Joint(NamedTuple):
     kind: str
     parent: str
     child: str
-    origin: np.ndarray  # (4, 4)
-    axis: np.ndarray  # (3,)
+    origin: np.ndarray  # (4, 4) child frame in the parent frame at q = 0
+    axis: np.ndarray  # (3,) unit axis in the child frame
+    axis_cross: np.ndarray  # (3, 3) cross-product matrix of ``axis``
+
+
+def _joint(name, kind, parent, child, origin, axis):
+    k = np.asarray(axis, dtype=float)
+    k = k / np.linalg.norm(k)
+    cross = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return _Joint(name, kind, parent, child, origin, k, cross)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -121,11 +129,11 @@ class _TreeKinematics:
                                  "are supported")
             if joints:
                 j = joints[0]
-                joint = _Joint(j.name, kinds[j.type.name], body.parent.name, body.name, origin,
-                               np.asarray(j.axis, dtype=float))
+                joint = _joint(j.name, kinds[j.type.name], body.parent.name, body.name, origin,
+                               j.axis)
             else:
-                joint = _Joint(f"fixed:{body.name}", "fixed", body.parent.name, body.name, origin,
-                               np.array([1.0, 0, 0]))
+                joint = _joint(f"fixed:{body.name}", "fixed", body.parent.name, body.name, origin,
+                               (1.0, 0.0, 0.0))
             by_parent.setdefault(joint.parent, []).append(joint)
         ordered, todo = [], [root]
         while todo:
@@ -142,24 +150,17 @@ class _TreeKinematics:
         for joint in self.joints if joints is None else joints:
             T = out[joint.parent] @ joint.origin
             q = values.get(joint.name)
-            if q is not None and joint.kind in ("revolute", "continuous", "prismatic"):
-                motion = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
+            if q is not None and joint.kind != "fixed":
                 q = np.asarray(q, dtype=float)
                 if joint.kind == "prismatic":
-                    motion[:, :3, 3] = q[:, None] * joint.axis
-                else:
-                    motion[:, :3, :3] = _axis_angle(joint.axis, q)
-                T = T @ motion
+                    T[:, :3, 3] += q[:, None] * (T[:, :3, :3] @ joint.axis)
+                else:  # Rodrigues: R = I + sin(q) K + (1 - cos(q)) K^2, K = [axis]x
+                    K = joint.axis_cross
+                    R = (np.sin(q)[:, None, None] * K
+                         + (1 - np.cos(q))[:, None, None] * (K @ K)) + np.eye(3)
+                    T[:, :3, :3] = T[:, :3, :3] @ R
             out[joint.child] = T
         return out
-
-
-def _axis_angle(axis, angle):
-    """``(n, 3, 3)`` rotations about a unit ``axis (3,)`` by ``angle (n,)`` (Rodrigues)."""
-    k = axis / np.linalg.norm(axis)
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
-    return np.eye(3) + s * K + (1 - c) * (K @ K)
 
 
 def _pose(pos, quat) -> np.ndarray:
