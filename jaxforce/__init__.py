@@ -7,9 +7,17 @@ inside their own scope (``jax.enable_x64``), so a user's JAX code keeps its glob
 Physics validation (MuJoCo) lives in :mod:`jaxforce.physics`, imported on demand.
 """
 
+from .collisions import CollisionReport, CollisionScene, Table, collision_scene
 from .contacts import ContactSet, contact_generators, outer_pyramid_mu, tangent_basis
 from .grasps import Configurations, Grasps, Gripper, dual_arm_configurations, sample_grasps
-from .kinematics import Reachability, Robot, default_object_poses, default_robot, load_robot, reachability
+from .kinematics import (
+    Reachability,
+    Robot,
+    default_object_poses,
+    default_robot,
+    load_robot,
+    reachability,
+)
 from .objects import Object, gravity_wrench, make_pose, rotation_matrix
 from .operations import (
     Operations,
@@ -48,6 +56,8 @@ from .tasks import Task, default_task, load_task
 __version__ = "0.1.0"
 
 __all__ = [
+    "CollisionReport",
+    "CollisionScene",
     "Configurations",
     "ContactSet",
     "Grasps",
@@ -61,11 +71,13 @@ __all__ = [
     "RefinedGrasps",
     "RegraspSequence",
     "Robot",
+    "Table",
     "SafetyFactorSolution",
     "StabilityResult",
     "Status",
     "Task",
     "circular_cut",
+    "collision_scene",
     "configuration_margins",
     "contact_generators",
     "cutting",

@@ -422,7 +422,8 @@ def dual_arm_configurations(obj, gripper: Gripper, grasps: Grasps, reach, *, dis
     intersect (exact separating-axis box-box tests after a bounding-sphere broad phase, all
     vectorized: see :func:`_grippers_collide_all`), and, with ``distinct``,
     the two grasps differ. Each gripper is also collision-free with the object by construction of
-    the grasps. Arm links are not checked against each other or the object (only the grippers).
+    the grasps. The arms' links are checked by ``collisions.CollisionScene`` (``planner.plan_task``
+    drops the configurations it finds in collision).
 
     Args:
       obj: the object (its name is used in errors).
@@ -440,7 +441,8 @@ def dual_arm_configurations(obj, gripper: Gripper, grasps: Grasps, reach, *, dis
             f"reach has {reach.reachable_left.shape[1]} grasps but grasps has {len(grasps)}: "
             f"compute reachability for these grasps"
         )
-    poses = range(reach.n_poses) if pose_indices is None else np.asarray(pose_indices, dtype=int).reshape(-1)
+    poses = (range(reach.n_poses) if pose_indices is None
+             else np.asarray(pose_indices, dtype=int).reshape(-1))
     out = []
     for p in poses:
         if not 0 <= p < reach.n_poses:
@@ -450,7 +452,8 @@ def dual_arm_configurations(obj, gripper: Gripper, grasps: Grasps, reach, *, dis
         if len(left) == 0 or len(right) == 0:
             continue
         world = reach.object_poses[p] @ grasps.poses
-        ok = ~_grippers_collide_all(gripper, world[left], grasps.widths[left], world[right], grasps.widths[right])
+        ok = ~_grippers_collide_all(gripper, world[left], grasps.widths[left], world[right],
+                                    grasps.widths[right])
         if distinct:
             ok &= left[:, None] != right[None, :]
         ia, ib = np.nonzero(ok)
@@ -502,7 +505,8 @@ def _grippers_collide_all(gripper, poses_a, widths_a, poses_b, widths_b, *, chun
     same answer as fcl's box-box test pair by pair (tests/test_overlap.py), without a Python call
     per candidate (the fcl broad phase's callbacks took 5 s for 1,000 grasps per arm).
     """
-    extents, ca, Ra = _box_poses(gripper, poses_a, widths_a)  # (3, 3), (n_a, 3 boxes, 3), (n_a, 3, 3)
+    # (3, 3), (n_a, 3 boxes, 3), (n_a, 3, 3)
+    extents, ca, Ra = _box_poses(gripper, poses_a, widths_a)
     _, cb, Rb = _box_poses(gripper, poses_b, widths_b)
     half = extents / 2
     box_radius = np.linalg.norm(half, axis=1)  # (3,) palm, finger, finger
@@ -520,10 +524,12 @@ def _grippers_collide_all(gripper, poses_a, widths_a, poses_b, widths_b, *, chun
         hit = np.zeros(len(i), dtype=bool)
         for u in range(3):
             for v in range(3):
-                near = ~hit & (np.linalg.norm(ca[i, u] - cb[j, v], axis=1) <= box_radius[u] + box_radius[v])
+                near = ~hit & (np.linalg.norm(ca[i, u] - cb[j, v], axis=1)
+                               <= box_radius[u] + box_radius[v])
                 k = np.flatnonzero(near)
                 if len(k):
-                    hit[k] |= boxes_overlap(ca[i[k], u], Ra[i[k]], half[u], cb[j[k], v], Rb[j[k]], half[v])
+                    hit[k] |= boxes_overlap(ca[i[k], u], Ra[i[k]], half[u],
+                                            cb[j[k], v], Rb[j[k]], half[v])
         collide[i, j] = hit
     return collide
 
@@ -549,7 +555,8 @@ class _ObjectCollision:
                 return
         bvh = fcl.BVHModel()
         bvh.beginModel(len(mesh.vertices), len(mesh.faces))
-        bvh.addSubModel(np.asarray(mesh.vertices, dtype=float), np.asarray(mesh.faces, dtype=np.int32))
+        bvh.addSubModel(np.asarray(mesh.vertices, dtype=float),
+                        np.asarray(mesh.faces, dtype=np.int32))
         bvh.endModel()
         self._bvh = bvh
         self._obj = fcl.CollisionObject(bvh, fcl.Transform())
@@ -594,7 +601,8 @@ def _box_poses(gripper, poses, widths):
     frame (``Gripper.boxes``), so all three share the frame's rotation."""
     local = [(e, m[:3, 3]) for e, m in gripper.boxes(0.0)]
     extents = np.stack([e for e, _ in local])
-    offsets = np.broadcast_to(np.stack([t for _, t in local]), (len(poses), 3, 3)).copy()  # (n, box, xyz)
+    # (n, box, xyz)
+    offsets = np.broadcast_to(np.stack([t for _, t in local]), (len(poses), 3, 3)).copy()
     offsets[:, 1, 0] -= widths / 2  # the fingers stand off the contacts by half the width
     offsets[:, 2, 0] += widths / 2
     R = poses[:, :3, :3]

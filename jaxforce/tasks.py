@@ -19,6 +19,15 @@ A task file (see README "Task files" and ``jaxforce/task_files/*.toml``)::
     n_poses = 1                   # candidate object poses (the first is the working pose)
     seed = 0
 
+    [robot]                       # optional: the built-in dual-arm Panda station by default
+    left_base_xyz = [0.0, 0.30, 0.80]   # m, world frame; also left_base_rpy (rad), right_base_*
+    # or a URDF of your own: urdf, left_link, right_link (gripper frames), srdf, root_link
+
+    [scene]                       # optional
+    table = true                  # table_center = [0.55, 0.0, 0.70], table_size = [0.6, 0.8] (m)
+    tool_radius = 0.03            # m, keep-out cylinder around each operation's tool axis,
+    tool_length = 0.30            # m, reaching this far out of the surface
+
     [[operations]]                # in task order; fields per type below
     type = "circular_cut"
     center = [0.0, 0.0, 0.01]

@@ -185,3 +185,23 @@ def test_bad_input(setup):
         C.collision_scene(robot, task.object, task.operations, tool_radius=0.0)
     with pytest.raises(ValueError, match="table"):
         C.collision_scene(robot, task.object, task.operations, table=((0, 0), (1, 1)))
+
+
+def test_scene_keys_of_task_files():
+    from jaxforce.tasks import task_from_dict
+
+    d = {"object": {"extents": [0.4, 0.3, 0.02]},
+         "operations": [{"type": "drill", "points": [[0, 0, 0.01]]}]}
+    plain = task_from_dict(d)
+    assert plain.table is None and (plain.tool_radius, plain.tool_length) == (0.03, 0.30)
+    task = task_from_dict({**d, "scene": {"table": True, "tool_radius": 0.05}})
+    assert task.table == ((0.55, 0.0, 0.70), (0.6, 0.8)) and task.tool_radius == 0.05
+    task = task_from_dict({**d, "scene": {"table": True, "table_center": [0.5, 0, 0.8],
+                                          "table_size": [1.0, 1.0]}})
+    assert task.table == ((0.5, 0.0, 0.8), (1.0, 1.0))
+    with pytest.raises(ValueError, match="unknown keys"):
+        task_from_dict({**d, "scene": {"tabel": True}})
+    with pytest.raises(ValueError, match="without table = true"):
+        task_from_dict({**d, "scene": {"table_size": [1.0, 1.0]}})
+    with pytest.raises(ValueError, match="tool_length"):
+        task_from_dict({**d, "scene": {"tool_length": -1.0}})
