@@ -9,7 +9,7 @@ configurations each category removes and whether both agree; also the time of on
 ``state_in_collision`` call. Target (issue 72): all configurations in at most 2 s on the 2-core
 CPU.
 
-    python experiments/bench_collisions.py [--quick] [--grasps 100] [--repeat 3]
+    python experiments/bench_collisions.py [--quick] [--grasps 100] [--repeat 3] [--table]
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import mujoco
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,9 +40,13 @@ def main(argv=None):
     parser.add_argument("--grasps", type=int, default=None,
                         help="grasps per arm (default: the task's 100; quick 30)")
     parser.add_argument("--repeat", type=int, default=None, help="timed runs (default 3, quick 1)")
+    parser.add_argument("--table", action="store_true",
+                        help="a table under the board (the [scene] default: top at z = 0.70 m)")
     args = parser.parse_args(argv)
     out = outputs("bench_collisions", args)
     task = default_task()
+    if args.table:
+        task = task.replace(table=((0.55, 0.0, 0.70), (0.6, 0.8)))
     n_grasps = args.grasps or (30 if args.quick else task.n_grasps)
     repeat = args.repeat or (1 if args.quick else 3)
     obj = task.object
@@ -77,12 +82,17 @@ def main(argv=None):
         t = time.perf_counter()
         reference = MujocoScene(robot, obj, scene, Path(folder))
         mj_setup = time.perf_counter() - t
-        mj_times = []
+        mj_times, raw_times = [], []
         for _ in range(repeat):
             t = time.perf_counter()
             mj = [reference.collisions(*(s[i] for s in states)) for i in range(n)]
             mj_times.append(time.perf_counter() - t)
-    fcl_best, mj_best = min(fcl_times), min(mj_times)
+            t = time.perf_counter()
+            for i in range(n):  # MuJoCo's part alone: placing the state, finding its contacts
+                reference.set_state(*(s[i] for s in states))
+                mujoco.mj_collision(reference.model, reference.data)
+            raw_times.append(time.perf_counter() - t)
+    fcl_best, mj_best, raw_best = min(fcl_times), min(mj_times), min(raw_times)
 
     rows, counts = [], {}
     for c in CATEGORIES + ("in_collision",):
@@ -99,16 +109,20 @@ def main(argv=None):
         ["python-fcl (jaxforce.collisions)", fcl_setup, fcl_best, 1e6 * fcl_best / n, 1.0],
         ["MuJoCo mj_kinematics + mj_collision", mj_setup, mj_best, 1e6 * mj_best / n,
          mj_best / fcl_best],
+        ["  of which MuJoCo itself (contacts not sorted)", "", raw_best, 1e6 * raw_best / n,
+         raw_best / fcl_best],
     ]))
     print(f"\nstate_in_collision (one state): {1e6 * single:.0f} us")
     print("\nconfigurations in collision, by category:")
     print(format_table(["category", "fcl", "MuJoCo", "disagree"], rows))
     write_json(out.json, {
-        "device": device, "quick": args.quick, "n_grasps": n_grasps, "n_configurations": n,
+        "device": device, "quick": args.quick, "table": args.table, "n_grasps": n_grasps,
+        "n_configurations": n,
         "repeat": repeat,
         "fcl": {"setup_s": fcl_setup, "check_s": fcl_times, "best_s": fcl_best,
                 "state_in_collision_s": single},
-        "mujoco": {"setup_s": mj_setup, "check_s": mj_times, "best_s": mj_best},
+        "mujoco": {"setup_s": mj_setup, "check_s": mj_times, "best_s": mj_best,
+                   "kinematics_and_collision_only_s": raw_best},
         "mujoco_over_fcl": mj_best / fcl_best,
         "counts": counts,
         "target_s": 2.0,
