@@ -96,14 +96,17 @@ class _Joint(NamedTuple):
     child: str
     origin: np.ndarray  # (4, 4) child frame in the parent frame at q = 0
     axis: np.ndarray  # (3,) unit axis in the child frame
-    axis_cross: np.ndarray  # (3, 3) cross-product matrix of ``axis``
+    axis_cross: tuple  # (3, 3) cross-product matrix K of ``axis``, and K @ K
+
+
+_I3 = np.eye(3)
 
 
 def _joint(name, kind, parent, child, origin, axis):
     k = np.asarray(axis, dtype=float)
     k = k / np.linalg.norm(k)
     cross = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return _Joint(name, kind, parent, child, origin, k, cross)
+    return _Joint(name, kind, parent, child, origin, k, (cross, cross @ cross))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -155,9 +158,8 @@ class _TreeKinematics:
                 if joint.kind == "prismatic":
                     T[:, :3, 3] += q[:, None] * (T[:, :3, :3] @ joint.axis)
                 else:  # Rodrigues: R = I + sin(q) K + (1 - cos(q)) K^2, K = [axis]x
-                    K = joint.axis_cross
-                    R = (np.sin(q)[:, None, None] * K
-                         + (1 - np.cos(q))[:, None, None] * (K @ K)) + np.eye(3)
+                    K, K2 = joint.axis_cross
+                    R = (np.sin(q)[:, None, None] * K + (1 - np.cos(q))[:, None, None] * K2) + _I3
                     T[:, :3, :3] = T[:, :3, :3] @ R
             out[joint.child] = T
         return out
