@@ -616,28 +616,35 @@ class CollisionScene:
     # ------------------------------------------------------------------------------------------
     # public checks
 
-    def configuration_collisions(self, q_left, q_right, object_poses, widths) -> CollisionReport:
-        """Collisions of ``n`` dual-arm configurations, both grippers holding the object.
+    def configuration_collisions(self, q_left, q_right, object_poses, widths, *,
+                                 holding=("left", "right"), operations=None) -> CollisionReport:
+        """Collisions of ``n`` dual-arm states, by default configurations where both grippers hold
+        the object.
 
         Args:
           q_left, q_right: ``(n, n_dof)`` joint angles [rad].
           object_poses: ``(n, 4, 4)`` object poses in the world.
-          widths: ``(n, 2)`` grasp widths of the left and right gripper [m].
+          widths: ``(n, 2)`` finger openings of the left and right gripper [m]: the grasp widths
+            of holding grippers (see :meth:`state_in_collision`).
+          holding: the arms that hold the object in every state.
+          operations: indices of the operations whose keep-out cylinders count (default all;
+            the others' columns of ``blocked_operations`` are False).
 
         Returns:
           :class:`CollisionReport`. Each arm's own categories are computed once per distinct
-          (joint angles, object pose, width), the arm-arm test once per configuration.
+          (joint angles, object pose, width), the arm-arm test once per state.
         """
         q_left, q_right, object_poses, widths = self._check_states(q_left, q_right, object_poses,
                                                                    widths)
+        ops = self._check_holding_and_operations(holding, operations)
         n = len(q_left)
         per_arm, placed = {}, {}
         for a, (arm, q) in enumerate((("left", q_left), ("right", q_right))):
             key = np.concatenate([q, object_poses.reshape(n, 16), widths[:, a:a + 1]], axis=1)
             _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
             inverse = inverse.reshape(-1)
-            unique = self._place(arm, q[first], widths[first, a], True)
-            checks = self._arm_checks(arm, unique, object_poses[first])
+            unique = self._place(arm, q[first], widths[first, a], arm in holding)
+            checks = self._arm_checks(arm, unique, object_poses[first], operations=ops)
             per_arm[arm] = {k: v[inverse] for k, v in checks.items()}
             placed[arm] = tuple(v[inverse] for v in unique)
         _, first, inverse = np.unique(object_poses.reshape(n, 16), axis=0, return_index=True,
@@ -696,14 +703,7 @@ class CollisionScene:
 
     def _state(self, q_left, q_right, object_pose, widths, holding, operations, found):
         q_left, q_right, pose, widths = self._check_states(q_left, q_right, object_pose, widths)
-        if isinstance(holding, str) or set(holding) - {"left", "right"}:
-            raise ValueError(f"holding must be a tuple of 'left' and/or 'right'; got {holding!r}")
-        ops = np.arange(self.n_ops) if operations is None else np.asarray(operations, dtype=int)
-        ops = ops.reshape(-1)
-        bad = ops[(ops < 0) | (ops >= self.n_ops)]
-        if len(bad):
-            raise ValueError(f"operation index {int(bad[0])} out of range for {self.n_ops} "
-                             "operations")
+        ops = self._check_holding_and_operations(holding, operations)
         placed = {arm: self._place(arm, q, widths[:, a], arm in holding)
                   for a, (arm, q) in enumerate((("left", q_left), ("right", q_right)))}
         for arm in ("left", "right"):
@@ -714,6 +714,17 @@ class CollisionScene:
                               "arm_arm")[0]
         hit |= self._object_static_hits(pose, found)[0]
         return bool(found) if found is not None else bool(hit)
+
+    def _check_holding_and_operations(self, holding, operations):
+        if isinstance(holding, str) or set(holding) - {"left", "right"}:
+            raise ValueError(f"holding must be a tuple of 'left' and/or 'right'; got {holding!r}")
+        ops = np.arange(self.n_ops) if operations is None else np.asarray(operations, dtype=int)
+        ops = ops.reshape(-1)
+        bad = ops[(ops < 0) | (ops >= self.n_ops)]
+        if len(bad):
+            raise ValueError(f"operation index {int(bad[0])} out of range for {self.n_ops} "
+                             "operations")
+        return ops
 
     def _check_states(self, q_left, q_right, object_poses, widths):
         dof = len(self._arms["left"].joint_names)

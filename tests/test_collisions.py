@@ -118,6 +118,20 @@ def test_batched_equals_single_states(setup):
             assert scene.state_in_collision(*state, operations=free_ops) == others[i]
 
 
+def test_holding_and_operations_in_batches(setup):
+    _, robot, scene, _ = setup
+    states = _random_states(robot, 30, seed=4)
+    for holding, ops in ((("left",), None), ((), [0, 5, 9]), (("right",), [])):
+        report = scene.configuration_collisions(*states, holding=holding, operations=ops)
+        for i in range(len(states[0])):
+            single = scene.state_in_collision(*(s[i] for s in states), holding=holding,
+                                              operations=ops)
+            assert single == report.in_collision[i], (holding, ops, i)
+        if ops is not None:
+            others = np.setdiff1d(np.arange(scene.n_ops), ops)
+            assert not report.blocked_operations[:, others].any()
+
+
 def test_keep_out_cylinders_of_the_board(setup):
     task, _, scene, _ = setup
     start, end = scene.tool_segments
