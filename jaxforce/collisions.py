@@ -690,6 +690,81 @@ class CollisionScene:
         self._state(q_left, q_right, object_pose, widths, holding, operations, found)
         return found
 
+    def state_clearance(self, q_left, q_right, object_pose, widths, *, holding=("left", "right"),
+                        operations=None, cutoff: float = 0.05) -> float:
+        """The smallest distance [m] between two checked bodies of one state (every pair of
+        :meth:`state_in_collision`), 0 when it collides, ``cutoff`` when none is nearer."""
+        if self.state_in_collision(q_left, q_right, object_pose, widths, holding=holding,
+                                   operations=operations):
+            return 0.0
+        import fcl
+
+        q_left, q_right, pose, widths = self._check_states(q_left, q_right, object_pose, widths)
+        ops = self._check_holding_and_operations(holding, operations)
+        placed = {arm: self._place(arm, q, widths[:, a], arm in holding)
+                  for a, (arm, q) in enumerate((("left", q_left), ("right", q_right)))}
+        best = float(cutoff)
+        request = fcl.DistanceRequest()
+
+        def distance(i, Ti, other, To, bound):
+            nonlocal best
+            if bound >= best:
+                return
+            a = self._objects[i]
+            a.setTransform(fcl.Transform(Ti[:3, :3], Ti[:3, 3]))
+            if To is not None:
+                other.setTransform(fcl.Transform(To[:3, :3], To[:3, 3]))
+            best = min(best, float(fcl.distance(a, other, request, fcl.DistanceResult())))
+
+        pairs = [(self._self_pairs["left"], placed["left"], placed["left"]),
+                 (self._self_pairs["right"], placed["right"], placed["right"]),
+                 (self._arm_arm_pairs, placed["left"], placed["right"]),
+                 (self._static_pairs["left"], None, placed["left"]),
+                 (self._static_pairs["right"], None, placed["right"])]
+        for pair_set, placed_a, (poses_b, centres_b) in pairs:
+            if placed_a is None:
+                poses_a, centres_a = pair_set.static
+                ka = np.arange(len(pair_set.a))
+            else:
+                poses_a, centres_a = placed_a[0][0], placed_a[1][0]
+                ka = pair_set.ka
+            gap = (np.linalg.norm(centres_a[ka] - centres_b[0, pair_set.kb], axis=1)
+                   - pair_set.reach)
+            for p in np.argsort(gap):
+                distance(pair_set.a[p], poses_a[ka[p]], self._objects[pair_set.b[p]],
+                         poses_b[0, pair_set.kb[p]], gap[p])
+        T = pose[0]
+        start, end = self.tool_segments
+        for arm, (poses, centres) in placed.items():
+            spec = self._arms[arm]
+            local = (centres[0] - T[:3, 3]) @ T[:3, :3]
+            lo, hi = self._object_box
+            gap = np.linalg.norm(np.maximum(0, np.maximum(lo - local, local - hi)), axis=1)
+            for k in np.argsort(gap - spec.radii):
+                distance(spec.geoms[k], poses[0, k], self._object, T, gap[k] - spec.radii[k])
+            if self._table is not None:
+                table, middle, half = self._table
+                gap = np.linalg.norm(np.maximum(np.abs(centres[0] - middle) - half, 0), axis=1)
+                for k in range(len(spec.geoms)):
+                    distance(spec.geoms[k], poses[0, k], table, None, gap[k] - spec.radii[k])
+            a_w = start[ops] @ T[:3, :3].T + T[:3, 3]
+            b_w = end[ops] @ T[:3, :3].T + T[:3, 3]
+            d = _segment_distance(centres[0][:, None], a_w[None], b_w[None])  # (G, ops)
+            for k, o in zip(*np.nonzero(d - spec.radii[:, None] - self.tool_radius < best)):
+                tool, local_T = self._tools[ops[o]]
+                distance(spec.geoms[k], poses[0, k], tool, T @ local_T,
+                         d[k, o] - spec.radii[k] - self.tool_radius)
+        self._object.setTransform(fcl.Transform(T[:3, :3], T[:3, 3]))
+        others = [(self._objects[i], Ts) for i, Ts in self._static]
+        if self._table is not None:
+            others.append((self._table[0], None))
+        for other, Ts in others:
+            if Ts is not None:
+                other.setTransform(fcl.Transform(Ts[:3, :3], Ts[:3, 3]))
+            best = min(best, float(fcl.distance(self._object, other, request,
+                                                fcl.DistanceResult())))
+        return best
+
     def require_free(self, q_left, q_right, object_pose, widths, *, holding=("left", "right"),
                      operations=None, what: str = "state") -> None:
         """Raise ``ValueError`` naming every colliding pair of one state (``what`` names it in the

@@ -132,6 +132,21 @@ def test_holding_and_operations_in_batches(setup):
             assert not report.blocked_operations[:, others].any()
 
 
+def test_clearance_matches_mujoco_distances(setup):
+    _, robot, scene, reference = setup
+    states = _random_states(robot, 60, seed=5)
+    report = scene.configuration_collisions(*states)
+    free = np.flatnonzero(~report.in_collision)[:12]
+    assert len(free) >= 8
+    for i in free:
+        state = [s[i] for s in states]
+        theirs = min(reference.distances(*state, distmax=0.1).values())
+        mine = scene.state_clearance(*state, cutoff=0.1)
+        assert abs(mine - theirs) < BORDERLINE, (i, mine, theirs)
+    hit = int(np.flatnonzero(report.in_collision)[0])
+    assert scene.state_clearance(*(s[hit] for s in states)) == 0.0
+
+
 def test_keep_out_cylinders_of_the_board(setup):
     task, _, scene, _ = setup
     start, end = scene.tool_segments
