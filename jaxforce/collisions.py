@@ -344,6 +344,7 @@ class CollisionScene:
         self.link_names = tuple(dict.fromkeys(g.link for g in geoms))
         self._objects = [fcl.CollisionObject(g.shape, fcl.Transform()) for g in geoms]
         self._request = fcl.CollisionRequest()
+        self._last_arm = {}  # arm -> (state key, placement, own collision) of the last state
         limits = {j.name: tuple(j.range) for j in spec.joints if j.range[0] < j.range[1]}
         joint_by_name = {j.name: j for j in self._kin.joints}
 
@@ -779,11 +780,22 @@ class CollisionScene:
     def _state(self, q_left, q_right, object_pose, widths, holding, operations, found):
         q_left, q_right, pose, widths = self._check_states(q_left, q_right, object_pose, widths)
         ops = self._check_holding_and_operations(holding, operations)
-        placed = {arm: self._place(arm, q, widths[:, a], arm in holding)
-                  for a, (arm, q) in enumerate((("left", q_left), ("right", q_right)))}
-        for arm in ("left", "right"):
-            checks = self._arm_checks(arm, placed[arm], pose, found, ops)
-            if found is None and any(v.any() for v in checks.values()):
+        placed = {}
+        for a, (arm, q) in enumerate((("left", q_left), ("right", q_right))):
+            # a motion planner moves one arm while the other keeps its state: reuse that arm's
+            # placement and own checks from the previous call
+            key = (q.tobytes(), widths[:, a].tobytes(), pose.tobytes(), arm in holding,
+                   ops.tobytes())
+            last = self._last_arm.get(arm)
+            if found is None and last is not None and last[0] == key:
+                placed[arm], collides = last[1], last[2]
+            else:
+                placed[arm] = self._place(arm, q, widths[:, a], arm in holding)
+                checks = self._arm_checks(arm, placed[arm], pose, found, ops)
+                collides = any(v.any() for v in checks.values())
+                if found is None:
+                    self._last_arm[arm] = (key, placed[arm], collides)
+            if found is None and collides:
                 return True
         hit = self._pair_hits(self._arm_arm_pairs, placed["left"], placed["right"], found,
                               "arm_arm")[0]
