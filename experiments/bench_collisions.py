@@ -6,8 +6,8 @@ once by the library (python-fcl) and once by MuJoCo's collision pipeline on a mo
 meshes (its URDF import, ``mj_kinematics`` + ``mj_collision`` per configuration; the model of
 tests/collision_reference.py). Prints the setup and check times of both, their ratio, how many
 configurations each category removes and whether both agree; also the time of one
-``state_in_collision`` call. Target (issue 72): all configurations in at most 2 s on the 2-core
-CPU.
+``state_in_collision`` call (both arms moved since the last call, or only one). Target
+(issue 72): all configurations in at most 2 s on the 2-core CPU.
 
     python experiments/bench_collisions.py [--quick] [--grasps 100] [--repeat 3] [--table]
 """
@@ -72,11 +72,18 @@ def main(argv=None):
         t = time.perf_counter()
         report = scene.configuration_collisions(*states)
         fcl_times.append(time.perf_counter() - t)
+    # one state at a time: both arms new in every call (shuffled), then the right arm held still
     k = min(n, 200)
+    order = np.random.default_rng(args.seed).permutation(n)[:k]
     t = time.perf_counter()
-    for i in range(k):
+    for i in order:
         scene.state_in_collision(*(s[i] for s in states))
     single = (time.perf_counter() - t) / k
+    t = time.perf_counter()
+    for i in order:
+        scene.state_in_collision(states[0][i], states[1][0], states[2][i],
+                                 [states[3][i, 0], states[3][0, 1]], holding=("left",))
+    one_arm = (time.perf_counter() - t) / k
 
     with tempfile.TemporaryDirectory() as folder:
         t = time.perf_counter()
@@ -112,7 +119,8 @@ def main(argv=None):
         ["  of which MuJoCo itself (contacts not sorted)", "", raw_best, 1e6 * raw_best / n,
          raw_best / fcl_best],
     ]))
-    print(f"\nstate_in_collision (one state): {1e6 * single:.0f} us")
+    print(f"\nstate_in_collision, one state: {1e6 * single:.0f} us with both arms moved, "
+          f"{1e6 * one_arm:.0f} us with one")
     print("\nconfigurations in collision, by category:")
     print(format_table(["category", "fcl", "MuJoCo", "disagree"], rows))
     write_json(out.json, {
@@ -120,7 +128,7 @@ def main(argv=None):
         "n_configurations": n,
         "repeat": repeat,
         "fcl": {"setup_s": fcl_setup, "check_s": fcl_times, "best_s": fcl_best,
-                "state_in_collision_s": single},
+                "state_in_collision_s": single, "state_in_collision_one_arm_s": one_arm},
         "mujoco": {"setup_s": mj_setup, "check_s": mj_times, "best_s": mj_best,
                    "kinematics_and_collision_only_s": raw_best},
         "mujoco_over_fcl": mj_best / fcl_best,
