@@ -19,6 +19,15 @@ A task file (see README "Task files" and ``jaxforce/task_files/*.toml``)::
     n_poses = 1                   # candidate object poses (the first is the working pose)
     seed = 0
 
+    [robot]                       # optional: the built-in dual-arm Panda station by default
+    left_base_xyz = [0.0, 0.30, 0.80]   # m, world frame; also left_base_rpy (rad), right_base_*
+    # or a URDF of your own: urdf, left_link, right_link (gripper frames), srdf, root_link
+
+    [scene]                       # optional
+    table = true                  # table_center = [0.55, 0.0, 0.70], table_size = [0.6, 0.8] (m)
+    tool_radius = 0.03            # m, keep-out cylinder around each operation's tool axis,
+    tool_length = 0.30            # m, reaching this far out of the surface
+
     [[operations]]                # in task order; fields per type in OPERATION_TYPES
     type = "circular_cut"
     center = [0.0, 0.0, 0.01]
@@ -64,6 +73,10 @@ __all__ = [
 # An operation point may lie this fraction of the object's bounding-box diagonal off its surface
 # (task files round coordinates; a point further away is a mistake, not rounding).
 SURFACE_TOLERANCE = 0.02
+
+# The default table under the held object: the centre of its top surface and its size [m].
+_TABLE_CENTER = (0.55, 0.0, 0.70)
+_TABLE_SIZE = (0.6, 0.8)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,7 +143,7 @@ SCHEMA: dict[str, Any] = {
     },
     "scene": {
         "table": Field("bool"), "table_center": Field("vec3", "m"),
-        "table_size": Field("vec2", "m", **_POSITIVE), "tool_radius": Field("float", "m", low=0.0),
+        "table_size": Field("vec2", "m", **_POSITIVE), "tool_radius": _LENGTH,
         "tool_length": _LENGTH,
     },
     "motion": {
@@ -179,13 +192,12 @@ class Task:
       gripper: a ``jaxforce.grasps.Gripper``.
       robot: path of a URDF, or ``None`` for the built-in dual-arm robot.
       robot_links: ``(left, right)`` end-effector link names of a user URDF.
-      robot_root: root link of a user URDF (``None``: the URDF's root).
-      robot_srdf: path of the user URDF's SRDF (disabled collision pairs), or ``None``.
-      robot_bases: base poses given in ``[robot]``, ``{"left": {"xyz": (3,) m, "rpy": (3,) rad},
-        "right": {...}}`` in the world frame, holding only the arms and keys the file gave
-        (empty: the robot's default bases).
-      scene: the ``[scene]`` table as given, keys ``table`` (bool), ``table_center`` ((3,) m),
-        ``table_size`` ((2,) m), ``tool_radius`` (m), ``tool_length`` (m); empty: defaults.
+      robot_srdf: path of the user URDF's SRDF (its disabled collision pairs), or ``None``.
+      robot_root: root link of a user URDF (default: its root).
+      robot_bases: ``{"left": (xyz, rpy), "right": (xyz, rpy)}`` base poses of the built-in
+        robot's arms [m, rad], ``None`` for the default placement.
+      table: ``(center (3,), size (2,))`` of a table top under the object [m], or ``None``.
+      tool_radius, tool_length: the keep-out cylinder around each operation's tool axis [m].
       motion: the ``[motion]`` table as given, keys ``planner`` (str), ``time_limit`` (s),
         ``resolution`` (rad); empty: defaults.
       n_grasps: candidate grasps per arm.
@@ -202,14 +214,16 @@ class Task:
     gripper: Any = None
     robot: str | None = None
     robot_links: tuple[str, str] | None = None
+    robot_srdf: str | None = None
+    robot_root: str | None = None
+    robot_bases: dict | None = None
+    table: tuple | None = None
+    tool_radius: float = 0.03
+    tool_length: float = 0.30
     n_grasps: int = 200
     n_poses: int = 1
     object_poses: np.ndarray | None = None
     seed: int = 0
-    robot_root: str | None = None
-    robot_srdf: str | None = None
-    robot_bases: dict = dataclasses.field(default_factory=dict)
-    scene: dict = dataclasses.field(default_factory=dict)
     motion: dict = dataclasses.field(default_factory=dict)
 
     def __post_init__(self):
@@ -228,6 +242,10 @@ class Task:
                 raise ValueError(f"{where}: {key} must be an integer >= {low}, got {value!r}")
         if self.robot is not None and self.robot_links is None:
             raise ValueError(f"{where}: a robot URDF needs robot_links (left, right)")
+        for key in ("tool_radius", "tool_length"):
+            value = getattr(self, key)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"{where}: [scene] {key} must be > 0 m, got {value!r}")
         if self.gripper is None:
             from .grasps import Gripper
 
@@ -243,8 +261,9 @@ class Task:
         from . import kinematics as K
 
         if self.robot is None:
-            return K.default_robot(lazy=lazy)
-        return K.load_robot(self.robot, *self.robot_links, root_link=self.robot_root, lazy=lazy)
+            return K.default_robot(lazy=lazy, bases=self.robot_bases)
+        return K.load_robot(self.robot, *self.robot_links, srdf=self.robot_srdf,
+                            root_link=self.robot_root, lazy=lazy)
 
 
 # --------------------------------------------------------------------------------------------
@@ -523,13 +542,27 @@ def task_from_dict(d: dict, base: Path | None = None) -> Task:
     except ValueError as e:
         raise ValueError(f"[gripper]: {e}") from None
     planner = tables["planner"]
-    bases = {}
-    for arm in ("left", "right"):
-        for part in ("xyz", "rpy"):
-            if f"{arm}_base_{part}" in robot:
-                bases.setdefault(arm, {})[part] = tuple(robot[f"{arm}_base_{part}"].tolist())
-    scene = {k: tuple(v.tolist()) if isinstance(v, np.ndarray) else v
-             for k, v in tables["scene"].items()}
+    given = [f"{arm}_base_{part}" for arm in ("left", "right") for part in ("xyz", "rpy")
+             if f"{arm}_base_{part}" in robot]
+    bases = None
+    if given:
+        if "urdf" in robot:
+            raise ValueError(f"[robot] {given[0]}: base poses place the built-in Panda station's "
+                             "arms; a user URDF places its own")
+        from .kinematics import DEFAULT_BASES
+
+        bases = {arm: tuple(tuple(robot[f"{arm}_base_{part}"].tolist())
+                            if f"{arm}_base_{part}" in robot else default[i]
+                            for i, part in enumerate(("xyz", "rpy")))
+                 for arm, default in DEFAULT_BASES.items()}
+    scene = tables["scene"]
+    table = None
+    if scene.get("table", False):
+        center = scene.get("table_center", np.array(_TABLE_CENTER))
+        size = scene.get("table_size", np.array(_TABLE_SIZE))
+        table = (tuple(center.tolist()), tuple(size.tolist()))
+    elif "table_center" in scene or "table_size" in scene:
+        raise ValueError("[scene] table_center / table_size: given without table = true")
     return Task(
         name=name,
         object=obj,
@@ -542,7 +575,9 @@ def task_from_dict(d: dict, base: Path | None = None) -> Task:
         robot_root=robot.get("root_link"),
         robot_srdf=robot.get("srdf"),
         robot_bases=bases,
-        scene=scene,
+        table=table,
+        tool_radius=scene.get("tool_radius", 0.03),
+        tool_length=scene.get("tool_length", 0.30),
         motion=tables["motion"],
         n_grasps=planner.get("n_grasps", 200),
         n_poses=planner.get("n_poses", 1),
