@@ -165,8 +165,11 @@ def test_the_valid_documents_load():
             "scene": {"table": True, "table_size": [1.0, 0.8], "tool_radius": 0.03},
             "motion": {"planner": "RRTConnect", "time_limit": 2.0, "resolution": 0.05}}
     task = task_from_dict(rich)
-    assert task.robot_bases == {"left": {"xyz": (0.0, 0.3, 0.8)}, "right": {"rpy": (0.0, 0.0, 0.1)}}
-    assert task.scene == {"table": True, "table_size": (1.0, 0.8), "tool_radius": 0.03}
+    # what the file leaves out keeps the station's default placement
+    assert task.robot_bases == {"left": ((0.0, 0.3, 0.8), (0.0, 0.0, 0.0)),
+                                "right": ((0.0, -0.3, 0.8), (0.0, 0.0, 0.1))}
+    assert task.table == ((0.55, 0.0, 0.70), (1.0, 0.8))
+    assert task.tool_radius == 0.03
     assert task.motion["time_limit"] == 2.0
     for path in sorted((ROOT / "jaxforce" / "task_files").glob("*.toml")):
         load_task(path)
