@@ -307,6 +307,11 @@ def main(argv=None):
     return result
 
 
+def per_draw(category: dict, n_draw: int) -> float:
+    """Conic-stable configurations per ``n_draw`` idealized-stable ones, pooled over operations."""
+    return n_draw * sum(category["conic_remaining_per_op"]) / sum(category["drawn_per_op"])
+
+
 def make_figures(result, out: common.Outputs):
     from jaxforce import plots
 
@@ -314,15 +319,18 @@ def make_figures(result, out: common.Outputs):
     names = [CATEGORY_NAMES[k] for k in cats]
     n_draw = result["params"]["n_draw"]
     fig, ax = plots.new_figure(1, 1, size=(6.4, 4.2))
-    # Mean per operation, so that the bars read against the seed's "of 50".
+    # Per n_draw idealized-stable configurations, pooled over the operations (an operation near
+    # the board's centre may have fewer than n_draw to draw from): the thesis's "of 50" scale.
     plots.plot_grouped_bars(
         names,
-        {"idealized (drawn stable)": [np.mean(c["drawn_per_op"]) for c in cats.values()],
-         "conic, nF = 4": [c["mean_remaining_per_op"] for c in cats.values()]},
-        ax=ax, ylabel=f"stable configurations per operation (of {n_draw})", fmt="{:.1f}",
-        reference={"seed (thesis Sec. 4.4.2)": [None if c["seed_remaining_of_50"] is None
-                                                else c["seed_remaining_of_50"] * n_draw / 50 for c in cats.values()]})
-    ax.set_ylim(0, n_draw * 1.15)
+        {"idealized (drawn stable)": [float(n_draw)] * len(cats),
+         "conic, nF = 4": [per_draw(c, n_draw) for c in cats.values()]},
+        ax=ax, ylabel=f"conic-stable per {n_draw} idealized-stable configurations", fmt="{:.1f}",
+        reference={"thesis Sec. 4.4.2": [None if c["seed_remaining_of_50"] is None
+                                         else c["seed_remaining_of_50"] * n_draw / 50
+                                         for c in cats.values()]})
+    ax.set_ylim(0, n_draw * 1.3)
+    ax.legend(loc="upper center", ncol=3, fontsize=8)
     ax.set_title(f"{result['params']['n_ops']} operations per category, {n_draw} idealized-stable configurations "
                  f"each\n({result['params']['n_configs']} candidates, board {result['params']['mass_kg']:.2f} kg, "
                  f"mu = {result['params']['mu']:g})", fontsize=9)
@@ -355,7 +363,7 @@ def report(result) -> str:
     for kind, c in result["categories"].items():
         seed = c["seed_remaining_of_50"]
         rows.append([CATEGORY_NAMES[kind], f"{c['half_angle_deg']:.0f}", c["checked"], c["conic_remaining"],
-                     f"{c['mean_remaining_per_op']:.1f} / {p['n_draw']}",
+                     f"{per_draw(c, p['n_draw']):.1f} / {p['n_draw']}",
                      "lost" if seed is None else f"{seed} / 50",
                      f"{c['seconds']['ideal_pairs'] * 1e3:.1f}", f"{c['seconds']['conic_pairs'] * 1e3:.1f}",
                      f"{c['conic_over_ideal_time']:.2f}"])
@@ -363,8 +371,8 @@ def report(result) -> str:
              f"{p.get('n_valid_configs', p['n_configs'])} valid ones ({p['n_grasps']} grasps per arm), "
              f"joint-torque limits {'on' if p['joint_limits'] else 'off'}",
              "", common.format_table(
-                 ["category", "half-angle [deg]", "checked (ideal-stable)", "conic-stable", "mean per op",
-                  "seed", "ideal [ms]", "conic nF=4 [ms]", "time ratio"], rows), ""]
+                 ["category", "half-angle [deg]", "checked (ideal-stable)", "conic-stable", "per drawn",
+                  "thesis", "ideal [ms]", "conic nF=4 [ms]", "time ratio"], rows), ""]
     angles = [s["half_angle_deg"] for s in next(iter(result["categories"].values()))["sweep_half_angle"]]
     lines.append(common.format_table(
         ["category"] + [f"{a:g} deg" for a in angles],

@@ -90,7 +90,7 @@ __all__ = [
 _BACKENDS = ("auto", "c", "mjx")
 _PADS = ("sphere", "capsule", "box")
 _OBJECT_GEOMS = ("auto", "box", "cylinder", "mesh")
-# MJX's collision table (mujoco/mjx/_src/collision_driver.py, 3.17) for the pad x object pairs
+# MJX's collision table (mujoco/mjx/_src/collision_driver.py, 4.2) for the pad x object pairs
 # this module builds; the C backend collides every pair.
 _MJX_PAIRS = {("sphere", "box"), ("sphere", "mesh"), ("sphere", "cylinder"), ("capsule", "box"),
               ("capsule", "mesh"), ("capsule", "cylinder"), ("box", "box"), ("box", "mesh")}
@@ -244,7 +244,7 @@ def _object_shape(obj, params: SimParams):
 def _check_pairs(obj_kind: str, params: SimParams, backend: str):
     if backend == "mjx" and (params.pad, obj_kind) not in _MJX_PAIRS:
         raise ValueError(f"MJX has no collision function for {params.pad} pads against a {obj_kind} object "
-                         f"(mujoco.mjx 3.17's collision table); use sphere/capsule pads, another object_geom, "
+                         f"(mujoco.mjx 4.2 collision table); use sphere/capsule pads, another object_geom, "
                          f"or backend='c'")
 
 

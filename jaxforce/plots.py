@@ -375,7 +375,8 @@ def plot_plan(task, plan, stable=None, *, margin=None, sequences=None, ax=None, 
     top, mat = ax
     configs = _np.asarray(plan.configurations)
     plot_top_view(task, configs, plan.grasps, ax=top)
-    top.set_title(f"{task.name}: {plan.gripper_moves} gripper moves, min margin {plan.min_margin:.2f}", fontsize=9)
+    moves = f"{plan.gripper_moves} gripper move" + ("" if plan.gripper_moves == 1 else "s")
+    top.set_title(f"{task.name}: {moves}, smallest margin {plan.min_margin:.2f}", fontsize=9)
     seqs = {"DP plan": configs}
     for name, c in (sequences or {}).items():
         seqs[name] = _np.asarray(c)
