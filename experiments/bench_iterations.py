@@ -9,7 +9,6 @@ the 40-iteration float64 answer. The data behind compacting a batch between iter
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -42,22 +41,40 @@ def main(argv=None):
     reference = np.asarray(solver.solve_safety_factor(points, normals, wrench, **kw, n_iter=40).s)
     rows = []
     for name, dtype in (("float64", None), ("float32", np.float32)):
-        solver.solve_safety_factor(points, normals, wrench, **kw, n_iter=BUDGETS[0], dtype=dtype)  # compile
+        solver.solve_safety_factor(
+            points, normals, wrench, **kw, n_iter=BUDGETS[0], dtype=dtype
+        )  # compile
         for n_iter in BUDGETS:
             start = time.perf_counter()
             for _ in range(2):
-                sol = solver.solve_safety_factor(points, normals, wrench, **kw, n_iter=n_iter, dtype=dtype)
+                sol = solver.solve_safety_factor(
+                    points, normals, wrench, **kw, n_iter=n_iter, dtype=dtype
+                )
                 s = np.asarray(sol.s)
             seconds = (time.perf_counter() - start) / 2
-            rows.append({"dtype": name, "n_iter": n_iter, "lp_per_s": n / seconds,
-                         "converged": float(np.mean(np.asarray(sol.status) == solver.Status.CONVERGED)),
-                         "max_abs_diff_vs_float64_40": float(np.max(np.abs(s - reference)))})
-            print(f"{name} {n_iter:2d} iterations: {rows[-1]['lp_per_s']:9.4g} LP/s, converged "
-                  f"{rows[-1]['converged']:.5f}, max |s - s_40| {rows[-1]['max_abs_diff_vs_float64_40']:.2e}",
-                  flush=True)
-    result = {"script": "bench_iterations", "device": common.device_string(), "quick": bool(args.quick), "n": n,
-              "seed": args.seed,
-              "rows": rows}
+            rows.append(
+                {
+                    "dtype": name,
+                    "n_iter": n_iter,
+                    "lp_per_s": n / seconds,
+                    "converged": float(np.mean(np.asarray(sol.status) == solver.Status.CONVERGED)),
+                    "max_abs_diff_vs_float64_40": float(np.max(np.abs(s - reference))),
+                }
+            )
+            print(
+                f"{name} {n_iter:2d} iterations: {rows[-1]['lp_per_s']:9.4g} LP/s, converged "
+                f"{rows[-1]['converged']:.5f}, max |s - s_40| "
+                f"{rows[-1]['max_abs_diff_vs_float64_40']:.2e}",
+                flush=True,
+            )
+    result = {
+        "script": "bench_iterations",
+        "device": common.device_string(),
+        "quick": bool(args.quick),
+        "n": n,
+        "seed": args.seed,
+        "rows": rows,
+    }
     if args.out:
         common.write_json(Path(args.out), result)
         print(f"wrote {args.out}")

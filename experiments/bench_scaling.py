@@ -29,8 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 
 SCRIPT = "bench_scaling"
-CPU_BATCHES = tuple(2 ** k for k in range(6, 17, 2))  # 64 .. 65,536
-GPU_BATCHES = tuple(2 ** k for k in range(8, 23, 2))  # 256 .. 4,194,304
+CPU_BATCHES = tuple(2**k for k in range(6, 17, 2))  # 64 .. 65,536
+GPU_BATCHES = tuple(2**k for k in range(8, 23, 2))  # 256 .. 4,194,304
 PLAN_GRASPS = (50, 100, 200, 500, 1000)
 # A planning size whose predecessor took longer than this is skipped (and said so) on this device.
 PLAN_BUDGET_S = 900.0
@@ -40,7 +40,8 @@ def edge_pinch_lps(n, rng, board):
     """``n`` LPs: two antipodal pinches on the board's long edges, loaded by gravity at a random
     tilt plus a 20 N cut with 10 N pressure at a random point of the top face.
 
-    Returns ``points (n, 4, 3)`` (about the centre of mass), ``normals (n, 4, 3)``, ``wrench (n, 6)``.
+    Returns ``points (n, 4, 3)`` (about the centre of mass), ``normals (n, 4, 3)``, ``wrench (n,
+    6)``.
     """
     from jaxforce.objects import gravity_wrench, rotation_matrix
 
@@ -55,7 +56,10 @@ def edge_pinch_lps(n, rng, board):
     tilt = np.stack([rotation_matrix(rng.normal(size=3), a) for a in rng.uniform(0, 0.5, n)])
     phi = rng.uniform(0, 2 * np.pi, n)
     force = np.stack([20 * np.cos(phi), 20 * np.sin(phi), np.full(n, -10.0)], 1)
-    at = np.stack([rng.uniform(-hx, hx, n) * 0.8, rng.uniform(-hy, hy, n) * 0.8, np.full(n, hz)], 1) - board.com
+    at = (
+        np.stack([rng.uniform(-hx, hx, n) * 0.8, rng.uniform(-hy, hy, n) * 0.8, np.full(n, hz)], 1)
+        - board.com
+    )
     wrench = gravity_wrench(board.mass, tilt) + np.concatenate([force, np.cross(at, force)], 1)
     return points, normals, wrench
 
@@ -75,14 +79,25 @@ def measure_throughput(batches, dtypes, rng, *, repeat, progress, highs_n, limit
     for dtype in dtypes:
         for b in batches:
             args = (points[:b], normals[:b], wrench[:b])
-            fn = lambda: solver.safety_factor(*args, mu=mu, fmax=fmax, torsion=torsion, dtype=dtype)  # noqa: E731
+
+            def fn(args=args, dtype=dtype):
+                return solver.safety_factor(*args, mu=mu, fmax=fmax, torsion=torsion, dtype=dtype)
+
             start = time.perf_counter()
             s = np.asarray(fn())
             first = time.perf_counter() - start
             _, best = common.timed(fn, repeat=repeat)
             name = np.dtype(dtype).name
-            rec = {"device": device, "dtype": name, "batch": int(b), "seconds": best, "first_call_s": first,
-                   "lp_per_s": b / best, "nan": int(np.isnan(s).sum()), "stable_fraction": float((s >= 1).mean())}
+            rec = {
+                "device": device,
+                "dtype": name,
+                "batch": int(b),
+                "seconds": best,
+                "first_call_s": first,
+                "lp_per_s": b / best,
+                "nan": int(np.isnan(s).sum()),
+                "stable_fraction": float((s >= 1).mean()),
+            }
             if name == "float64":
                 s64[b] = s
             elif b in s64:
@@ -98,27 +113,52 @@ def measure_throughput(batches, dtypes, rng, *, repeat, progress, highs_n, limit
         H = rng.normal(scale=0.05, size=(b, 28, 40))
         h = np.full((b, 28), 50.0)
         args = (points[:b], normals[:b], wrench[:b])
-        fn = lambda: solver.safety_factor(*args, mu=mu, fmax=fmax, torsion=torsion, limits=(H, h))  # noqa: E731
+
+        def fn(args=args):
+            return solver.safety_factor(*args, mu=mu, fmax=fmax, torsion=torsion, limits=(H, h))
+
         start = time.perf_counter()
         s = np.asarray(fn())
         first = time.perf_counter() - start
         _, best = common.timed(fn, repeat=repeat)
-        records.append({"device": device, "dtype": "float64", "batch": int(b), "seconds": best, "first_call_s": first,
-                        "lp_per_s": b / best, "nan": int(np.isnan(s).sum()), "stable_fraction": float((s >= 1).mean()),
-                        "limit_rows": 28})
+        records.append(
+            {
+                "device": device,
+                "dtype": "float64",
+                "batch": int(b),
+                "seconds": best,
+                "first_call_s": first,
+                "lp_per_s": b / best,
+                "nan": int(np.isnan(s).sum()),
+                "stable_fraction": float((s >= 1).mean()),
+                "limit_rows": 28,
+            }
+        )
     # HiGHS on LPs of the same set, in this run: the reference rate, and the accuracy on the
     # smallest batch (compared with its float64 answers: no extra solver compilation).
     n = min(highs_n, max(batches))
     start = time.perf_counter()
-    ref = np.array([common.highs_safety_factor(points[i], normals[i], wrench[i], mu=mu, fmax=fmax, torsion=torsion)
-                    for i in range(n)])
+    ref = np.array(
+        [
+            common.highs_safety_factor(
+                points[i], normals[i], wrench[i], mu=mu, fmax=fmax, torsion=torsion
+            )
+            for i in range(n)
+        ]
+    )
     highs_s = time.perf_counter() - start
     b0 = min(s64)
     k = min(n, b0)
     ours = s64[b0][:k]
-    highs = {"device": device, "n": n, "seconds": highs_s, "lp_per_s": n / highs_s, "n_compared": k,
-             "max_abs_diff_float64": float(np.max(np.abs(ours - ref[:k]))),
-             "decisions_agree": float(np.mean((ours >= 1) == (ref[:k] >= 1)))}
+    highs = {
+        "device": device,
+        "n": n,
+        "seconds": highs_s,
+        "lp_per_s": n / highs_s,
+        "n_compared": k,
+        "max_abs_diff_float64": float(np.max(np.abs(ours - ref[:k]))),
+        "decisions_agree": float(np.mean((ours >= 1) == (ref[:k] >= 1))),
+    }
     return records, highs
 
 
@@ -137,15 +177,31 @@ def measure_planning(sizes, *, seed, progress, budget_s):
     records, skipped, last = [], [], 0.0
     for n in tqdm(sizes, desc="planning", disable=not progress):
         if last > budget_s:
-            skipped.append({"n_grasps": int(n), "reason": f"previous size took {last:.0f} s > budget {budget_s:.0f} s"})
+            skipped.append(
+                {
+                    "n_grasps": int(n),
+                    "reason": f"previous size took {last:.0f} s > budget {budget_s:.0f} s",
+                }
+            )
             continue
         start = time.perf_counter()
-        plan = planner.plan_task(task.replace(n_grasps=int(n)), progress=progress,
-                                 cache_dir=tempfile.mkdtemp(prefix="jaxforce-ik-"))
+        plan = planner.plan_task(
+            task.replace(n_grasps=int(n)),
+            progress=progress,
+            cache_dir=tempfile.mkdtemp(prefix="jaxforce-ik-"),
+        )
         last = time.perf_counter() - start
-        records.append({"device": device, "n_grasps": int(n), "n_configurations": int(plan.n_configurations),
-                        "total_s": last, "timings_s": {k: float(v) for k, v in plan.timings.items()},
-                        "gripper_moves": int(plan.gripper_moves), "baselines": dict(plan.baselines)})
+        records.append(
+            {
+                "device": device,
+                "n_grasps": int(n),
+                "n_configurations": int(plan.n_configurations),
+                "total_s": last,
+                "timings_s": {k: float(v) for k, v in plan.timings.items()},
+                "gripper_moves": int(plan.gripper_moves),
+                "baselines": dict(plan.baselines),
+            }
+        )
     return records, skipped
 
 
@@ -155,7 +211,16 @@ def merge(result, paths):
         other = json.loads(Path(p).read_text())
         result.setdefault("merged_from", []).append({"path": str(p), "device": other.get("device")})
         for key in ("throughput", "planning"):
-            ident = lambda r: (r["device"], r.get("dtype"), r.get("batch"), r.get("n_grasps"), r.get("limit_rows"))  # noqa: E731
+
+            def ident(r):
+                return (
+                    r["device"],
+                    r.get("dtype"),
+                    r.get("batch"),
+                    r.get("n_grasps"),
+                    r.get("limit_rows"),
+                )
+
             mine = {ident(r) for r in result[key]}
             result[key] += [r for r in other.get(key, []) if ident(r) not in mine]
         result["highs"] += [h for h in other.get("highs", []) if h not in result["highs"]]
@@ -169,12 +234,26 @@ def make_figure(result, path):
     curves = {}
     for r in result["throughput"]:
         rows = f", {r['limit_rows']} limit rows" if r.get("limit_rows") else ""
-        curves.setdefault(f"{_short(r['device'])}, {r['dtype']}{rows}", []).append((r["batch"], r["lp_per_s"]))
-    plots.plot_curves(None, {k: tuple(np.array(sorted(v)).T) for k, v in curves.items()}, ax=a1,
-                      xlabel="batch size [LPs per call]", ylabel="LP/s", logx=True, logy=True)
+        curves.setdefault(f"{_short(r['device'])}, {r['dtype']}{rows}", []).append(
+            (r["batch"], r["lp_per_s"])
+        )
+    plots.plot_curves(
+        None,
+        {k: tuple(np.array(sorted(v)).T) for k, v in curves.items()},
+        ax=a1,
+        xlabel="batch size [LPs per call]",
+        ylabel="LP/s",
+        logx=True,
+        logy=True,
+    )
     for k, h in enumerate(result["highs"]):
-        a1.axhline(h["lp_per_s"], color="k", ls="--" if k == 0 else ":", lw=1,
-                   label=f"HiGHS, one at a time ({_short(h['device'])})")
+        a1.axhline(
+            h["lp_per_s"],
+            color="k",
+            ls="--" if k == 0 else ":",
+            lw=1,
+            label=f"HiGHS, one at a time ({_short(h['device'])})",
+        )
     a1.set_ylim(top=a1.get_ylim()[1] * 30)  # room for the legend above the curves
     a1.legend(fontsize=7, loc="upper left")
     a1.set_title("safety-factor LPs (4 soft contacts, k = 8)", fontsize=9)
@@ -185,13 +264,26 @@ def make_figure(result, path):
         curves2 = {f"{k}, total": tuple(np.array(sorted(v)).T) for k, v in plan.items()}
         for stage in ("ik", "stability", "dp"):
             for dev in plan:
-                pts = sorted((r["n_grasps"], max(r["timings_s"].get(stage, 0.0), 1e-4)) for r in result["planning"]
-                             if _short(r["device"]) == dev)
+                pts = sorted(
+                    (r["n_grasps"], max(r["timings_s"].get(stage, 0.0), 1e-4))
+                    for r in result["planning"]
+                    if _short(r["device"]) == dev
+                )
                 curves2[f"{dev}, {stage}"] = tuple(np.array(pts).T)
-        plots.plot_curves(None, curves2, ax=a2, xlabel="grasps per arm", ylabel="planning time [s]",
-                          logx=True, logy=True)
-        a2.set_title("default task (20 cuts, conic nF = 4), cold IK cache;\n"
-                     "the first size of a device also pays the XLA compiles", fontsize=9)
+        plots.plot_curves(
+            None,
+            curves2,
+            ax=a2,
+            xlabel="grasps per arm",
+            ylabel="planning time [s]",
+            logx=True,
+            logy=True,
+        )
+        a2.set_title(
+            "default task (20 cuts, conic nF = 4), cold IK cache;\n"
+            "the first size of a device also pays the XLA compiles",
+            fontsize=9,
+        )
     return plots.save_figure(fig, path)
 
 
@@ -200,17 +292,34 @@ def _short(device: str) -> str:
 
 
 def main(argv=None):
-    parser = common.add_common_arguments(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
-    parser.add_argument("--merge", action="append", default=[], help="JSON of another device's run to merge")
-    parser.add_argument("--no-measure", action="store_true",
-                        help="measure nothing: start from the existing output JSON (then --merge)")
+    parser = common.add_common_arguments(
+        argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    )
+    parser.add_argument(
+        "--merge", action="append", default=[], help="JSON of another device's run to merge"
+    )
+    parser.add_argument(
+        "--no-measure",
+        action="store_true",
+        help="measure nothing: start from the existing output JSON (then --merge)",
+    )
     parser.add_argument("--skip-planning", action="store_true", help="time LPs only")
-    parser.add_argument("--limits-batch", type=int, default=1024,
-                        help="batch of the extra float64 point with 28 joint-torque-like rows (0: none)")
+    parser.add_argument(
+        "--limits-batch",
+        type=int,
+        default=1024,
+        help="batch of the extra float64 point with 28 joint-torque-like rows (0: none)",
+    )
     parser.add_argument("--max-grasps", type=int, help="largest planning size (default 1000)")
-    parser.add_argument("--plan-grasps", type=int, nargs="+", help=f"planning sizes (default {PLAN_GRASPS})")
-    parser.add_argument("--plan-budget", type=float, default=PLAN_BUDGET_S,
-                        help="skip the remaining planning sizes once one took longer than this [s]")
+    parser.add_argument(
+        "--plan-grasps", type=int, nargs="+", help=f"planning sizes (default {PLAN_GRASPS})"
+    )
+    parser.add_argument(
+        "--plan-budget",
+        type=float,
+        default=PLAN_BUDGET_S,
+        help="skip the remaining planning sizes once one took longer than this [s]",
+    )
     parser.add_argument("--batches", type=int, nargs="+", help="batch sizes (default: by device)")
     args = parser.parse_args(argv)
     out = common.outputs(SCRIPT, args)
@@ -222,20 +331,42 @@ def main(argv=None):
         result = json.loads(out.json.read_text())
     else:
         on_cpu = jax.devices()[0].platform == "cpu"
-        batches = args.batches or ((64, 256, 1024) if args.quick else (CPU_BATCHES if on_cpu else GPU_BATCHES))
+        batches = args.batches or (
+            (64, 256, 1024) if args.quick else (CPU_BATCHES if on_cpu else GPU_BATCHES)
+        )
         rng = np.random.default_rng(args.seed)
         wall = time.perf_counter()
-        records, highs = measure_throughput(batches, (jnp.float64, jnp.float32), rng, repeat=1 if args.quick else 3,
-                                            progress=progress, highs_n=20 if args.quick else 300,
-                                            limits_batch=0 if args.quick else args.limits_batch)
+        records, highs = measure_throughput(
+            batches,
+            (jnp.float64, jnp.float32),
+            rng,
+            repeat=1 if args.quick else 3,
+            progress=progress,
+            highs_n=20 if args.quick else 300,
+            limits_batch=0 if args.quick else args.limits_batch,
+        )
         sizes = tuple(args.plan_grasps or ((12, 16) if args.quick else PLAN_GRASPS))
         if args.max_grasps:
             sizes = tuple(n for n in sizes if n <= args.max_grasps)
-        planning, skipped = ([], []) if args.skip_planning else measure_planning(
-            sizes, seed=args.seed, progress=progress, budget_s=args.plan_budget)
-        result = {"script": SCRIPT, "device": common.device_string(), "quick": bool(args.quick), "seed": args.seed,
-                  "throughput": records, "highs": [highs], "planning": planning, "planning_skipped": skipped,
-                  "plan_budget_s": args.plan_budget, "wall_s": time.perf_counter() - wall}
+        planning, skipped = (
+            ([], [])
+            if args.skip_planning
+            else measure_planning(
+                sizes, seed=args.seed, progress=progress, budget_s=args.plan_budget
+            )
+        )
+        result = {
+            "script": SCRIPT,
+            "device": common.device_string(),
+            "quick": bool(args.quick),
+            "seed": args.seed,
+            "throughput": records,
+            "highs": [highs],
+            "planning": planning,
+            "planning_skipped": skipped,
+            "plan_budget_s": args.plan_budget,
+            "wall_s": time.perf_counter() - wall,
+        }
     merge(result, args.merge)
     fig = make_figure(result, out.figure("bench_scaling"))
     result["figures"] = [str(fig)]
@@ -246,21 +377,58 @@ def main(argv=None):
 
 
 def report(result) -> str:
-    lines = [common.format_table(
-        ["device", "dtype", "limit rows", "batch", "LP/s", "s per call", "f32 decisions = f64"],
-        [[_short(r["device"]), r["dtype"], r.get("limit_rows", 0), r["batch"], f"{r['lp_per_s']:.3g}", f"{r['seconds']:.3g}",
-          f"{r['decisions_agree_float64']:.4f}" if "decisions_agree_float64" in r else ""]
-         for r in result["throughput"]])]
+    lines = [
+        common.format_table(
+            ["device", "dtype", "limit rows", "batch", "LP/s", "s per call", "f32 decisions = f64"],
+            [
+                [
+                    _short(r["device"]),
+                    r["dtype"],
+                    r.get("limit_rows", 0),
+                    r["batch"],
+                    f"{r['lp_per_s']:.3g}",
+                    f"{r['seconds']:.3g}",
+                    f"{r['decisions_agree_float64']:.4f}" if "decisions_agree_float64" in r else "",
+                ]
+                for r in result["throughput"]
+            ],
+        )
+    ]
     for h in result["highs"]:
-        lines.append(f"HiGHS (scipy linprog) on {_short(h['device'])}: {h['lp_per_s']:.3g} LP/s over {h['n']} LPs; "
-                     f"jaxforce float64 max |s - s_HiGHS| = {h['max_abs_diff_float64']:.2e}, decisions agree "
-                     f"{100 * h['decisions_agree']:.1f}%")
+        lines.append(
+            f"HiGHS (scipy linprog) on {_short(h['device'])}: {h['lp_per_s']:.3g} LP/s over "
+            f"{h['n']} LPs; "
+            f"jaxforce float64 max |s - s_HiGHS| = {h['max_abs_diff_float64']:.2e}, decisions "
+            "agree "
+            f"{100 * h['decisions_agree']:.1f}%"
+        )
     if result["planning"]:
-        lines += ["", common.format_table(
-            ["device", "grasps per arm", "configurations", "ik [s]", "stability [s]", "dp [s]", "total [s]"],
-            [[_short(r["device"]), r["n_grasps"], r["n_configurations"], f"{r['timings_s'].get('ik', 0):.1f}",
-              f"{r['timings_s'].get('stability', 0):.1f}", f"{r['timings_s'].get('dp', 0):.2f}",
-              f"{r['total_s']:.1f}"] for r in result["planning"]])]
+        lines += [
+            "",
+            common.format_table(
+                [
+                    "device",
+                    "grasps per arm",
+                    "configurations",
+                    "ik [s]",
+                    "stability [s]",
+                    "dp [s]",
+                    "total [s]",
+                ],
+                [
+                    [
+                        _short(r["device"]),
+                        r["n_grasps"],
+                        r["n_configurations"],
+                        f"{r['timings_s'].get('ik', 0):.1f}",
+                        f"{r['timings_s'].get('stability', 0):.1f}",
+                        f"{r['timings_s'].get('dp', 0):.2f}",
+                        f"{r['total_s']:.1f}",
+                    ]
+                    for r in result["planning"]
+                ],
+            ),
+        ]
     for s in result.get("planning_skipped", []):
         lines.append(f"skipped {s['n_grasps']} grasps per arm: {s['reason']}")
     return "\n".join(lines)

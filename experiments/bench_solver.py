@@ -1,18 +1,20 @@
-"""Benchmark: safety-factor LPs per second, jaxforce's batched IPM and simplex against HiGHS, in one run.
+"""Benchmark: safety-factor LPs per second, jaxforce's batched IPM and simplex against HiGHS, in one
+run.
 
-The work unit is MEASUREMENTS.md's: 4 soft-finger contacts, 8-edge pyramids, 40 generator
+The work unit: 4 soft-finger contacts, 8-edge pyramids, 40 generator
 columns. HiGHS solves the LPs one at a time, through ``scipy.optimize.linprog(method="highs")``
 and through ``highspy`` with one reused ``Highs()`` model (``passModel`` once, then only the
 equality coefficients change between LPs, so HiGHS also warm-starts from the previous basis);
 jaxforce solves them batched. A naive baseline (a vmapped IPM on the dense KKT normal equations
 with ``jnp.linalg.cholesky``; it lives here, not in the library) shows what the structure buys.
 
-    .venv/bin/python experiments/bench_solver.py [--quick] [--seed 0] [--batch 4096 65536] [--out ...]
+    .venv/bin/python experiments/bench_solver.py [--quick] [--seed 0] [--batch 4096 65536] [--out
+    ...]
         [--kernels blocks lanes] [--block-sizes 4:4 8:4 1:1]   # the simplex's Pallas kernels
 
 Prints a table (device, batch, LP/s, ratio to highspy, max error vs HiGHS) and writes JSON. The
 simplex's kernels are timed twice: with their LPs in host memory, copied in by every call, and with
-the same LPs already on the device (the issue's target figure: a pipeline that builds its LPs on
+the same LPs already on the device (the GPU headline figure: a pipeline that builds its LPs on
 the device pays no copy).
 """
 
@@ -69,13 +71,16 @@ def random_lps(rng, n):
 
 def lp_matrices(P, i):
     """Dense LP data of problem i for HiGHS: variables [lam (40), s]."""
-    G = np.asarray(contact_generators(P["points"][i], P["normals"][i], P["mu"][i], edges=EDGES,
-                                      torsion=P["torsion"][i]))  # (C, K, 6)
+    G = np.asarray(
+        contact_generators(
+            P["points"][i], P["normals"][i], P["mu"][i], edges=EDGES, torsion=P["torsion"][i]
+        )
+    )  # (C, K, 6)
     C, K, _ = G.shape
     A_eq = np.hstack([G.reshape(C * K, 6).T, P["wrench"][i][:, None]])
     budget = np.zeros((C, C * K + 1))
     for c in range(C):
-        budget[c, c * K:(c + 1) * K] = 1.0
+        budget[c, c * K : (c + 1) * K] = 1.0
     return A_eq, budget, P["fmax"][i]
 
 
@@ -90,7 +95,9 @@ def bench_linprog(P, idx):
     out = np.empty(len(idx))
     t0 = time.perf_counter()
     for j, (A_eq, budget, fmax) in enumerate(mats):
-        res = linprog(c, A_ub=budget, b_ub=fmax, A_eq=A_eq, b_eq=np.zeros(6), bounds=bounds, method="highs")
+        res = linprog(
+            c, A_ub=budget, b_ub=fmax, A_eq=A_eq, b_eq=np.zeros(6), bounds=bounds, method="highs"
+        )
         out[j] = -res.fun
     return out, len(idx) / (time.perf_counter() - t0)
 
@@ -153,7 +160,9 @@ def naive_ipm(A, b, c, n_iter=30):
             return dz, dlam, ds
 
         def alpha(v, dv):
-            return jnp.minimum(1.0, jnp.min(jnp.where(dv < 0, -v / jnp.where(dv < 0, dv, -1.0), jnp.inf)))
+            return jnp.minimum(
+                1.0, jnp.min(jnp.where(dv < 0, -v / jnp.where(dv < 0, dv, -1.0), jnp.inf))
+            )
 
         mu = z @ sl / n
         dz, dlam, ds = solve(-z * sl)
@@ -177,12 +186,17 @@ def naive_standard_form(P, idx):
         C = len(fmax)
         A = np.zeros((6 + C + 1, n + C + 1))
         A[:6, :n] = A_eq
-        A[6:6 + C, :n] = budget
-        A[6:6 + C, n:n + C] = np.eye(C)
+        A[6 : 6 + C, :n] = budget
+        A[6 : 6 + C, n : n + C] = np.eye(C)
         A[-1, n - 1] = 1.0
         A[-1, -1] = 1.0
         b = np.r_[np.zeros(6), fmax, S_MAX]
-        rows.append((A / np.r_[np.full(6, 70.0), fmax, 1.0][:, None], b / np.r_[np.full(6, 70.0), fmax, 1.0]))
+        rows.append(
+            (
+                A / np.r_[np.full(6, 70.0), fmax, 1.0][:, None],
+                b / np.r_[np.full(6, 70.0), fmax, 1.0],
+            )
+        )
     A = np.stack([r[0] for r in rows])
     b = np.stack([r[1] for r in rows])
     c = np.zeros(A.shape[-1])
@@ -207,10 +221,15 @@ def solver_flops_per_lp(P, batch, dtype):
     about one iteration's (plus set-up): the iteration's share is taken as the whole."""
     args, kw = jax_inputs(P, slice(0, batch))
     with jax.enable_x64(True):
-        prepared, static, _, _ = solver._prepare(*args, kw["mu"], kw["fmax"], EDGES, kw["torsion"], S_MAX, None,
-                                                 dtype)
-        comp = solver._solve_batched_jit.lower(*prepared, jnp.asarray(S_MAX, prepared[0].dtype),
-                                               jnp.int32(solver.N_ITERATIONS), **static).compile()
+        prepared, static, _, _ = solver._prepare(
+            *args, kw["mu"], kw["fmax"], EDGES, kw["torsion"], S_MAX, None, dtype
+        )
+        comp = solver._solve_batched_jit.lower(
+            *prepared,
+            jnp.asarray(S_MAX, prepared[0].dtype),
+            jnp.int32(solver.N_ITERATIONS),
+            **static,
+        ).compile()
     ca = comp.cost_analysis()
     ca = ca[0] if isinstance(ca, (list, tuple)) else ca
     per_iter = ca.get("flops", float("nan")) / batch
@@ -219,7 +238,8 @@ def solver_flops_per_lp(P, batch, dtype):
 
 def jax_inputs(P, idx=slice(None)):
     return (P["points"][idx], P["normals"][idx], P["wrench"][idx]), dict(
-        mu=P["mu"][idx], fmax=P["fmax"][idx], torsion=P["torsion"][idx], edges=EDGES, s_max=S_MAX)
+        mu=P["mu"][idx], fmax=P["fmax"][idx], torsion=P["torsion"][idx], edges=EDGES, s_max=S_MAX
+    )
 
 
 def on_device(P):
@@ -271,14 +291,25 @@ def kernel_solve(P, idx, dtype, form, pivots=True, **options):
     solve = {"blocks": simplex.solve_blocks, "lanes": simplex.solve_lanes}[form]
     args, kw = jax_inputs(P, idx)
     with jax.enable_x64(True):
-        prepared, static, _, dt, check_values = solver._prepare_deferred(*args, kw["mu"], kw["fmax"], EDGES,
-                                                                         kw["torsion"], S_MAX, None, dtype)
+        prepared, static, _, dt, check_values = solver._prepare_deferred(
+            *args, kw["mu"], kw["fmax"], EDGES, kw["torsion"], S_MAX, None, dtype
+        )
         to_host = (0, 1, 7) if pivots else (0, 1)  # s, status, pivots (the kernels' last output)
-        if form == "blocks":  # as the library's accelerator path: each piece's copies overlap the next pieces
-            fetch = solve(*prepared, jnp.asarray(S_MAX, dt), n_iter=simplex.MAX_PIVOTS, **static, **options,
-                          to_host=to_host)
+        if (
+            form == "blocks"
+        ):  # as the library's accelerator path: each piece's copies overlap the next pieces
+            fetch = solve(
+                *prepared,
+                jnp.asarray(S_MAX, dt),
+                n_iter=simplex.MAX_PIVOTS,
+                **static,
+                **options,
+                to_host=to_host,
+            )
         else:
-            out = solve(*prepared, jnp.asarray(S_MAX, dt), n_iter=simplex.MAX_PIVOTS, **static, **options)
+            out = solve(
+                *prepared, jnp.asarray(S_MAX, dt), n_iter=simplex.MAX_PIVOTS, **static, **options
+            )
             fetch = solver._fetcher(out, to_host)
         check_values()  # as the library's solves: once the kernel is dispatched
         return fetch()
@@ -290,9 +321,16 @@ def simplex_pivots(P, idx):
 
     args, kw = jax_inputs(P, idx)
     with jax.enable_x64(True):
-        prepared, static, _, _ = solver._prepare(*args, kw["mu"], kw["fmax"], EDGES, kw["torsion"], S_MAX, None, None)
-        out = simplex._solve_batched_jit(*prepared, jnp.asarray(S_MAX, jnp.float64), np.int32(simplex.MAX_PIVOTS),
-                                         group=solver.SIMPLEX_GROUP_LPS, **static)
+        prepared, static, _, _ = solver._prepare(
+            *args, kw["mu"], kw["fmax"], EDGES, kw["torsion"], S_MAX, None, None
+        )
+        out = simplex._solve_batched_jit(
+            *prepared,
+            jnp.asarray(S_MAX, jnp.float64),
+            np.int32(simplex.MAX_PIVOTS),
+            group=solver.SIMPLEX_GROUP_LPS,
+            **static,
+        )
     return np.asarray(out[-1])
 
 
@@ -302,8 +340,12 @@ def fused_solve(P, idx, dtype):
 
     args, kw = jax_inputs(P, idx)
     with jax.enable_x64(True):
-        prepared, static, _, _ = solver._prepare(*args, kw["mu"], kw["fmax"], EDGES, kw["torsion"], S_MAX, None, dtype)
-        s, status, _, iterations, _ = fused.solve_fused(*prepared[:6], n_iter=solver.N_ITERATIONS, s_max=S_MAX, **static)
+        prepared, static, _, _ = solver._prepare(
+            *args, kw["mu"], kw["fmax"], EDGES, kw["torsion"], S_MAX, None, dtype
+        )
+        s, status, _, iterations, _ = fused.solve_fused(
+            *prepared[:6], n_iter=solver.N_ITERATIONS, s_max=S_MAX, **static
+        )
     return np.asarray(s), np.asarray(status), np.asarray(iterations)
 
 
@@ -315,8 +357,11 @@ def fused_ops_per_iteration(dtype):
 
     with jax.enable_x64(True):
         rows = [jnp.ones(8, dtype) for _ in range(fused.n_features(N_CONTACTS, True))]
-        jx = jax.make_jaxpr(lambda r: fused.solve_lanes(lambda: r, C=N_CONTACTS, edges=EDGES, soft=True, n_iter=1,
-                                                        s_max=S_MAX, dtype=dtype))(rows)
+        jx = jax.make_jaxpr(
+            lambda r: fused.solve_lanes(
+                lambda: r, C=N_CONTACTS, edges=EDGES, soft=True, n_iter=1, s_max=S_MAX, dtype=dtype
+            )
+        )(rows)
 
     def count(jaxpr, trips=1):
         n = 0
@@ -337,7 +382,7 @@ def _percent(x):
     return "" if not np.isfinite(x) else f"{x:.2%}"
 
 
-# The issue's arithmetic floor for this LP (50-100 kflop) on one H100: about 3e8 LP/s.
+# The arithmetic floor for this LP (50-100 kflop) on one H100: about 3e8 LP/s.
 FLOOR_LPS = 3e8
 
 
@@ -347,27 +392,54 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--batch", type=int, nargs="*", default=None, help="jaxforce batch sizes")
     ap.add_argument("--n-highs", type=int, default=None, help="LPs solved one at a time by HiGHS")
-    ap.add_argument("--no-fused", action="store_true", help="skip the fused kernel (jaxforce.fused)")
-    ap.add_argument("--fused-batch", type=int, nargs="*", default=None,
-                    help="batch sizes of the fused kernel (default: the jaxforce batches)")
-    ap.add_argument("--fused-dtypes", nargs="*", default=["float64", "float32"], choices=["float64", "float32"],
-                    help="precisions of the fused kernel (float32 includes the fused mixed mode)")
-    ap.add_argument("--kernels", nargs="*", default=None, choices=["blocks", "lanes"],
-                    help="the simplex's Pallas kernels to time (default: both on a GPU, none elsewhere)")
-    ap.add_argument("--block-sizes", nargs="*", default=None, metavar="B:WARPS",
-                    help="(LPs per program, warps) settings of the block kernel to time "
-                         "(default: its own, simplex.BLOCK_ENTRIES and simplex._block_warps)")
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "bench_solver.json"))
+    ap.add_argument(
+        "--no-fused", action="store_true", help="skip the fused kernel (jaxforce.fused)"
+    )
+    ap.add_argument(
+        "--fused-batch",
+        type=int,
+        nargs="*",
+        default=None,
+        help="batch sizes of the fused kernel (default: the jaxforce batches)",
+    )
+    ap.add_argument(
+        "--fused-dtypes",
+        nargs="*",
+        default=["float64", "float32"],
+        choices=["float64", "float32"],
+        help="precisions of the fused kernel (float32 includes the fused mixed mode)",
+    )
+    ap.add_argument(
+        "--kernels",
+        nargs="*",
+        default=None,
+        choices=["blocks", "lanes"],
+        help="the simplex's Pallas kernels to time (default: both on a GPU, none elsewhere)",
+    )
+    ap.add_argument(
+        "--block-sizes",
+        nargs="*",
+        default=None,
+        metavar="B:WARPS",
+        help="(LPs per program, warps) settings of the block kernel to time "
+        "(default: its own, simplex.BLOCK_ENTRIES and simplex._block_warps)",
+    )
+    ap.add_argument(
+        "--out", default=os.path.join(os.path.dirname(__file__), "results", "bench_solver.json")
+    )
     args = ap.parse_args(argv)
     for bw in args.block_sizes or ():
         if not re.fullmatch(r"[1-9]\d*:[1-9]\d*", bw):
-            ap.error(f"--block-sizes takes B:WARPS pairs of positive integers, e.g. 4:4; got {bw!r}")
+            ap.error(
+                f"--block-sizes takes B:WARPS pairs of positive integers, e.g. 4:4; got {bw!r}"
+            )
     batches = args.batch or ([1024] if args.quick else [4096, 32768])
     n_highs = args.n_highs or (200 if args.quick else 1000)
     repeats = 2 if args.quick else 3
     rng = np.random.default_rng(args.seed)
     P = random_lps(rng, max(max(batches), n_highs))
-    device = f"{jax.devices()[0].platform}:{jax.devices()[0].device_kind} ({os.cpu_count()} cores, {platform.machine()})"
+    dev = jax.devices()[0]
+    device = f"{dev.platform}:{dev.device_kind} ({os.cpu_count()} cores, {platform.machine()})"
 
     idx = np.arange(n_highs)
     args64, kw64 = jax_inputs(P, idx)
@@ -386,8 +458,16 @@ def main(argv=None):
     pivots = simplex_pivots(P, idx)
     err64 = float(np.max(np.abs(s64 - ref) / np.maximum(ref, 1e-3)))
     err32 = float(np.max(np.abs(s32 - ref) / np.maximum(ref, 1e-3)))
-    header = dict(device=device, jax=jax.__version__, quick=args.quick, seed=args.seed, n_highs=n_highs,
-                  reference=reference, n_iterations=solver.N_ITERATIONS, floor_lps=FLOOR_LPS)
+    header = dict(
+        device=device,
+        jax=jax.__version__,
+        quick=args.quick,
+        seed=args.seed,
+        n_highs=n_highs,
+        reference=reference,
+        n_iterations=solver.N_ITERATIONS,
+        floor_lps=FLOOR_LPS,
+    )
     rows = []
 
     def add(row):
@@ -398,51 +478,112 @@ def main(argv=None):
         _write_json(args.out, dict(header, partial=True, rows=rows))
 
     add(dict(method="linprog(highs), one at a time", batch=1, lps=lps_linprog, err=0.0))
-    add(dict(method="highspy, one reused model", batch=1, lps=lps_highspy,
-             err=float(np.max(np.abs(ref_hs - ref) / np.maximum(ref, 1e-3)))))
-    # float32-certified: float32 solves, float64 re-solves of the uncertain ones (solver's mixed mode)
-    mixed = solver.safety_factor_mixed(*args64, **kw64, return_info=True) if hasattr(solver, "safety_factor_mixed") else None
+    add(
+        dict(
+            method="highspy, one reused model",
+            batch=1,
+            lps=lps_highspy,
+            err=float(np.max(np.abs(ref_hs - ref) / np.maximum(ref, 1e-3))),
+        )
+    )
+    # float32-certified: float32 solves, float64 re-solves of the uncertain ones (solver's mixed
+    # mode)
+    mixed = (
+        solver.safety_factor_mixed(*args64, **kw64, return_info=True)
+        if hasattr(solver, "safety_factor_mixed")
+        else None
+    )
     for b in batches:
-        add(dict(method=f"jaxforce float64 (<= {solver.N_ITERATIONS} it)", batch=b,
-                 lps=bench_jaxforce(P, b, None, repeats), err=err64))
-        add(dict(method="jaxforce simplex float64", batch=b, lps=bench_simplex(P, b, repeats),
-                 err=float(np.max(np.abs(s_simplex - ref) / np.maximum(ref, 1e-3))),
-                 mean_pivots=float(pivots.mean())))
-        add(dict(method=f"jaxforce float32 (<= {solver.N_ITERATIONS} it)", batch=b,
-                 lps=bench_jaxforce(P, b, np.float32, repeats), err=err32))
+        add(
+            dict(
+                method=f"jaxforce float64 (<= {solver.N_ITERATIONS} it)",
+                batch=b,
+                lps=bench_jaxforce(P, b, None, repeats),
+                err=err64,
+            )
+        )
+        add(
+            dict(
+                method="jaxforce simplex float64",
+                batch=b,
+                lps=bench_simplex(P, b, repeats),
+                err=float(np.max(np.abs(s_simplex - ref) / np.maximum(ref, 1e-3))),
+                mean_pivots=float(pivots.mean()),
+            )
+        )
+        add(
+            dict(
+                method=f"jaxforce float32 (<= {solver.N_ITERATIONS} it)",
+                batch=b,
+                lps=bench_jaxforce(P, b, np.float32, repeats),
+                err=err32,
+            )
+        )
         if mixed is not None:
             a_b, kw_b = jax_inputs(P, slice(0, b))
             t = time_best(lambda: np.asarray(solver.safety_factor_mixed(*a_b, **kw_b)), repeats)
-            # the float32 solve takes the default method (the simplex unless $JAXFORCE_SOLVER says otherwise)
-            add(dict(method=f"jaxforce mixed ({solver._default_method()} f32 + f64 re-check)", batch=b,
-                     lps=b / t, err=float(np.max(np.abs(mixed[0] - ref) / np.maximum(ref, 1e-3)))))
+            # the float32 solve takes the default method (the simplex unless $JAXFORCE_SOLVER says
+            # otherwise)
+            add(
+                dict(
+                    method=f"jaxforce mixed ({solver._default_method()} f32 + f64 re-check)",
+                    batch=b,
+                    lps=b / t,
+                    err=float(np.max(np.abs(mixed[0] - ref) / np.maximum(ref, 1e-3))),
+                )
+            )
     fused_info = {}
     if not args.no_fused:
         for name in args.fused_dtypes:
             dt = np.dtype(name)
             s_f, st_f, _ = fused_solve(P, idx, dt)
             err_f = float(np.max(np.abs(s_f - ref) / np.maximum(ref, 1e-3)))
-            fused_info[name] = dict(decision_mismatches_vs_float64=int(np.sum((s_f >= 1) != (s64 >= 1))),
-                                    converged_share=float(np.mean(st_f == 0)), err=err_f,
-                                    ops_per_iteration=fused_ops_per_iteration(dt))
+            fused_info[name] = dict(
+                decision_mismatches_vs_float64=int(np.sum((s_f >= 1) != (s64 >= 1))),
+                converged_share=float(np.mean(st_f == 0)),
+                err=err_f,
+                ops_per_iteration=fused_ops_per_iteration(dt),
+            )
             for b in args.fused_batch or batches:
                 its = float(np.mean(fused_solve(P, slice(0, b), dt)[2]))  # also the warm-up
                 t = time_best(lambda: fused_solve(P, slice(0, b), dt), repeats, warm_up=False)
-                add(dict(method=f"fused {name} (<= {solver.N_ITERATIONS} it)", batch=b, lps=b / t, err=err_f,
-                         mean_iterations=its, ops_per_lp=its * fused_info[name]["ops_per_iteration"]))
+                add(
+                    dict(
+                        method=f"fused {name} (<= {solver.N_ITERATIONS} it)",
+                        batch=b,
+                        lps=b / t,
+                        err=err_f,
+                        mean_iterations=its,
+                        ops_per_lp=its * fused_info[name]["ops_per_iteration"],
+                    )
+                )
     if not args.no_fused and "float32" in args.fused_dtypes:
         mixed_f = solver.safety_factor_mixed(*args64, **kw64, return_info=True, method="fused")
-        fused_info["mixed"] = dict(decision_mismatches_vs_float64=int(np.sum((mixed_f[0] >= 1) != (s64 >= 1))),
-                                   rechecked_share=float(mixed_f[1]["rechecked_share"]), band=float(mixed_f[1]["band"]))
+        fused_info["mixed"] = dict(
+            decision_mismatches_vs_float64=int(np.sum((mixed_f[0] >= 1) != (s64 >= 1))),
+            rechecked_share=float(mixed_f[1]["rechecked_share"]),
+            band=float(mixed_f[1]["band"]),
+        )
         for b in args.fused_batch or batches:
             a_b, kw_b = jax_inputs(P, slice(0, b))
-            t = time_best(lambda: np.asarray(solver.safety_factor_mixed(*a_b, **kw_b, method="fused")), repeats)
-            add(dict(method="fused mixed (f32 + f64 re-check)", batch=b, lps=b / t,
-                     err=float(np.max(np.abs(mixed_f[0] - ref) / np.maximum(ref, 1e-3)))))
+            t = time_best(
+                lambda: np.asarray(solver.safety_factor_mixed(*a_b, **kw_b, method="fused")),
+                repeats,
+            )
+            add(
+                dict(
+                    method="fused mixed (f32 + f64 re-check)",
+                    batch=b,
+                    lps=b / t,
+                    err=float(np.max(np.abs(mixed_f[0] - ref) / np.maximum(ref, 1e-3))),
+                )
+            )
     kernel_info = {}
     on_gpu = jax.devices()[0].platform == "gpu"
     settings = []  # (label, form, kernel options)
-    for form in args.kernels if args.kernels is not None else (["blocks", "lanes"] if on_gpu else []):
+    for form in (
+        args.kernels if args.kernels is not None else (["blocks", "lanes"] if on_gpu else [])
+    ):
         if form == "blocks" and args.block_sizes:
             for bw in args.block_sizes:
                 B, warps = (int(x) for x in bw.split(":"))
@@ -454,31 +595,62 @@ def main(argv=None):
         for name in ("float64", "float32"):
             try:
                 s_k, st_k, piv_k = kernel_solve(P, idx, np.dtype(name), form, **options)
-            except Exception as e:  # a kernel Triton cannot build here must not cost the rest of the table
+            except (
+                Exception
+            ) as e:  # a kernel Triton cannot build here must not cost the rest of the table
                 kernel_info[f"{label} {name}"] = dict(error=f"{type(e).__name__}: {str(e)[:500]}")
-                print(f"simplex {label} {name}: failed ({type(e).__name__}: {str(e)[:200]}); timed without it",
-                      flush=True)
+                print(
+                    f"simplex {label} {name}: failed ({type(e).__name__}: {str(e)[:200]}); timed "
+                    "without it",
+                    flush=True,
+                )
                 continue
             certified = st_k == 0
             kernel_info[f"{label} {name}"] = dict(
                 decision_mismatches_vs_float64=int(np.sum((s_k >= 1) != (s64 >= 1))),
                 certified_mismatches=int(np.sum(((s_k >= 1) != (s64 >= 1)) & certified)),
-                converged_share=float(np.mean(certified)), pivots_mean=float(piv_k.mean()), pivots_max=int(piv_k.max()))
-            err_k = (float(np.max(np.abs(s_k - ref)[certified] / np.maximum(ref[certified], 1e-3)))
-                     if certified.any() else float("nan"))
+                converged_share=float(np.mean(certified)),
+                pivots_mean=float(piv_k.mean()),
+                pivots_max=int(piv_k.max()),
+            )
+            err_k = (
+                float(np.max(np.abs(s_k - ref)[certified] / np.maximum(ref[certified], 1e-3)))
+                if certified.any()
+                else float("nan")
+            )
             for b in batches:
                 # LPs in host memory, copied in by every call; then the same LPs already on the
-                # device, as a pipeline that builds its LPs there has them (the issue's target)
+                # device, as a pipeline that builds its LPs there has them
                 for lps, where in ((P, ""), (P_device, ", LPs on the device")):
-                    t = time_best(lambda: kernel_solve(lps, slice(0, b), np.dtype(name), form, pivots=False, **options),
-                                  repeats)
-                    add(dict(method=f"simplex {label} {name} ({'Pallas' if on_gpu else 'CPU stand-in'}{where})",
-                             batch=b, lps=b / t, err=err_k, mean_pivots=kernel_info[f"{label} {name}"]["pivots_mean"]))
+                    t = time_best(
+                        lambda: kernel_solve(
+                            lps, slice(0, b), np.dtype(name), form, pivots=False, **options
+                        ),
+                        repeats,
+                    )
+                    add(
+                        dict(
+                            method=f"simplex {label} {name} "
+                            f"({'Pallas' if on_gpu else 'CPU stand-in'}{where})",
+                            batch=b,
+                            lps=b / t,
+                            err=err_k,
+                            mean_pivots=kernel_info[f"{label} {name}"]["pivots_mean"],
+                        )
+                    )
     nb = batches[0] if jax.devices()[0].platform == "gpu" else min(batches[0], 4096)
     lps_naive, s_naive = bench_naive(P, nb, repeats)
     n_ref = min(nb, n_highs)
-    add(dict(method="naive vmapped IPM (jnp.linalg.cholesky)", batch=nb, lps=lps_naive,
-             err=float(np.max(np.abs(s_naive[:n_ref] - ref[:n_ref]) / np.maximum(ref[:n_ref], 1e-3)))))
+    add(
+        dict(
+            method="naive vmapped IPM (jnp.linalg.cholesky)",
+            batch=nb,
+            lps=lps_naive,
+            err=float(
+                np.max(np.abs(s_naive[:n_ref] - ref[:n_ref]) / np.maximum(ref[:n_ref], 1e-3))
+            ),
+        )
+    )
     flops = {}
     for name, dt in (("float64", None), ("float32", np.float32)):
         try:
@@ -512,23 +684,44 @@ def main(argv=None):
     decision_mismatch["simplex_pivots_mean_max"] = (float(pivots.mean()), int(pivots.max()))
     print(f"device: {device}; jax {jax.__version__}; reference ({reference}) on {n_highs} LPs")
     width = max(48, *(len(r["method"]) for r in rows))
-    print(f"{'method':{width}s} {'batch':>7s} {'LP/s':>11s} {'x highspy':>10s} {'max rel err':>12s} {'GFLOP/s':>8s} "
-          f"{'of floor':>9s}")
+    print(
+        f"{'method':{width}s} {'batch':>7s} {'LP/s':>11s} {'x highspy':>10s} {'max rel err':>12s} "
+        f"{'GFLOP/s':>8s} "
+        f"{'of floor':>9s}"
+    )
     for r in rows:
         r["ratio_highspy"] = r["lps"] / lps_highspy
-        r["floor_share"] = r["lps"] / FLOOR_LPS if jax.devices()[0].platform == "gpu" else float("nan")
+        r["floor_share"] = (
+            r["lps"] / FLOOR_LPS if jax.devices()[0].platform == "gpu" else float("nan")
+        )
         extra = f" {r['mean_iterations']:.1f} it/LP" if "mean_iterations" in r else ""
         extra += f" {r['mean_pivots']:.1f} pivots/LP" if "mean_pivots" in r else ""
-        print(f"{r['method']:{width}s} {r['batch']:7d} {r['lps']:11.4g} {r['ratio_highspy']:10.3g} {r['err']:12.2e} "
-              f"{r.get('gflops', float('nan')):8.3g} {_percent(r['floor_share']):>9s}{extra}")
-    print("flops per LP (total, per iteration):", {k: (f"{v[0]:.3g}", f"{v[1]:.3g}") for k, v in flops.items()})
+        print(
+            f"{r['method']:{width}s} {r['batch']:7d} {r['lps']:11.4g} {r['ratio_highspy']:10.3g} "
+            f"{r['err']:12.2e} "
+            f"{r.get('gflops', float('nan')):8.3g} {_percent(r['floor_share']):>9s}{extra}"
+        )
+    print(
+        "flops per LP (total, per iteration):",
+        {k: (f"{v[0]:.3g}", f"{v[1]:.3g}") for k, v in flops.items()},
+    )
     print("decision mismatches vs float64 (s >= 1):", decision_mismatch)
     if fused_info:
         print("fused kernel:", fused_info)
     if kernel_info:
         print("simplex kernels (error over CONVERGED LPs):", kernel_info)
-    _write_json(args.out, dict(header, partial=False, rows=rows, flops_per_lp=flops, decisions=decision_mismatch,
-                               fused=fused_info, kernels=kernel_info))
+    _write_json(
+        args.out,
+        dict(
+            header,
+            partial=False,
+            rows=rows,
+            flops_per_lp=flops,
+            decisions=decision_mismatch,
+            fused=fused_info,
+            kernels=kernel_info,
+        ),
+    )
     print(f"wrote {args.out}")
 
 

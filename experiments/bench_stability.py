@@ -1,7 +1,7 @@
 """Bounded-memory stability checks: ``configuration_margins`` over a large batch of LPs.
 
 Prints LPs, wall time, LP/s and the process's peak resident memory, and writes JSON. The
-default size (1e7 LPs) is the core issue's demonstration; ``--quick`` runs 1e5.
+default size is 1e7 LPs; ``--quick`` runs 1e5.
 
     python experiments/bench_stability.py [--lps 1e7] [--quick] [--seed 0]
 """
@@ -38,7 +38,9 @@ def random_edge_grasps(board: Object, n_configs: int, rng) -> ContactSet:
         bottom = np.stack([x, y, np.full(n_configs, -hz)], 1)
         points += [top, bottom]
         normals += [np.tile([0, 0, -1.0], (n_configs, 1)), np.tile([0, 0, 1.0], (n_configs, 1))]
-    return ContactSet.create(np.stack(points, 1), np.stack(normals, 1), mu=0.5, fmax=70.0, torsion=0.0033)
+    return ContactSet.create(
+        np.stack(points, 1), np.stack(normals, 1), mu=0.5, fmax=70.0, torsion=0.0033
+    )
 
 
 def main(argv=None):
@@ -46,7 +48,9 @@ def main(argv=None):
     parser.add_argument("--lps", type=float, default=1e7)
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "bench_stability.json"))
+    parser.add_argument(
+        "--out", default=str(Path(__file__).parent / "results" / "bench_stability.json")
+    )
     args = parser.parse_args(argv)
     import jax
 
@@ -60,11 +64,15 @@ def main(argv=None):
     # Every load of every configuration is solved (screen=False), so LPs/s counts real LPs.
     # Warm up the compiled solver on one chunk's shape so the timing is steady-state.
     per_chunk = min(n_configs, DEFAULT_CHUNK_LPS // per_config)
-    configuration_margins(contacts.take(slice(0, per_chunk)), ops, board, np.eye(3), progress=False, screen=False)
+    configuration_margins(
+        contacts.take(slice(0, per_chunk)), ops, board, np.eye(3), progress=False, screen=False
+    )
     start = time.perf_counter()
     result = configuration_margins(contacts, ops, board, np.eye(3), progress=True, screen=False)
     seconds = time.perf_counter() - start
-    peak_gib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # ru_maxrss is KiB on Linux
+    peak_gib = (
+        resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    )  # ru_maxrss is KiB on Linux
     total = n_configs * per_config
     row = {
         "device": f"{jax.devices()[0].device_kind} ({platform.processor() or platform.machine()})",
@@ -77,7 +85,10 @@ def main(argv=None):
         "nan_count": int(np.isnan(result.margin).sum()),
     }
     print(f"{'device':<28} {'LPs':>11} {'s':>8} {'LP/s':>10} {'peak RSS':>9}")
-    print(f"{row['device']:<28} {total:>11.3g} {seconds:>8.1f} {row['lp_per_s']:>10.3g} {peak_gib:>7.2f} GiB")
+    print(
+        f"{row['device']:<28} {total:>11.3g} {seconds:>8.1f} {row['lp_per_s']:>10.3g} "
+        f"{peak_gib:>7.2f} GiB"
+    )
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(row, indent=2))
 

@@ -14,7 +14,8 @@ path solved again (``solver.fallback_counts``), and in the mixed mode how many i
 float64. It prints the throughput of the first, middle and last tenth of the stream and the memory
 growth after the first tenth, and draws both against LPs solved.
 
-    python experiments/bench_streaming.py [--n 4194304] [--chunk 65536] [--draw host|device] [--quick]
+    python experiments/bench_streaming.py [--n 4194304] [--chunk 65536] [--draw host|device]
+    [--quick]
         [--precision float64|mixed] [--max-seconds S] [--out PATH.json]
 """
 
@@ -50,7 +51,7 @@ def resident_mib() -> float:
 
 
 def device_mib():
-    """Bytes in use on the default device (a GPU), in MiB; ``None`` where JAX does not say (a CPU)."""
+    """Bytes in use on the default device (a GPU), in MiB; ``None`` where JAX does not say."""
     import jax
 
     in_use = (jax.devices()[0].memory_stats() or {}).get("bytes_in_use")
@@ -68,11 +69,20 @@ def random_lps_on_device(key, n):
     normals = -p + 0.3 * jax.random.normal(k_normal, p.shape, dtype)
     normals /= jnp.linalg.norm(normals, axis=-1, keepdims=True)
     f = jax.random.normal(k_dir, (n, 3), dtype)
-    f *= jax.random.uniform(k_mag, (n, 1), dtype, 5, 60) / jnp.linalg.norm(f, axis=-1, keepdims=True)
-    tau = jax.random.normal(k_tau, (n, 3), dtype) * jax.random.uniform(k_tau_mag, (n, 1), dtype, 0, 2)
-    return dict(points=p * radius, normals=normals, mu=jax.random.uniform(k_mu, (n, N_CONTACTS), dtype, 0.3, 0.8),
-                fmax=jnp.full((n, N_CONTACTS), 70.0, dtype), torsion=jnp.full((n, N_CONTACTS), 0.005, dtype),
-                wrench=jnp.concatenate([f, tau], -1))
+    f *= jax.random.uniform(k_mag, (n, 1), dtype, 5, 60) / jnp.linalg.norm(
+        f, axis=-1, keepdims=True
+    )
+    tau = jax.random.normal(k_tau, (n, 3), dtype) * jax.random.uniform(
+        k_tau_mag, (n, 1), dtype, 0, 2
+    )
+    return dict(
+        points=p * radius,
+        normals=normals,
+        mu=jax.random.uniform(k_mu, (n, N_CONTACTS), dtype, 0.3, 0.8),
+        fmax=jnp.full((n, N_CONTACTS), 70.0, dtype),
+        torsion=jnp.full((n, N_CONTACTS), 0.005, dtype),
+        wrench=jnp.concatenate([f, tau], -1),
+    )
 
 
 def draw_chunk(draw, seed, k, size):
@@ -121,13 +131,28 @@ def stream(n_lps, chunk, seed, progress=True, draw="host", max_seconds=None, pre
         stable += int(np.sum(s >= 1.0))
         s_min = min(s_min, float(s.min()))
         histogram += np.histogram(s, HISTOGRAM_EDGES)[0]
-        records.append({"lps_done": first + size, "lps": size, "draw_s": drawn - start, "solve_s": solved - drawn,
-                        "lp_per_s": size / (solved - drawn), "resident_mib": resident_mib(),
-                        "device_mib": device_mib(), "fallbacks": resolved, "rechecked": info["n_rechecked"]})
+        records.append(
+            {
+                "lps_done": first + size,
+                "lps": size,
+                "draw_s": drawn - start,
+                "solve_s": solved - drawn,
+                "lp_per_s": size / (solved - drawn),
+                "resident_mib": resident_mib(),
+                "device_mib": device_mib(),
+                "fallbacks": resolved,
+                "rechecked": info["n_rechecked"],
+            }
+        )
         bar.update(size)
     bar.close()
-    return records, {"stable": stable, "s_min": s_min, "histogram": histogram, "fallbacks": dict(fallbacks),
-                     "rechecked": rechecked}
+    return records, {
+        "stable": stable,
+        "s_min": s_min,
+        "histogram": histogram,
+        "fallbacks": dict(fallbacks),
+        "rechecked": rechecked,
+    }
 
 
 def summarize(records):
@@ -136,16 +161,30 @@ def summarize(records):
     memory steps up and down by about a chunk's inputs as the allocator reuses or returns them,
     so the tenths' peaks show a trend better than the growth from one chunk's value."""
     tenth = max(1, len(records) // 10)
-    parts = {"first": records[:tenth], "middle": records[len(records) // 2 - tenth // 2:][:tenth],
-             "last": records[-tenth:]}
-    rate = {name: sum(r["lps"] for r in part) / sum(r["solve_s"] for r in part) for name, part in parts.items()}
+    parts = {
+        "first": records[:tenth],
+        "middle": records[len(records) // 2 - tenth // 2 :][:tenth],
+        "last": records[-tenth:],
+    }
+    rate = {
+        name: sum(r["lps"] for r in part) / sum(r["solve_s"] for r in part)
+        for name, part in parts.items()
+    }
     after_warm_up = records[tenth - 1]
-    return {"lp_per_s": rate, "last_over_middle": rate["last"] / rate["middle"],
-            "resident_mib_after_first_tenth": after_warm_up["resident_mib"],
-            "resident_mib_peak": max(r["resident_mib"] for r in records),
-            "resident_mib_peak_by_tenth": {name: max(r["resident_mib"] for r in part) for name, part in parts.items()},
-            "resident_growth_mib": max(r["resident_mib"] for r in records[tenth - 1:]) - after_warm_up["resident_mib"],
-            "device_mib_peak": None if records[0]["device_mib"] is None else max(r["device_mib"] for r in records)}
+    return {
+        "lp_per_s": rate,
+        "last_over_middle": rate["last"] / rate["middle"],
+        "resident_mib_after_first_tenth": after_warm_up["resident_mib"],
+        "resident_mib_peak": max(r["resident_mib"] for r in records),
+        "resident_mib_peak_by_tenth": {
+            name: max(r["resident_mib"] for r in part) for name, part in parts.items()
+        },
+        "resident_growth_mib": max(r["resident_mib"] for r in records[tenth - 1 :])
+        - after_warm_up["resident_mib"],
+        "device_mib_peak": None
+        if records[0]["device_mib"] is None
+        else max(r["device_mib"] for r in records),
+    }
 
 
 def plot(records, summary, device, path):
@@ -157,7 +196,9 @@ def plot(records, summary, device, path):
     done = np.array([r["lps_done"] for r in records])
     fig, (ax_rate, ax_mem) = plt.subplots(1, 2, figsize=(10, 3.6))
     ax_rate.plot(done, [r["lp_per_s"] for r in records], ".", ms=3)
-    ax_rate.axhline(summary["lp_per_s"]["middle"], color="0.5", lw=0.8, ls="--", label="middle tenth")
+    ax_rate.axhline(
+        summary["lp_per_s"]["middle"], color="0.5", lw=0.8, ls="--", label="middle tenth"
+    )
     ax_rate.set(xlabel="LPs solved", ylabel="LP/s (per chunk)", title="throughput", ylim=(0, None))
     ax_rate.legend(frameon=False)
     ax_mem.plot(done, [r["resident_mib"] for r in records], label="host resident")
@@ -172,16 +213,32 @@ def plot(records, summary, device, path):
 
 
 def main(argv=None):
-    parser = common.add_common_arguments(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
+    parser = common.add_common_arguments(
+        argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    )
     parser.add_argument("--n", type=int, help="LPs in the stream (default 4,194,304; quick 65,536)")
-    parser.add_argument("--chunk", type=int, help="LPs per solve (default: stability.DEFAULT_CHUNK_LPS; quick 4,096)")
-    parser.add_argument("--max-seconds", type=float,
-                        help="stop after the chunk that ends past this many seconds (and report what was done)")
-    parser.add_argument("--draw", choices=("host", "device"),
-                        help="where chunks are drawn (default: host on a CPU, device on an accelerator)")
-    parser.add_argument("--precision", choices=PRECISIONS, default="float64",
-                        help="certified float64 (the stability stage's call) or mixed: float32 first, float64 "
-                        "within the band around 1 (default: %(default)s)")
+    parser.add_argument(
+        "--chunk",
+        type=int,
+        help="LPs per solve (default: stability.DEFAULT_CHUNK_LPS; quick 4,096)",
+    )
+    parser.add_argument(
+        "--max-seconds",
+        type=float,
+        help="stop after the chunk that ends past this many seconds (and report what was done)",
+    )
+    parser.add_argument(
+        "--draw",
+        choices=("host", "device"),
+        help="where chunks are drawn (default: host on a CPU, device on an accelerator)",
+    )
+    parser.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default="float64",
+        help="certified float64 (the stability stage's call) or mixed: float32 first, float64 "
+        "within the band around 1 (default: %(default)s)",
+    )
     args = parser.parse_args(argv)
     from jaxforce import stability
 
@@ -192,37 +249,74 @@ def main(argv=None):
     out = common.outputs(SCRIPT, args)
     device = common.device_string()
     draw = args.draw or ("host" if jax.default_backend() == "cpu" else "device")
-    records, totals = stream(n_lps, chunk, args.seed, progress=not args.no_progress, draw=draw,
-                             max_seconds=args.max_seconds, precision=args.precision)
+    records, totals = stream(
+        n_lps,
+        chunk,
+        args.seed,
+        progress=not args.no_progress,
+        draw=draw,
+        max_seconds=args.max_seconds,
+        precision=args.precision,
+    )
     summary = summarize(records)
     rate = summary["lp_per_s"]
-    requested, n_lps = n_lps, records[-1]["lps_done"]  # fewer where --max-seconds stopped the stream
+    requested, n_lps = (
+        n_lps,
+        records[-1]["lps_done"],
+    )  # fewer where --max-seconds stopped the stream
     print(f"device: {device}")
     if n_lps < requested:
-        print(f"stopped after {args.max_seconds:g} s (--max-seconds): {n_lps:,} of the {requested:,} LPs solved")
-    print(f"{n_lps:,} LPs ({args.precision}) in {len(records)} chunks of {chunk:,} drawn on the {draw}: LP/s "
-          f"first tenth {rate['first']:.4g}, middle {rate['middle']:.4g}, last {rate['last']:.4g} "
-          f"(last / middle {summary['last_over_middle']:.3f})")
+        print(
+            f"stopped after {args.max_seconds:g} s (--max-seconds): {n_lps:,} of the {requested:,} "
+            "LPs solved"
+        )
+    print(
+        f"{n_lps:,} LPs ({args.precision}) in {len(records)} chunks of {chunk:,} drawn on the "
+        f"{draw}: LP/s "
+        f"first tenth {rate['first']:.4g}, middle {rate['middle']:.4g}, last {rate['last']:.4g} "
+        f"(last / middle {summary['last_over_middle']:.3f})"
+    )
     device_peak = summary["device_mib_peak"]
-    print(f"resident memory {summary['resident_mib_after_first_tenth']:.0f} MiB after the first tenth, peak "
-          f"{summary['resident_mib_peak']:.0f} MiB (growth {summary['resident_growth_mib']:+.0f} MiB)"
-          + ("" if device_peak is None else f"; device peak {device_peak:.0f} MiB"))
+    print(
+        f"resident memory {summary['resident_mib_after_first_tenth']:.0f} MiB after the first "
+        "tenth, peak "
+        f"{summary['resident_mib_peak']:.0f} MiB (growth {summary['resident_growth_mib']:+.0f} MiB)"
+        + ("" if device_peak is None else f"; device peak {device_peak:.0f} MiB")
+    )
     peaks = summary["resident_mib_peak_by_tenth"]
-    print(f"peak resident memory by tenth: first {peaks['first']:.0f}, middle {peaks['middle']:.0f}, "
-          f"last {peaks['last']:.0f} MiB")
+    print(
+        f"peak resident memory by tenth: first {peaks['first']:.0f}, middle {peaks['middle']:.0f}, "
+        f"last {peaks['last']:.0f} MiB"
+    )
     print(f"stable (s >= 1): {totals['stable']:,} of {n_lps:,}; smallest s {totals['s_min']:.3g}")
     resolved = totals["fallbacks"]
-    print(f"solved again: {resolved['float64']:,} in float64, {resolved['highs']:,} of them by HiGHS "
-          f"({resolved['highs_default_tolerances']:,} only at its default tolerances)")
+    print(
+        f"solved again: {resolved['float64']:,} in float64, {resolved['highs']:,} of them by HiGHS "
+        f"({resolved['highs_default_tolerances']:,} only at its default tolerances)"
+    )
     if args.precision == "mixed":
         share = totals["rechecked"] / n_lps
         print(f"re-checked in float64 (mixed): {totals['rechecked']:,} of {n_lps:,} ({share:.2%})")
     plot(records, summary, device, out.figure(SCRIPT))
-    common.write_json(out.json, {"script": SCRIPT, "device": device, "quick": bool(args.quick), "n": n_lps,
-                                 "n_requested": requested, "max_seconds": args.max_seconds,
-                                 "chunk": chunk, "seed": args.seed, "draw": draw, "precision": args.precision,
-                                 "summary": summary, "totals": totals, "records": records,
-                                 "figures": [out.figure(SCRIPT)]})
+    common.write_json(
+        out.json,
+        {
+            "script": SCRIPT,
+            "device": device,
+            "quick": bool(args.quick),
+            "n": n_lps,
+            "n_requested": requested,
+            "max_seconds": args.max_seconds,
+            "chunk": chunk,
+            "seed": args.seed,
+            "draw": draw,
+            "precision": args.precision,
+            "summary": summary,
+            "totals": totals,
+            "records": records,
+            "figures": [out.figure(SCRIPT)],
+        },
+    )
     print(f"wrote {out.json} and {out.figure(SCRIPT)}")
     return summary
 

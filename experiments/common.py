@@ -46,10 +46,17 @@ __all__ = [
 
 
 def add_common_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    parser.add_argument("--quick", action="store_true", help="small sizes (seconds); output to a temp folder")
-    parser.add_argument("--seed", type=int, default=0, help="seed of all sampling (default: %(default)s)")
-    parser.add_argument("--out", help="JSON output path (figures go beside it); default: "
-                        "experiments/results/<script>.json, or a temp folder with --quick")
+    parser.add_argument(
+        "--quick", action="store_true", help="small sizes (seconds); output to a temp folder"
+    )
+    parser.add_argument(
+        "--seed", type=int, default=0, help="seed of all sampling (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--out",
+        help="JSON output path (figures go beside it); default: "
+        "experiments/results/<script>.json, or a temp folder with --quick",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     return parser
 
@@ -95,7 +102,8 @@ def device_string() -> str:
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     if dev.platform == "cpu":
         return f"CPU ({cpu}, {cores} cores), jax {jax.__version__}"
-    return f"{dev.platform.upper()} {dev.device_kind} (host {cpu}, {cores} cores), jax {jax.__version__}"
+    host = f"host {cpu}, {cores} cores"
+    return f"{dev.platform.upper()} {dev.device_kind} ({host}), jax {jax.__version__}"
 
 
 def to_jsonable(value):
@@ -148,10 +156,18 @@ def format_table(headers, rows, *, floatfmt="{:.3g}") -> str:
         return str(v)
 
     body = [[cell(v) for v in row] for row in rows]
-    widths = [max(len(str(h)), *(len(r[i]) for r in body)) if body else len(str(h)) for i, h in enumerate(headers)]
-    line = lambda cells: "| " + " | ".join(c.ljust(w) for c, w in zip(cells, widths)) + " |"  # noqa: E731
-    return "\n".join([line([str(h) for h in headers]), "|" + "|".join("-" * (w + 2) for w in widths) + "|"]
-                     + [line(r) for r in body])
+    widths = [
+        max(len(str(h)), *(len(r[i]) for r in body)) if body else len(str(h))
+        for i, h in enumerate(headers)
+    ]
+
+    def line(cells):
+        return "| " + " | ".join(c.ljust(w) for c, w in zip(cells, widths)) + " |"
+
+    return "\n".join(
+        [line([str(h) for h in headers]), "|" + "|".join("-" * (w + 2) for w in widths) + "|"]
+        + [line(r) for r in body]
+    )
 
 
 def load_task_file(path):
@@ -162,14 +178,16 @@ def load_task_file(path):
 
 
 def load_builtin_task(name: str):
-    """A task of ``jaxforce/task_files/<name>.toml`` (``circular_cut`` is ``tasks.default_task()``)."""
+    """A task of ``jaxforce/task_files/<name>.toml`` (``circular_cut``: ``default_task()``)."""
     import importlib.resources
 
     from jaxforce import tasks
 
     if name == "circular_cut":
         return tasks.default_task()
-    return load_task_file(Path(str(importlib.resources.files("jaxforce").joinpath(f"task_files/{name}.toml"))))
+    return load_task_file(
+        Path(str(importlib.resources.files("jaxforce").joinpath(f"task_files/{name}.toml")))
+    )
 
 
 def plan_with_tensor(task, *, progress: bool = True, cache_dir=None):
@@ -188,7 +206,13 @@ def plan_with_tensor(task, *, progress: bool = True, cache_dir=None):
     start = time.perf_counter()  # compiled by plan_task already: the DP's own cost
     planner.min_regrasp_sequence(stable, margin, poses=True)
     dp_s = time.perf_counter() - start
-    return plan, {"stable": stable, "margin": margin, "sequences": sequences, "wall_s": wall, "dp_s": dp_s}
+    return plan, {
+        "stable": stable,
+        "margin": margin,
+        "sequences": sequences,
+        "wall_s": wall,
+        "dp_s": dp_s,
+    }
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -213,7 +237,9 @@ class CandidateSet:
     seconds: dict
 
 
-def candidate_set(task, *, progress: bool = True, cache_dir=None, joint_limits: bool = True) -> CandidateSet:
+def candidate_set(
+    task, *, progress: bool = True, cache_dir=None, joint_limits: bool = True
+) -> CandidateSet:
     """The candidate configurations ``planner.plan_task`` would consider for ``task``; with
     ``joint_limits=False`` their contact sets carry no joint-torque rows (contact-level checks)."""
     from jaxforce import grasps as G
@@ -225,7 +251,11 @@ def candidate_set(task, *, progress: bool = True, cache_dir=None, joint_limits: 
     seconds["sampling"] = time.perf_counter() - start
     start = time.perf_counter()
     robot = task.load_robot()
-    poses = task.object_poses if task.object_poses is not None else K.default_object_poses(task.object, task.n_poses)
+    poses = (
+        task.object_poses
+        if task.object_poses is not None
+        else K.default_object_poses(task.object, task.n_poses)
+    )
     reach = K.reachability(robot, poses, grasps, progress=progress, cache_dir=cache_dir)
     seconds["ik"] = time.perf_counter() - start
     start = time.perf_counter()
@@ -238,8 +268,11 @@ def candidate_set(task, *, progress: bool = True, cache_dir=None, joint_limits: 
     return CandidateSet(grasps, reach, configs, contacts, rotations, seconds)
 
 
-def highs_safety_factor(points, normals, wrench, *, mu, fmax, torsion, edges=8, s_max=10.0, limits=None):
-    """The DESIGN.md safety-factor LP of one contact set, by HiGHS (``scipy.optimize.linprog``):
+def highs_safety_factor(
+    points, normals, wrench, *, mu, fmax, torsion, edges=8, s_max=10.0, limits=None
+):
+    """The safety-factor LP (the README's model section) of one contact set, by HiGHS
+    (``scipy.optimize.linprog``):
     the independent reference the experiments check the batched solver against.
 
     Args:
@@ -251,13 +284,20 @@ def highs_safety_factor(points, normals, wrench, *, mu, fmax, torsion, edges=8, 
 
     from jaxforce.contacts import contact_generators
 
-    G = np.asarray(contact_generators(np.asarray(points), np.asarray(normals), np.asarray(mu), edges=edges,
-                                      torsion=None if torsion is None else np.asarray(torsion)))  # (C, K, 6)
+    G = np.asarray(
+        contact_generators(
+            np.asarray(points),
+            np.asarray(normals),
+            np.asarray(mu),
+            edges=edges,
+            torsion=None if torsion is None else np.asarray(torsion),
+        )
+    )  # (C, K, 6)
     C, K = G.shape[:2]
     A_eq = np.concatenate([G.reshape(C * K, 6).T, np.asarray(wrench, dtype=float)[:, None]], axis=1)
     A_ub = np.zeros((C, C * K + 1))
     for c in range(C):
-        A_ub[c, c * K:(c + 1) * K] = 1.0
+        A_ub[c, c * K : (c + 1) * K] = 1.0
     b_ub = np.broadcast_to(np.asarray(fmax, dtype=float), (C,))
     if limits is not None:
         H, h = (np.asarray(a, dtype=float) for a in limits)
@@ -265,8 +305,15 @@ def highs_safety_factor(points, normals, wrench, *, mu, fmax, torsion, edges=8, 
         b_ub = np.concatenate([b_ub, h])
     cost = np.zeros(C * K + 1)
     cost[-1] = -1.0
-    res = linprog(cost, A_ub=A_ub, b_ub=b_ub, A_eq=A_eq, b_eq=np.zeros(6),
-                  bounds=[(0, None)] * (C * K) + [(0, s_max)], method="highs")
+    res = linprog(
+        cost,
+        A_ub=A_ub,
+        b_ub=b_ub,
+        A_eq=A_eq,
+        b_eq=np.zeros(6),
+        bounds=[(0, None)] * (C * K) + [(0, s_max)],
+        method="highs",
+    )
     if res.status != 0:
         raise RuntimeError(f"HiGHS failed: {res.message}")
     return -res.fun

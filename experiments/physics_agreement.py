@@ -15,7 +15,8 @@ Studies, written to experiments/results/physics_agreement.json and figures/physi
   3. backends: the same cases on MJX and on MuJoCo's C rollout (decision agreement), and the
      throughput of each (simulated cases/s) on the device it ran on.
 
-The LP is cross-checked on a subset against an independent HiGHS solve of DESIGN.md's LP.
+The LP is cross-checked on a subset against an independent HiGHS solve of the README's safety-factor
+LP.
 
 Usage:
   python experiments/physics_agreement.py --quick                 # CPU, C backend, ~1 min
@@ -38,7 +39,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from jaxforce import physics  # noqa: E402
-from jaxforce.objects import GRAVITY, Object, make_pose  # noqa: E402
+from jaxforce.objects import GRAVITY, Object  # noqa: E402
 
 BOUNDARY = 0.2  # |s* - 1| above this counts as "away from the boundary"
 BINS = np.array([0.0, 0.5, 0.8, 0.9, 0.95, 1.0, 1.05, 1.1, 1.2, 1.5, 2.0, 10.01])
@@ -105,12 +106,16 @@ def contact_normals(points):
 
 
 def random_tool_wrenches(rng, obj, n, fmin=5.0, fmax=300.0, p_torque=0.3):
-    """Random tool loads at surface points, pushing into the surface; about the COM, object frame."""
+    """Random tool loads at surface points, pushing into it; about the COM, in the object frame."""
     points, faces = obj.mesh.sample(n, return_index=True, seed=int(rng.integers(2**31)))
     inward = -obj.mesh.face_normals[faces]
     d = rng.normal(size=(n, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    d = np.where((np.sum(d * inward, 1) < 0.2)[:, None], d - 2 * np.sum(d * inward, 1, keepdims=True) * inward, d)
+    d = np.where(
+        (np.sum(d * inward, 1) < 0.2)[:, None],
+        d - 2 * np.sum(d * inward, 1, keepdims=True) * inward,
+        d,
+    )
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     magnitude = np.exp(rng.uniform(np.log(fmin), np.log(fmax), n))
     torque = np.where(rng.random(n) < p_torque, rng.uniform(-1.0, 1.0, n), 0.0)
@@ -146,26 +151,36 @@ def lp_margins(points, normals, com, wrenches_g, wrenches_op, params, outer=Fals
     mu, gamma = params.mu, params.gamma
     if outer:
         mu, gamma = np.sqrt(2.0) * outer_pyramid_mu(mu, 8), np.sqrt(2.0) * gamma
-    s = np.asarray(safety_factor(p[:, None], nn[:, None], loads, mu=mu, fmax=params.fmax, torsion=gamma))
+    s = np.asarray(
+        safety_factor(p[:, None], nn[:, None], loads, mu=mu, fmax=params.fmax, torsion=gamma)
+    )
     return s.min(axis=1)
 
 
 def highs_margin(points, normals, wrench, params, edges=8, s_max=10.0):
-    """DESIGN.md's LP solved by HiGHS: the independent reference for jaxforce.solver."""
+    """The safety-factor LP solved by HiGHS: the independent reference for jaxforce.solver."""
     from scipy.optimize import linprog
 
     from jaxforce.contacts import contact_generators
 
-    Gm = np.asarray(contact_generators(points, normals, params.mu, edges=edges, torsion=params.gamma))
+    Gm = np.asarray(
+        contact_generators(points, normals, params.mu, edges=edges, torsion=params.gamma)
+    )
     C, K, _ = Gm.shape
     cost = np.zeros(C * K + 1)
     cost[-1] = -1.0
     A_ub = np.zeros((C, C * K + 1))
     for c in range(C):
-        A_ub[c, c * K:(c + 1) * K] = 1.0
-    res = linprog(cost, A_ub=A_ub, b_ub=np.full(C, params.fmax),
-                  A_eq=np.hstack([Gm.reshape(C * K, 6).T, wrench[:, None]]), b_eq=np.zeros(6),
-                  bounds=[(0, None)] * (C * K) + [(0, s_max)], method="highs")
+        A_ub[c, c * K : (c + 1) * K] = 1.0
+    res = linprog(
+        cost,
+        A_ub=A_ub,
+        b_ub=np.full(C, params.fmax),
+        A_eq=np.hstack([Gm.reshape(C * K, 6).T, wrench[:, None]]),
+        b_eq=np.zeros(6),
+        bounds=[(0, None)] * (C * K) + [(0, s_max)],
+        method="highs",
+    )
     return res.x[-1] if res.status == 0 else np.nan
 
 
@@ -175,7 +190,9 @@ def highs_margins(points, normals, com, wg, wop, params, limit):
     for i in range(n):
         p = (points[i] - com).reshape(-1, 3)
         nn = normals[i].reshape(-1, 3)
-        out[i] = min(highs_margin(p, nn, wg[i], params), highs_margin(p, nn, wg[i] + wop[i], params))
+        out[i] = min(
+            highs_margin(p, nn, wg[i], params), highs_margin(p, nn, wg[i] + wop[i], params)
+        )
     return out
 
 
@@ -187,8 +204,17 @@ def simulate(obj, R, points, normals, wop, params, backend, chunk, progress=True
     poses[:, :3, :3] = R
     poses[:, :3, 3] = [0.0, 0.0, 1.0]
     t0 = time.perf_counter()
-    res = physics.validate_contacts(obj, poses, points, wop, normals=normals, params=params, backend=backend,
-                                    chunk_size=chunk, progress=progress)
+    res = physics.validate_contacts(
+        obj,
+        poses,
+        points,
+        wop,
+        normals=normals,
+        params=params,
+        backend=backend,
+        chunk_size=chunk,
+        progress=progress,
+    )
     return res, time.perf_counter() - t0
 
 
@@ -197,11 +223,16 @@ def warm_up(obj, n_grippers, params, backend, chunk):
     if backend != "mjx":
         return 0.0
     rng = np.random.default_rng(0)
-    pts = (board_grasps(rng, 1, obj, params.pad_radius, n_grippers) if n_grippers == 2
-           else block_grasps(rng, 1, obj, params.pad_radius))
+    pts = (
+        board_grasps(rng, 1, obj, params.pad_radius, n_grippers)
+        if n_grippers == 2
+        else block_grasps(rng, 1, obj, params.pad_radius)
+    )
     pts = np.repeat(pts, chunk, axis=0)
     t0 = time.perf_counter()
-    physics.validate_contacts(obj, np.eye(4), pts, np.zeros(6), params=params, backend=backend, chunk_size=chunk)
+    physics.validate_contacts(
+        obj, np.eye(4), pts, np.zeros(6), params=params, backend=backend, chunk_size=chunk
+    )
     return time.perf_counter() - t0
 
 
@@ -209,9 +240,12 @@ def warm_up(obj, n_grippers, params, backend, chunk):
 
 
 def confusion(lp_stable, held):
-    return {"lp_stable_held": int(np.sum(lp_stable & held)), "lp_stable_slipped": int(np.sum(lp_stable & ~held)),
-            "lp_unstable_held": int(np.sum(~lp_stable & held)),
-            "lp_unstable_slipped": int(np.sum(~lp_stable & ~held))}
+    return {
+        "lp_stable_held": int(np.sum(lp_stable & held)),
+        "lp_stable_slipped": int(np.sum(lp_stable & ~held)),
+        "lp_unstable_held": int(np.sum(~lp_stable & held)),
+        "lp_unstable_slipped": int(np.sum(~lp_stable & ~held)),
+    }
 
 
 def agreement_summary(s, held):
@@ -221,9 +255,15 @@ def agreement_summary(s, held):
     bins = []
     for lo, hi in zip(BINS[:-1], BINS[1:]):
         m = (s >= lo) & (s < hi)
-        bins.append({"lo": float(lo), "hi": float(hi), "n": int(m.sum()),
-                     "held_fraction": float(held[m].mean()) if m.any() else None,
-                     "agreement": float(agree[m].mean()) if m.any() else None})
+        bins.append(
+            {
+                "lo": float(lo),
+                "hi": float(hi),
+                "n": int(m.sum()),
+                "held_fraction": float(held[m].mean()) if m.any() else None,
+                "agreement": float(agree[m].mean()) if m.any() else None,
+            }
+        )
     return {
         "n": int(len(s)),
         "agreement": float(agree.mean()),
@@ -243,8 +283,11 @@ def study_agreement(rng, n, params, backend, chunk, highs_limit, board_only=Fals
     plan = ((board, n_board, 2),) + (() if board_only else ((block, n - n_board, 1),))
     for obj, count, n_grippers in plan:
         R = random_rotations(rng, count)
-        pts = (board_grasps(rng, count, obj, params.pad_radius, 2) if n_grippers == 2
-               else block_grasps(rng, count, obj, params.pad_radius))
+        pts = (
+            board_grasps(rng, count, obj, params.pad_radius, 2)
+            if n_grippers == 2
+            else block_grasps(rng, count, obj, params.pad_radius)
+        )
         nrm = contact_normals(pts)
         wop = random_tool_wrenches(rng, obj, count)
         wg = gravity_wrenches(obj, R)
@@ -255,10 +298,28 @@ def study_agreement(rng, n, params, backend, chunk, highs_limit, board_only=Fals
         s_ref = highs_margins(pts, nrm, obj.com, wg, wop, params, highs_limit)
         t_compile = warm_up(obj, n_grippers, params, backend, chunk)
         res, t_sim = simulate(obj, R, pts, nrm, wop, params, backend, chunk)
-        groups.append(dict(obj=obj, n_grippers=n_grippers, R=R, points=pts, normals=nrm, wop=wop, s=s,
-                           s_outer=s_outer, s_ref=s_ref, res=res, t_sim=t_sim, t_lp=t_lp, t_compile=t_compile))
-        print(f"  {obj.name} x{n_grippers} gripper(s): {count} cases, physics {t_sim:.1f} s "
-              f"({count / t_sim:.0f} cases/s, compile {t_compile:.1f} s), LP {t_lp:.2f} s", flush=True)
+        groups.append(
+            dict(
+                obj=obj,
+                n_grippers=n_grippers,
+                R=R,
+                points=pts,
+                normals=nrm,
+                wop=wop,
+                s=s,
+                s_outer=s_outer,
+                s_ref=s_ref,
+                res=res,
+                t_sim=t_sim,
+                t_lp=t_lp,
+                t_compile=t_compile,
+            )
+        )
+        print(
+            f"  {obj.name} x{n_grippers} gripper(s): {count} cases, physics {t_sim:.1f} s "
+            f"({count / t_sim:.0f} cases/s, compile {t_compile:.1f} s), LP {t_lp:.2f} s",
+            flush=True,
+        )
     return groups
 
 
@@ -274,14 +335,29 @@ def recheck_long_hold(groups, params, backend, chunk):
     import dataclasses
 
     long = dataclasses.replace(params, hold_time=LONG_HOLD)
-    out = {"hold_time_s": LONG_HOLD, "rerun": 0, "slipped_now": 0, "still_held": 0, "still_held_outer_unstable": 0,
-           "still_held_lp_margins": []}
+    out = {
+        "hold_time_s": LONG_HOLD,
+        "rerun": 0,
+        "slipped_now": 0,
+        "still_held": 0,
+        "still_held_outer_unstable": 0,
+        "still_held_lp_margins": [],
+    }
     for g in groups:
         idx = np.flatnonzero(g["res"].held & (g["s"] < 1))
         if len(idx) == 0:
             continue
-        res, _ = simulate(g["obj"], g["R"][idx], g["points"][idx], g["normals"][idx], g["wop"][idx], long, backend,
-                          chunk if backend == "c" else None, progress=False)
+        res, _ = simulate(
+            g["obj"],
+            g["R"][idx],
+            g["points"][idx],
+            g["normals"][idx],
+            g["wop"][idx],
+            long,
+            backend,
+            chunk if backend == "c" else None,
+            progress=False,
+        )
         out["rerun"] += int(len(idx))
         out["slipped_now"] += int((~res.held).sum())
         out["still_held"] += int(res.held.sum())
@@ -291,7 +367,7 @@ def recheck_long_hold(groups, params, backend, chunk):
 
 
 def cone_samples(rng, forces, half_angles, k):
-    """``(n, k, 3)`` forces of the nominal magnitude, directions uniform in solid angle in the cone."""
+    """``(n, k, 3)`` forces of the nominal magnitude, directions uniform in the cone."""
     from jaxforce.contacts import tangent_basis
 
     mag = np.linalg.norm(forces, axis=1)
@@ -300,8 +376,9 @@ def cone_samples(rng, forces, half_angles, k):
     cos_t = 1.0 - rng.random((len(d), k)) * (1.0 - np.cos(half_angles)[:, None])
     sin_t = np.sqrt(1.0 - cos_t**2)
     phi = rng.uniform(0, 2 * np.pi, (len(d), k))
-    u = (cos_t[..., None] * d[:, None] + sin_t[..., None] * (np.cos(phi)[..., None] * t1[:, None]
-                                                            + np.sin(phi)[..., None] * t2[:, None]))
+    u = cos_t[..., None] * d[:, None] + sin_t[..., None] * (
+        np.cos(phi)[..., None] * t1[:, None] + np.sin(phi)[..., None] * t2[:, None]
+    )
     return mag[:, None, None] * u
 
 
@@ -315,19 +392,33 @@ def study_conic(rng, n_configs, k, params, backend, chunk, max_per_set):
     nrm = contact_normals(pts)
     wg = gravity_wrenches(board, R)
     # one random operation per configuration on the top face, its default force scaled 0.5-3x
-    where = np.column_stack([rng.uniform(-half[0] + 0.02, half[0] - 0.02, n_configs),
-                             rng.uniform(-half[1] + 0.02, half[1] - 0.02, n_configs), np.full(n_configs, half[2])])
+    where = np.column_stack(
+        [
+            rng.uniform(-half[0] + 0.02, half[0] - 0.02, n_configs),
+            rng.uniform(-half[1] + 0.02, half[1] - 0.02, n_configs),
+            np.full(n_configs, half[2]),
+        ]
+    )
     kinds = rng.choice(["cut", "drill", "puncture"], n_configs)
     scale = rng.uniform(0.5, 3.0, n_configs)
     parts = []
     for i in range(n_configs):
         if kinds[i] == "cut":
             a = rng.uniform(0, 2 * np.pi)
-            o = op.cutting(where[i], [np.cos(a), np.sin(a), 0.0], [0, 0, -1.0],
-                           cut_force=op.DEFAULT_CUT_FORCE * scale[i], press_force=op.DEFAULT_PRESS_FORCE * scale[i])
+            o = op.cutting(
+                where[i],
+                [np.cos(a), np.sin(a), 0.0],
+                [0, 0, -1.0],
+                cut_force=op.DEFAULT_CUT_FORCE * scale[i],
+                press_force=op.DEFAULT_PRESS_FORCE * scale[i],
+            )
         elif kinds[i] == "drill":
-            o = op.drilling(where[i], [0, 0, -1.0], thrust=op.DEFAULT_DRILL_THRUST * scale[i],
-                            torque=op.DEFAULT_DRILL_TORQUE * scale[i])
+            o = op.drilling(
+                where[i],
+                [0, 0, -1.0],
+                thrust=op.DEFAULT_DRILL_THRUST * scale[i],
+                torque=op.DEFAULT_DRILL_TORQUE * scale[i],
+            )
         else:
             o = op.puncturing(where[i], [0, 0, -1.0], thrust=op.DEFAULT_PUNCTURE_THRUST * scale[i])
         parts.append(o)
@@ -342,11 +433,16 @@ def study_conic(rng, n_configs, k, params, backend, chunk, max_per_set):
     kw = dict(mu=params.mu, fmax=params.fmax, torsion=params.gamma)
     s_g = np.asarray(safety_factor(p[:, 0], nn[:, 0], wg, **kw))
     s_ideal = np.minimum(s_g, np.asarray(safety_factor(p[:, 0], nn[:, 0], wg + w_ideal, **kw)))
-    s_conic = np.minimum(s_g, np.asarray(safety_factor(p, nn, wg[:, None] + w_conic, **kw)).min(axis=1))
+    s_conic = np.minimum(
+        s_g, np.asarray(safety_factor(p, nn, wg[:, None] + w_conic, **kw)).min(axis=1)
+    )
     ideal_only = np.flatnonzero((s_ideal >= 1) & (s_conic < 1))[:max_per_set]
     conic_ok = np.flatnonzero(s_conic >= 1)[:max_per_set]
-    print(f"  conic: {len(ideal_only)} ideal-only and {len(conic_ok)} conic-stable configurations "
-          f"(of {n_configs}), {k} cone samples each", flush=True)
+    print(
+        f"  conic: {len(ideal_only)} ideal-only and {len(conic_ok)} conic-stable configurations "
+        f"(of {n_configs}), {k} cone samples each",
+        flush=True,
+    )
 
     def run(idx):
         if len(idx) == 0:
@@ -358,17 +454,27 @@ def study_conic(rng, n_configs, k, params, backend, chunk, max_per_set):
         w = np.concatenate([f, tau], axis=-1).reshape(-1, 6)
         rep = np.repeat(idx, k)
         res, t = simulate(board, R[rep], pts[rep], nrm[rep], w, params, backend, chunk)
-        return {"n_configs": int(len(idx)), "n_cases": int(len(rep)), "failures": int((~res.held).sum()),
-                "failure_rate": float((~res.held).mean()),
-                "configs_with_a_failure": int((~res.held.reshape(len(idx), k)).any(axis=1).sum()),
-                "median_slip_m": float(np.median(np.where(np.isfinite(res.slip_translation), res.slip_translation,
-                                                          1e3))),
-                "s_ideal_median": float(np.median(s_ideal[idx])), "s_conic_median": float(np.median(s_conic[idx])),
-                "kinds": {kk: int(np.sum(kinds[idx] == kk)) for kk in ("cut", "drill", "puncture")},
-                "seconds": t}
+        return {
+            "n_configs": int(len(idx)),
+            "n_cases": int(len(rep)),
+            "failures": int((~res.held).sum()),
+            "failure_rate": float((~res.held).mean()),
+            "configs_with_a_failure": int((~res.held.reshape(len(idx), k)).any(axis=1).sum()),
+            "median_slip_m": float(
+                np.median(np.where(np.isfinite(res.slip_translation), res.slip_translation, 1e3))
+            ),
+            "s_ideal_median": float(np.median(s_ideal[idx])),
+            "s_conic_median": float(np.median(s_conic[idx])),
+            "kinds": {kk: int(np.sum(kinds[idx] == kk)) for kk in ("cut", "drill", "puncture")},
+            "seconds": t,
+        }
 
-    return {"ideal_only": run(ideal_only), "conic_stable": run(conic_ok),
-            "n_configs_sampled": n_configs, "samples_per_config": k}
+    return {
+        "ideal_only": run(ideal_only),
+        "conic_stable": run(conic_ok),
+        "n_configs_sampled": n_configs,
+        "samples_per_config": k,
+    }
 
 
 def wilson(k, n, z=1.96):
@@ -400,7 +506,10 @@ def plot_agreement(s, held, slip, path, title):
             frac.append(held[m].mean())
             counts.append(m.sum())
     x = np.arange(len(frac))
-    colors = ["tab:red" if c.startswith(("0-", "0.5", "0.8", "0.9-", "0.95")) else "tab:green" for c in centres]
+    colors = [
+        "tab:red" if c.startswith(("0-", "0.5", "0.8", "0.9-", "0.95")) else "tab:green"
+        for c in centres
+    ]
     ax.bar(x, frac, color=colors, alpha=0.8)
     for xi, f, c in zip(x, frac, counts):
         ax.text(xi, f + 0.02, str(c), ha="center", fontsize=7)
@@ -412,7 +521,9 @@ def plot_agreement(s, held, slip, path, title):
 
     ax = axes[1]
     slip_mm = np.clip(np.where(np.isfinite(slip), slip, 1e3) * 1e3, 1e-3, 1e4)
-    ax.scatter(np.clip(s, 1e-3, 10), slip_mm, s=3, c=np.where(held, "tab:green", "tab:red"), alpha=0.5)
+    ax.scatter(
+        np.clip(s, 1e-3, 10), slip_mm, s=3, c=np.where(held, "tab:green", "tab:red"), alpha=0.5
+    )
     ax.axvline(1.0, color="k", lw=0.8)
     ax.axvspan(1 - BOUNDARY, 1 + BOUNDARY, color="0.9", zorder=-1)
     ax.axhline(5.0, color="k", lw=0.8, ls="--")
@@ -425,8 +536,12 @@ def plot_agreement(s, held, slip, path, title):
     ax = axes[2]
     stable = s >= 1
     away = np.abs(s - 1) > BOUNDARY
-    mat = np.array([[np.sum(stable & held & away), np.sum(stable & ~held & away)],
-                    [np.sum(~stable & held & away), np.sum(~stable & ~held & away)]])
+    mat = np.array(
+        [
+            [np.sum(stable & held & away), np.sum(stable & ~held & away)],
+            [np.sum(~stable & held & away), np.sum(~stable & ~held & away)],
+        ]
+    )
     ax.imshow(mat, cmap="Blues")
     for i in range(2):
         for j in range(2):
@@ -448,7 +563,10 @@ def plot_conic(conic, path, title):
 
     fig, ax = plt.subplots(figsize=(5.5, 4))
     names, rates, lo, hi = [], [], [], []
-    for key, label in (("ideal_only", "stable only under\nidealized model"), ("conic_stable", "conic-stable")):
+    for key, label in (
+        ("ideal_only", "stable only under\nidealized model"),
+        ("conic_stable", "conic-stable"),
+    ):
         part = conic[key]
         if part is None:
             continue
@@ -458,7 +576,7 @@ def plot_conic(conic, path, title):
         lo.append(part["failure_rate"] - a)
         hi.append(b - part["failure_rate"])
     x = np.arange(len(names))
-    ax.bar(x, rates, yerr=[lo, hi], color=["tab:orange", "tab:blue"][:len(names)], capsize=6)
+    ax.bar(x, rates, yerr=[lo, hi], color=["tab:orange", "tab:blue"][: len(names)], capsize=6)
     ax.axhline(0.01, color="k", ls="--", lw=0.8, label="1% target")
     ax.set_xticks(x, names, fontsize=8)
     ax.set_ylabel("physics failure rate (95% Wilson CI)")
@@ -478,7 +596,8 @@ def device_name(backend):
 
         d = jax.devices()[0]
         return f"{d.platform}: {getattr(d, 'device_kind', d)}"
-    return f"cpu: {platform.processor() or platform.machine()}, {os.cpu_count()} threads (MuJoCo C rollout)"
+    cpu = platform.processor() or platform.machine()
+    return f"cpu: {cpu}, {os.cpu_count()} threads (MuJoCo C rollout)"
 
 
 def main(argv=None):
@@ -487,17 +606,35 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--backend", choices=["auto", "c", "mjx"], default="auto")
     ap.add_argument("--n", type=int, default=None, help="cases in the agreement study")
-    ap.add_argument("--conic-configs", type=int, default=None, help="configurations sampled for the conic study")
-    ap.add_argument("--compare", type=int, default=None,
-                    help="cases also run on the other backend (MJX vs C); 0 to skip")
+    ap.add_argument(
+        "--conic-configs", type=int, default=None, help="configurations sampled for the conic study"
+    )
+    ap.add_argument(
+        "--compare",
+        type=int,
+        default=None,
+        help="cases also run on the other backend (MJX vs C); 0 to skip",
+    )
     ap.add_argument("--chunk", type=int, default=None)
     ap.add_argument("--highs", type=int, default=None, help="cases cross-checked against HiGHS")
-    ap.add_argument("--mjx-float32", action="store_true",
-                    help="MJX in float32 (faster; diverged from C at impratio 100 on CPU, see jaxforce/physics.py)")
-    ap.add_argument("--board-only", action="store_true", help="skip the single-gripper block group (one MJX compile less)")
-    ap.add_argument("--no-long-hold", action="store_true",
-                    help=f"skip re-running the LP-unstable-but-held cases with a {LONG_HOLD:g} s hold (one more compile and "
-                         "a long simulation on MJX)")
+    ap.add_argument(
+        "--mjx-float32",
+        action="store_true",
+        help="MJX in float32 (faster; diverged from C at impratio 100 on CPU, see "
+        "jaxforce/physics.py)",
+    )
+    ap.add_argument(
+        "--board-only",
+        action="store_true",
+        help="skip the single-gripper block group (one MJX compile less)",
+    )
+    ap.add_argument(
+        "--no-long-hold",
+        action="store_true",
+        help=f"skip re-running the LP-unstable-but-held cases with a {LONG_HOLD:g} s hold (one "
+        "more compile and "
+        "a long simulation on MJX)",
+    )
     ap.add_argument("--tag", default="", help="suffix of the JSON/figure names")
     ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
     ap.add_argument("--figures", default=str(ROOT / "figures"))
@@ -507,30 +644,41 @@ def main(argv=None):
     quick = args.quick
     n = args.n or (400 if quick else 4000)
     conic_configs = args.conic_configs or (400 if quick else 4000)
-    compare = args.compare if args.compare is not None else (0 if (quick and backend == "c") else 256)
+    compare = (
+        args.compare if args.compare is not None else (0 if (quick and backend == "c") else 256)
+    )
     chunk = args.chunk or (256 if backend == "c" else 4096)
     highs_limit = args.highs if args.highs is not None else (200 if quick else 1000)
     params = physics.SimParams(mjx_float64=not args.mjx_float32)
     rng = np.random.default_rng(args.seed)
-    print(f"physics agreement: backend {backend} on {device_name(backend)}; {n} cases, seed {args.seed}", flush=True)
+    print(
+        f"physics agreement: backend {backend} on {device_name(backend)}; {n} cases, seed "
+        f"{args.seed}",
+        flush=True,
+    )
 
     groups = study_agreement(rng, n, params, backend, chunk, highs_limit, args.board_only)
     s = np.concatenate([g["s"] for g in groups])
     held = np.concatenate([g["res"].held for g in groups])
     slip = np.concatenate([g["res"].slip_translation for g in groups])
     summary = agreement_summary(s, held)
-    per_group = {f"{g['obj'].name}_x{g['n_grippers']}": agreement_summary(g["s"], g["res"].held) for g in groups}
+    per_group = {
+        f"{g['obj'].name}_x{g['n_grippers']}": agreement_summary(g["s"], g["res"].held)
+        for g in groups
+    }
     s_ref = np.concatenate([g["s_ref"] for g in groups])
-    s_sub = np.concatenate([g["s"][:len(g["s_ref"])] for g in groups])
-    held_sub = np.concatenate([g["res"].held[:len(g["s_ref"])] for g in groups])
+    s_sub = np.concatenate([g["s"][: len(g["s_ref"])] for g in groups])
+    held_sub = np.concatenate([g["res"].held[: len(g["s_ref"])] for g in groups])
     lp_check = {
         "n": int(len(s_ref)),
         "max_abs_diff_solver_vs_highs": float(np.nanmax(np.abs(s_ref - s_sub))),
         "decision_mismatches_solver_vs_highs": int(np.sum((s_ref >= 1) != (s_sub >= 1))),
         "physics_agreement_with_highs_away_from_boundary": agreement_summary(s_ref, held_sub)[
-            "agreement_away_from_boundary"],
-        "physics_agreement_with_solver_away_from_boundary_same_cases": agreement_summary(s_sub, held_sub)[
-            "agreement_away_from_boundary"],
+            "agreement_away_from_boundary"
+        ],
+        "physics_agreement_with_solver_away_from_boundary_same_cases": agreement_summary(
+            s_sub, held_sub
+        )["agreement_away_from_boundary"],
     }
     s_outer = np.concatenate([g["s_outer"] for g in groups])
     wrong = (s >= 1) != held
@@ -545,10 +693,15 @@ def main(argv=None):
         "fraction_inside_bracket": float(bracketed.mean()),
     }
     print(f"  cone bracket: {cone_bracket}", flush=True)
-    print(f"  agreement {summary['agreement']:.1%}; away from the boundary "
-          f"{summary['agreement_away_from_boundary']:.1%} of {summary['n_away_from_boundary']}", flush=True)
+    print(
+        f"  agreement {summary['agreement']:.1%}; away from the boundary "
+        f"{summary['agreement_away_from_boundary']:.1%} of {summary['n_away_from_boundary']}",
+        flush=True,
+    )
     long_hold = None if args.no_long_hold else recheck_long_hold(groups, params, backend, chunk)
-    print(f"  LP-unstable-but-held cases rerun with a {LONG_HOLD:g} s hold: {long_hold}", flush=True)
+    print(
+        f"  LP-unstable-but-held cases rerun with a {LONG_HOLD:g} s hold: {long_hold}", flush=True
+    )
     sim_cases = sum(len(g["s"]) for g in groups)
     print(f"  LP cross-check: {lp_check}", flush=True)
 
@@ -559,32 +712,64 @@ def main(argv=None):
     path = out / f"physics_agreement_{tag}.json"
     sim_seconds_main = sum(g["t_sim"] for g in groups)
     result = {
-        "backend": backend, "device": device_name(backend), "seed": args.seed, "quick": quick,
+        "backend": backend,
+        "device": device_name(backend),
+        "seed": args.seed,
+        "quick": quick,
         # the CPU may be shared: its 1/5/15-minute load averages qualify every CPU timing
         "cpu_load_average_after_agreement": list(os.getloadavg()),
         "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "params": {k: (v if not isinstance(v, float) else float(v)) for k, v in vars(params).items()} | {
-            "gamma": params.gamma, "steps_settle_ramp_hold": [n_settle, n_ramp, n_hold]},
-        "agreement": summary, "agreement_by_group": per_group, "lp_cross_check": lp_check,
-        "cone_bracket": cone_bracket, "long_hold_recheck": long_hold,
-        "cases": {"s": np.round(s, 5).tolist(), "s_outer": np.round(s_outer, 5).tolist(), "held": held.tolist(),
-                  "slip_mm": np.round(np.minimum(slip, 1e3) * 1e3, 4).tolist(),
-                  "rotation_deg": np.round(np.minimum(np.rad2deg(
-                      np.concatenate([g["res"].slip_rotation for g in groups])), 1e3), 4).tolist(),
-                  "group": sum(([f"{g['obj'].name}_x{g['n_grippers']}"] * len(g["s"]) for g in groups), [])},
-        "throughput": {"cases": sim_cases, "seconds": sim_seconds_main, "cases_per_s": sim_cases / sim_seconds_main,
-                       "steps_per_case": n_settle + n_ramp + n_hold,
-                       "world_steps_per_s": sim_cases * (n_settle + n_ramp + n_hold) / sim_seconds_main,
-                       "compile_seconds": [g["t_compile"] for g in groups], "chunk": chunk},
-        "backends": None, "conic": None,
-        "versions": {"mujoco": __import__("mujoco").__version__, "jax": __import__("jax").__version__},
+        "params": {
+            k: (v if not isinstance(v, float) else float(v)) for k, v in vars(params).items()
+        }
+        | {"gamma": params.gamma, "steps_settle_ramp_hold": [n_settle, n_ramp, n_hold]},
+        "agreement": summary,
+        "agreement_by_group": per_group,
+        "lp_cross_check": lp_check,
+        "cone_bracket": cone_bracket,
+        "long_hold_recheck": long_hold,
+        "cases": {
+            "s": np.round(s, 5).tolist(),
+            "s_outer": np.round(s_outer, 5).tolist(),
+            "held": held.tolist(),
+            "slip_mm": np.round(np.minimum(slip, 1e3) * 1e3, 4).tolist(),
+            "rotation_deg": np.round(
+                np.minimum(
+                    np.rad2deg(np.concatenate([g["res"].slip_rotation for g in groups])), 1e3
+                ),
+                4,
+            ).tolist(),
+            "group": sum(
+                ([f"{g['obj'].name}_x{g['n_grippers']}"] * len(g["s"]) for g in groups), []
+            ),
+        },
+        "throughput": {
+            "cases": sim_cases,
+            "seconds": sim_seconds_main,
+            "cases_per_s": sim_cases / sim_seconds_main,
+            "steps_per_case": n_settle + n_ramp + n_hold,
+            "world_steps_per_s": sim_cases * (n_settle + n_ramp + n_hold) / sim_seconds_main,
+            "compile_seconds": [g["t_compile"] for g in groups],
+            "chunk": chunk,
+        },
+        "backends": None,
+        "conic": None,
+        "versions": {
+            "mujoco": __import__("mujoco").__version__,
+            "jax": __import__("jax").__version__,
+        },
     }
-    path.write_text(json.dumps(result, indent=2))  # saved after each study, so a cut-off run keeps its part
+    path.write_text(
+        json.dumps(result, indent=2)
+    )  # saved after each study, so a cut-off run keeps its part
     figs = Path(args.figures)
     figs.mkdir(parents=True, exist_ok=True)
     suffix = "" if not args.tag else f"_{args.tag}"
-    title = (f"LP vs MuJoCo ({backend}, {device_name(backend)}), {summary['n']} cases, seed {args.seed}; "
-             f"mu={params.mu}, fmax={params.fmax} N, gamma={params.gamma * 1e3:.2f} mm")
+    title = (
+        f"LP vs MuJoCo ({backend}, {device_name(backend)}), {summary['n']} cases, seed "
+        f"{args.seed}; "
+        f"mu={params.mu}, fmax={params.fmax} N, gamma={params.gamma * 1e3:.2f} mm"
+    )
     plot_agreement(s, held, slip, figs / f"physics_agreement{suffix}.png", title)
 
     backends = None
@@ -592,38 +777,70 @@ def main(argv=None):
         other = "c" if backend == "mjx" else "mjx"
         g = groups[0]
         m = min(compare, len(g["s"]))
-        t_compile = warm_up(g["obj"], g["n_grippers"], params, other, min(chunk, m) if other == "mjx" else chunk)
-        res_other, t_other = simulate(g["obj"], g["R"][:m], g["points"][:m], g["normals"][:m], g["wop"][:m], params,
-                                      other, chunk if other == "c" else min(chunk, m))
+        t_compile = warm_up(
+            g["obj"], g["n_grippers"], params, other, min(chunk, m) if other == "mjx" else chunk
+        )
+        res_other, t_other = simulate(
+            g["obj"],
+            g["R"][:m],
+            g["points"][:m],
+            g["normals"][:m],
+            g["wop"][:m],
+            params,
+            other,
+            chunk if other == "c" else min(chunk, m),
+        )
         res_main = physics.PhysicsResult(*(a[:m] for a in g["res"]))
         agree = res_other.held == res_main.held
         both_held = res_other.held & res_main.held
         backends = {
-            "cases": int(m), "other_backend": other, "other_device": device_name(other),
+            "cases": int(m),
+            "other_backend": other,
+            "other_device": device_name(other),
             "decision_agreement": float(agree.mean()),
             "disagreements": int((~agree).sum()),
             "disagreement_lp_margins": [float(x) for x in g["s"][:m][~agree]][:50],
-            "median_abs_slip_diff_when_both_held_m": float(np.median(np.abs(
-                res_other.slip_translation[both_held] - res_main.slip_translation[both_held]))) if both_held.any()
+            "median_abs_slip_diff_when_both_held_m": float(
+                np.median(
+                    np.abs(
+                        res_other.slip_translation[both_held] - res_main.slip_translation[both_held]
+                    )
+                )
+            )
+            if both_held.any()
             else None,
-            "other_seconds": t_other, "other_compile_seconds": t_compile,
+            "other_seconds": t_other,
+            "other_compile_seconds": t_compile,
             "other_cases_per_s": m / t_other,
         }
-        print(f"  {backend} vs {other} on {m} cases: agreement {agree.mean():.1%} "
-              f"({other}: {m / t_other:.0f} cases/s)", flush=True)
+        print(
+            f"  {backend} vs {other} on {m} cases: agreement {agree.mean():.1%} "
+            f"({other}: {m / t_other:.0f} cases/s)",
+            flush=True,
+        )
 
     result["backends"] = backends
     path.write_text(json.dumps(result, indent=2))
-    conic = study_conic(rng, conic_configs, 4 if quick else 8, params, backend, chunk, 100 if quick else 1000)
+    conic = study_conic(
+        rng, conic_configs, 4 if quick else 8, params, backend, chunk, 100 if quick else 1000
+    )
     for key in ("ideal_only", "conic_stable"):
         if conic[key] is not None:
             part = conic[key]
-            print(f"  conic {key}: {part['failures']}/{part['n_cases']} failed ({part['failure_rate']:.2%})", flush=True)
+            print(
+                f"  conic {key}: {part['failures']}/{part['n_cases']} failed "
+                f"({part['failure_rate']:.2%})",
+                flush=True,
+            )
 
     result["conic"] = conic
     result["cpu_load_average_at_end"] = list(os.getloadavg())
     path.write_text(json.dumps(result, indent=2))
-    plot_conic(conic, figs / f"physics_conic{suffix}.png", f"conic vs idealized model in physics ({backend})")
+    plot_conic(
+        conic,
+        figs / f"physics_conic{suffix}.png",
+        f"conic vs idealized model in physics ({backend})",
+    )
     print(f"wrote {path}", flush=True)
     return result
 

@@ -37,15 +37,32 @@ from jaxforce import cli, planner, solver  # noqa: E402
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("n_grasps", nargs="?", type=int, default=1000)
-    parser.add_argument("out", nargs="?", type=Path, default=Path(__file__).parent / "results" / "profile_plan.json")
+    parser.add_argument(
+        "out", nargs="?", type=Path, default=Path(__file__).parent / "results" / "profile_plan.json"
+    )
     parser.add_argument("--host-max-lps", type=int, default=solver.HOST_MAX_LPS)
-    parser.add_argument("--cache", type=Path, help="IK and XLA compilation caches (default: none kept)")
-    parser.add_argument("--min-compile-s", type=float, default=cli.COMPILE_CACHE_MIN_SECONDS,
-                        help="with --cache: cache compilations that took at least this long (default: jaxforce.cli's)")
-    parser.add_argument("--profile", choices=("cold", "warm"), default="warm",
-                        help="which run to profile (cold: where a fresh process's time goes)")
-    parser.add_argument("--then-host-max-lps", type=int,
-                        help="after the warm run, two more with this HOST_MAX_LPS (the first compiles what it needs)")
+    parser.add_argument(
+        "--cache", type=Path, help="IK and XLA compilation caches (default: none kept)"
+    )
+    parser.add_argument(
+        "--min-compile-s",
+        type=float,
+        default=cli.COMPILE_CACHE_MIN_SECONDS,
+        help="with --cache: cache compilations that took at least this long (default: "
+        "jaxforce.cli's)",
+    )
+    parser.add_argument(
+        "--profile",
+        choices=("cold", "warm"),
+        default="warm",
+        help="which run to profile (cold: where a fresh process's time goes)",
+    )
+    parser.add_argument(
+        "--then-host-max-lps",
+        type=int,
+        help="after the warm run, two more with this HOST_MAX_LPS (the first compiles what it "
+        "needs)",
+    )
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     n_grasps, out = args.n_grasps, args.out
     solver.HOST_MAX_LPS = args.host_max_lps
@@ -58,11 +75,19 @@ def main(argv=None):
         ik_cache = args.cache / "ik"
     else:
         ik_cache = tempfile.mkdtemp(prefix="jaxforce-ik-")
-    result = {"device": common.device_string(), "n_grasps": n_grasps, "host_max_lps": args.host_max_lps,
-              "disk_caches": bool(args.cache), "min_compile_s": args.min_compile_s if args.cache else None}
+    result = {
+        "device": common.device_string(),
+        "n_grasps": n_grasps,
+        "host_max_lps": args.host_max_lps,
+        "disk_caches": bool(args.cache),
+        "min_compile_s": args.min_compile_s if args.cache else None,
+    }
     runs = [("cold", args.host_max_lps), ("warm", args.host_max_lps)]
     if args.then_host_max_lps is not None:
-        runs += [(f"host_max_lps={args.then_host_max_lps} {r}", args.then_host_max_lps) for r in ("first", "again")]
+        runs += [
+            (f"host_max_lps={args.then_host_max_lps} {r}", args.then_host_max_lps)
+            for r in ("first", "again")
+        ]
     for run, host_max_lps in runs:
         solver.HOST_MAX_LPS = host_max_lps
         profile = cProfile.Profile() if run == args.profile else None
@@ -72,9 +97,12 @@ def main(argv=None):
         plan = planner.plan_task(task, progress=False, cache_dir=ik_cache)
         if profile:
             profile.disable()
-        result[run] = dict(total_s=time.perf_counter() - start,
-                           timings={k: round(float(v), 3) for k, v in plan.timings.items()},
-                           moves=int(plan.gripper_moves), n_configurations=int(plan.n_configurations))
+        result[run] = dict(
+            total_s=time.perf_counter() - start,
+            timings={k: round(float(v), 3) for k, v in plan.timings.items()},
+            moves=int(plan.gripper_moves),
+            n_configurations=int(plan.n_configurations),
+        )
         print(run, json.dumps(result[run]), flush=True)
         if profile:
             for key, n in (("cumulative", 45), ("tottime", 25)):

@@ -29,8 +29,15 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import (add_common_arguments, candidate_set, device_string, format_table, load_builtin_task,  # noqa: E402
-                    outputs, write_json)
+from common import (
+    add_common_arguments,
+    candidate_set,
+    device_string,
+    format_table,
+    load_builtin_task,  # noqa: E402
+    outputs,
+    write_json,
+)
 
 from jaxforce import operations as O  # noqa: E402
 from jaxforce import planner  # noqa: E402
@@ -48,19 +55,26 @@ def log(msg):
 
 def friction_contacts(gripper, grasps, left, right):
     """Dual-arm contact sets without joint-torque limits."""
-    return ContactSet.create(np.concatenate([grasps.points[left], grasps.points[right]], axis=1),
-                             np.concatenate([grasps.normals[left], grasps.normals[right]], axis=1),
-                             mu=gripper.mu, fmax=gripper.fmax, torsion=gripper.torsion())
+    return ContactSet.create(
+        np.concatenate([grasps.points[left], grasps.points[right]], axis=1),
+        np.concatenate([grasps.normals[left], grasps.normals[right]], axis=1),
+        mu=gripper.mu,
+        fmax=gripper.fmax,
+        torsion=gripper.torsion(),
+    )
 
 
 def summary(before, after):
     gain = after - before
     return {
         "n": int(len(before)),
-        "median_before": float(np.median(before)), "median_after": float(np.median(after)),
-        "mean_gain": float(gain.mean()), "median_relative_gain": float(np.median(gain / np.maximum(before, 1e-9))),
+        "median_before": float(np.median(before)),
+        "median_after": float(np.median(after)),
+        "mean_gain": float(gain.mean()),
+        "median_relative_gain": float(np.median(gain / np.maximum(before, 1e-9))),
         "improved": int(np.sum(after > before * (1 + 1e-6))),
-        "stable_before": int(np.sum(before >= 1)), "stable_after": int(np.sum(after >= 1)),
+        "stable_before": int(np.sum(before >= 1)),
+        "stable_after": int(np.sum(after >= 1)),
     }
 
 
@@ -79,34 +93,71 @@ def study_board(args, rng, n_refine, steps, n_configs):
     sub = np.sort(rng.choice(n_valid, size=min(n_configs, n_valid), replace=False))
     configs = type(configs)(configs.pose_index[sub], configs.left[sub], configs.right[sub])
     cand = dataclasses.replace(cand, configs=configs, rotations=cand.rotations[sub])
-    log(f"board: {n_valid} valid configurations, {len(configs)} drawn; their margins (friction only)")
+    log(
+        f"board: {n_valid} valid configurations, {len(configs)} drawn; their margins (friction "
+        "only)"
+    )
     contacts = friction_contacts(gripper, grasps, configs.left, configs.right)
     t0 = time.perf_counter()
-    full = configuration_margins(contacts, task.operations, obj, cand.rotations, model=task.model,
-                                 n_primitives=task.n_primitives, progress=not args.no_progress, screen=False)
+    full = configuration_margins(
+        contacts,
+        task.operations,
+        obj,
+        cand.rotations,
+        model=task.model,
+        n_primitives=task.n_primitives,
+        progress=not args.no_progress,
+        screen=False,
+    )
     margins_s = time.perf_counter() - t0
     pick = rng.choice(len(configs), size=min(n_refine, len(configs)), replace=False)
     robot = task.load_robot()
     poses = cand.reach.object_poses[configs.pose_index]
     log(f"board: refining {len(pick)} random configurations, {steps} steps")
     t0 = time.perf_counter()
-    r = refine_grasps(obj, gripper, grasps, np.stack([configs.left[pick], configs.right[pick]], 1), task.operations,
-                      cand.rotations[pick], model=task.model, n_primitives=task.n_primitives, steps=steps,
-                      learning_rate=LEARNING_RATE, robot=robot, object_poses=poses[pick])
+    r = refine_grasps(
+        obj,
+        gripper,
+        grasps,
+        np.stack([configs.left[pick], configs.right[pick]], 1),
+        task.operations,
+        cand.rotations[pick],
+        model=task.model,
+        n_primitives=task.n_primitives,
+        steps=steps,
+        learning_rate=LEARNING_RATE,
+        robot=robot,
+        object_poses=poses[pick],
+    )
     refine_s = time.perf_counter() - t0
     covered_before = (r.op_margin_before >= 1).sum(0)
     covered_after = (r.op_margin_after >= 1).sum(0)
-    return dict(task=task, cand=cand, full=full, robot=robot, result=r, pick=pick,
-                json={"n_grasps": len(grasps), "n_valid_configurations": n_valid, "n_configurations": len(configs),
-                      "n_refined": len(pick),
-                      "steps": steps, "margins_s": margins_s, "refine_s": refine_s,
-                      "margin": summary(r.margin_before, r.margin_after),
-                      "ops_covered_mean_before": float(covered_before.mean()),
-                      "ops_covered_mean_after": float(covered_after.mean()),
-                      "ops_covered_gain_max": int((covered_after - covered_before).max()),
-                      "changed": int(r.changed.sum()), "rejected_projections": int(r.rejected.sum()),
-                      "margin_before": r.margin_before, "margin_after": r.margin_after,
-                      "history_mean": r.history.mean(axis=1)})
+    return dict(
+        task=task,
+        cand=cand,
+        full=full,
+        robot=robot,
+        result=r,
+        pick=pick,
+        json={
+            "n_grasps": len(grasps),
+            "n_valid_configurations": n_valid,
+            "n_configurations": len(configs),
+            "n_refined": len(pick),
+            "steps": steps,
+            "margins_s": margins_s,
+            "refine_s": refine_s,
+            "margin": summary(r.margin_before, r.margin_after),
+            "ops_covered_mean_before": float(covered_before.mean()),
+            "ops_covered_mean_after": float(covered_after.mean()),
+            "ops_covered_gain_max": int((covered_after - covered_before).max()),
+            "changed": int(r.changed.sum()),
+            "rejected_projections": int(r.rejected.sum()),
+            "margin_before": r.margin_before,
+            "margin_after": r.margin_after,
+            "history_mean": r.history.mean(axis=1),
+        },
+    )
 
 
 def study_mesh(args, rng, n_refine, steps):
@@ -128,19 +179,43 @@ def study_mesh(args, rng, n_refine, steps):
     while len(pairs) < n_refine and tries < 50 * n_refine:
         tries += 1
         a, b = (int(v) for v in rng.integers(0, len(grasps), 2))
-        if a != b and not grippers_collide(gripper, grasps.poses[a], grasps.widths[a], grasps.poses[b], grasps.widths[b]):
+        if a != b and not grippers_collide(
+            gripper, grasps.poses[a], grasps.widths[a], grasps.poses[b], grasps.widths[b]
+        ):
             pairs.append((a, b))
-    log(f"mesh: {obj.name}, {len(grasps)} grasps, refining {len(pairs)} random pairs, {steps} steps")
+    log(
+        f"mesh: {obj.name}, {len(grasps)} grasps, refining {len(pairs)} random pairs, {steps} steps"
+    )
     t0 = time.perf_counter()
-    r = refine_grasps(obj, gripper, grasps, np.array(pairs), ops, np.eye(3), steps=steps, learning_rate=LEARNING_RATE)
+    r = refine_grasps(
+        obj,
+        gripper,
+        grasps,
+        np.array(pairs),
+        ops,
+        np.eye(3),
+        steps=steps,
+        learning_rate=LEARNING_RATE,
+    )
     refine_s = time.perf_counter() - t0
-    return dict(result=r, json={"object": obj.name, "mass_kg": obj.mass, "n_grasps": len(grasps),
-                                "n_ops": len(ops.kinds), "n_refined": len(pairs), "steps": steps,
-                                "refine_s": refine_s, "margin": summary(r.margin_before, r.margin_after),
-                                "ops_covered_mean_before": float((r.op_margin_before >= 1).sum(0).mean()),
-                                "ops_covered_mean_after": float((r.op_margin_after >= 1).sum(0).mean()),
-                                "changed": int(r.changed.sum()), "margin_before": r.margin_before,
-                                "margin_after": r.margin_after})
+    return dict(
+        result=r,
+        json={
+            "object": obj.name,
+            "mass_kg": obj.mass,
+            "n_grasps": len(grasps),
+            "n_ops": len(ops.kinds),
+            "n_refined": len(pairs),
+            "steps": steps,
+            "refine_s": refine_s,
+            "margin": summary(r.margin_before, r.margin_after),
+            "ops_covered_mean_before": float((r.op_margin_before >= 1).sum(0).mean()),
+            "ops_covered_mean_after": float((r.op_margin_after >= 1).sum(0).mean()),
+            "changed": int(r.changed.sum()),
+            "margin_before": r.margin_before,
+            "margin_after": r.margin_after,
+        },
+    )
 
 
 def study_moves(args, board, n_best, steps):
@@ -151,8 +226,16 @@ def study_moves(args, board, n_best, steps):
     n_ops = len(task.operations.kinds)
 
     def plan(margin, pose_index, left, right, n_g):
-        stable, m = planner.feasibility_tensor(margin, pose_index, left, right, n_poses=n_poses, n_left=n_g,
-                                               n_right=n_g, stable=margin >= 1.0)
+        stable, m = planner.feasibility_tensor(
+            margin,
+            pose_index,
+            left,
+            right,
+            n_poses=n_poses,
+            n_left=n_g,
+            n_right=n_g,
+            stable=margin >= 1.0,
+        )
         infeasible = [int(i) for i in np.flatnonzero(~stable.reshape(n_ops, -1).any(1))]
         if infeasible:
             return None, infeasible
@@ -163,27 +246,49 @@ def study_moves(args, board, n_best, steps):
     covered = (full.margin >= 1).sum(0)
     order = np.lexsort((-full.margin.min(0), -covered))[:n_best]
     log(f"moves: refining the {len(order)} best-covering configurations ({steps} steps)")
-    r = refine_grasps(task.object, task.gripper, grasps, np.stack([configs.left[order], configs.right[order]], 1),
-                      task.operations, cand.rotations[order], model=task.model, n_primitives=task.n_primitives,
-                      steps=steps, learning_rate=LEARNING_RATE, robot=board["robot"], object_poses=cand.reach.object_poses[configs.pose_index[order]])
+    r = refine_grasps(
+        task.object,
+        task.gripper,
+        grasps,
+        np.stack([configs.left[order], configs.right[order]], 1),
+        task.operations,
+        cand.rotations[order],
+        model=task.model,
+        n_primitives=task.n_primitives,
+        steps=steps,
+        learning_rate=LEARNING_RATE,
+        robot=board["robot"],
+        object_poses=cand.reach.object_poses[configs.pose_index[order]],
+    )
     keep = r.changed
     k = int(keep.sum())
     new_left = n_grasps + 2 * np.arange(k)
     new_right = new_left + 1
     margin_all = np.concatenate([full.margin, r.op_margin_after[:, keep]], axis=1)
-    refined_plan, missing_r = plan(margin_all, np.concatenate([configs.pose_index, configs.pose_index[order][keep]]),
-                                   np.concatenate([configs.left, new_left]), np.concatenate([configs.right, new_right]),
-                                   n_grasps + 2 * k)
-    out = {"n_best_refined": int(len(order)), "n_changed": k,
-           "ops_covered_best_before": int(covered.max()),
-           "ops_covered_best_after": int(max(covered.max(), (r.op_margin_after >= 1).sum(0).max())),
-           "covered_before": (r.op_margin_before >= 1).sum(0), "covered_after": (r.op_margin_after >= 1).sum(0)}
+    refined_plan, missing_r = plan(
+        margin_all,
+        np.concatenate([configs.pose_index, configs.pose_index[order][keep]]),
+        np.concatenate([configs.left, new_left]),
+        np.concatenate([configs.right, new_right]),
+        n_grasps + 2 * k,
+    )
+    out = {
+        "n_best_refined": int(len(order)),
+        "n_changed": k,
+        "ops_covered_best_before": int(covered.max()),
+        "ops_covered_best_after": int(max(covered.max(), (r.op_margin_after >= 1).sum(0).max())),
+        "covered_before": (r.op_margin_before >= 1).sum(0),
+        "covered_after": (r.op_margin_after >= 1).sum(0),
+    }
     if base is None:
         out["note"] = f"operations {missing} have no stable sampled configuration"
     else:
         out.update(gripper_moves_before=int(base.cost), min_margin_before=float(base.min_margin))
     if refined_plan is not None:
-        out.update(gripper_moves_after=int(refined_plan.cost), min_margin_after=float(refined_plan.min_margin))
+        out.update(
+            gripper_moves_after=int(refined_plan.cost),
+            min_margin_after=float(refined_plan.min_margin),
+        )
     return out
 
 
@@ -192,7 +297,9 @@ def study_hold(args, n_holds):
     obj = Object.board()
     gripper = Gripper()
     grasps = sample_grasps(obj, gripper, n_holds, seed=args.seed + 1)
-    cs = ContactSet.create(grasps.points, grasps.normals, mu=gripper.mu, fmax=gripper.fmax, torsion=gripper.torsion())
+    cs = ContactSet.create(
+        grasps.points, grasps.normals, mu=gripper.mu, fmax=gripper.fmax, torsion=gripper.torsion()
+    )
     T0 = np.eye(4)
     T0[:3, 3] = (0.55, 0.0, 1.0)
     t0 = time.perf_counter()
@@ -208,18 +315,31 @@ def study_hold(args, n_holds):
             break
         R = np.stack([rotation_matrix(a, angle) for a in axes])  # (n_axes, 3, 3)
         idx = np.repeat(todo, len(axes))
-        s = hold_margins(cs.take(idx), obj, np.tile(R, (len(todo), 1, 1))).reshape(len(todo), len(axes))
+        s = hold_margins(cs.take(idx), obj, np.tile(R, (len(todo), 1, 1))).reshape(
+            len(todo), len(axes)
+        )
         ring_angle[todo[(s >= 1).any(1)]] = angle
     ring_s = time.perf_counter() - t0
     both = opt.found & ~np.isnan(ring_angle)
-    return {"n_holds": len(grasps), "optax_found": int(opt.found.sum()), "ring_found": int((~np.isnan(ring_angle)).sum()),
-            "optax_s": opt_s, "ring_s": ring_s, "optax_only": int((opt.found & np.isnan(ring_angle)).sum()),
-            "ring_only": int((~opt.found & ~np.isnan(ring_angle)).sum()),
-            "median_angle_deg_optax": float(np.degrees(np.median(opt.angle[both]))) if both.any() else None,
-            "median_angle_deg_ring": float(np.degrees(np.median(ring_angle[both]))) if both.any() else None,
-            "margin_start_median": float(np.median(opt.margin_start)),
-            "margin_optax": opt.margin, "angle_optax_deg": np.degrees(opt.angle),
-            "angle_ring_deg": np.where(np.isnan(ring_angle), -1.0, np.degrees(ring_angle))}
+    return {
+        "n_holds": len(grasps),
+        "optax_found": int(opt.found.sum()),
+        "ring_found": int((~np.isnan(ring_angle)).sum()),
+        "optax_s": opt_s,
+        "ring_s": ring_s,
+        "optax_only": int((opt.found & np.isnan(ring_angle)).sum()),
+        "ring_only": int((~opt.found & ~np.isnan(ring_angle)).sum()),
+        "median_angle_deg_optax": float(np.degrees(np.median(opt.angle[both])))
+        if both.any()
+        else None,
+        "median_angle_deg_ring": float(np.degrees(np.median(ring_angle[both])))
+        if both.any()
+        else None,
+        "margin_start_median": float(np.median(opt.margin_start)),
+        "margin_optax": opt.margin,
+        "angle_optax_deg": np.degrees(opt.angle),
+        "angle_ring_deg": np.where(np.isnan(ring_angle), -1.0, np.degrees(ring_angle)),
+    }
 
 
 def figure(path, board, mesh, moves):
@@ -229,27 +349,40 @@ def figure(path, board, mesh, moves):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(1, 4, figsize=(17, 4))
-    for a, study, title in ((ax[0], board, "board, circular cut"), (ax[1], mesh, "cylinder (STL), drill + cut")):
+    for a, study, title in (
+        (ax[0], board, "board, circular cut"),
+        (ax[1], mesh, "cylinder (STL), drill + cut"),
+    ):
         r = study["result"]
         hi = max(r.margin_after.max(), 1.0) * 1.05
         a.scatter(r.margin_before, r.margin_after, s=12, c=np.where(r.changed, "C0", "0.6"))
         a.plot([0, hi], [0, hi], "k--", lw=0.8)
         a.axhline(1.0, color="C3", lw=0.6)
         a.axvline(1.0, color="C3", lw=0.6)
-        a.set(xlabel="smallest margin before", ylabel="after refinement", title=title, xlim=(0, hi), ylim=(0, hi))
+        a.set(
+            xlabel="smallest margin before",
+            ylabel="after refinement",
+            title=title,
+            xlim=(0, hi),
+            ylim=(0, hi),
+        )
     r = board["result"]
     bins = np.linspace(0, max(1.2, r.margin_after.max()) * 1.02, 25)
     ax[2].hist(r.margin_before, bins, alpha=0.6, label="sampled")
     ax[2].hist(r.margin_after, bins, alpha=0.6, label="refined")
     ax[2].axvline(1.0, color="C3", lw=0.8)
-    ax[2].set(xlabel="smallest margin (board)", ylabel="configurations", title="margin distribution")
+    ax[2].set(
+        xlabel="smallest margin (board)", ylabel="configurations", title="margin distribution"
+    )
     ax[2].legend()
     ax[3].scatter(moves["covered_before"], moves["covered_after"], s=14)
     n = max(np.max(moves["covered_after"]), 1)
     ax[3].plot([0, n], [0, n], "k--", lw=0.8)
     title = "best-covering configs"
     if "gripper_moves_before" in moves and "gripper_moves_after" in moves:
-        title += f"\nDP gripper moves {moves['gripper_moves_before']} -> {moves['gripper_moves_after']}"
+        title += (
+            f"\nDP gripper moves {moves['gripper_moves_before']} -> {moves['gripper_moves_after']}"
+        )
     ax[3].set(xlabel="operations covered before", ylabel="after refinement", title=title)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -272,22 +405,71 @@ def main(argv=None):
     rows = []
     for name, s in (("board", board["json"]), ("cylinder (STL)", mesh["json"])):
         m = s["margin"]
-        rows.append([name, m["n"], m["median_before"], m["median_after"], m["median_relative_gain"], m["improved"],
-                     f"{m['stable_before']} -> {m['stable_after']}",
-                     f"{s['ops_covered_mean_before']:.2f} -> {s['ops_covered_mean_after']:.2f}", s["refine_s"]])
-    print(format_table(["object", "configs", "median margin before", "after", "median rel. gain", "improved",
-                        "min margin >= 1", "ops covered (mean)", "refine s"], rows))
+        rows.append(
+            [
+                name,
+                m["n"],
+                m["median_before"],
+                m["median_after"],
+                m["median_relative_gain"],
+                m["improved"],
+                f"{m['stable_before']} -> {m['stable_after']}",
+                f"{s['ops_covered_mean_before']:.2f} -> {s['ops_covered_mean_after']:.2f}",
+                s["refine_s"],
+            ]
+        )
+    print(
+        format_table(
+            [
+                "object",
+                "configs",
+                "median margin before",
+                "after",
+                "median rel. gain",
+                "improved",
+                "min margin >= 1",
+                "ops covered (mean)",
+                "refine s",
+            ],
+            rows,
+        )
+    )
     print()
-    print(format_table(["study", "value"], [
-        ["best config covers (ops) before -> after", f"{moves['ops_covered_best_before']} -> {moves['ops_covered_best_after']}"],
-        ["DP gripper moves before -> after", f"{moves.get('gripper_moves_before', 'n/a')} -> {moves.get('gripper_moves_after', 'n/a')}"],
-        ["hold poses found optax / ring", f"{hold['optax_found']} / {hold['ring_found']} of {hold['n_holds']}"],
-        ["median rotation optax / ring [deg]", f"{hold['median_angle_deg_optax']} / {hold['median_angle_deg_ring']}"],
-    ]))
+    print(
+        format_table(
+            ["study", "value"],
+            [
+                [
+                    "best config covers (ops) before -> after",
+                    f"{moves['ops_covered_best_before']} -> {moves['ops_covered_best_after']}",
+                ],
+                [
+                    "DP gripper moves before -> after",
+                    f"{moves.get('gripper_moves_before', 'n/a')} -> "
+                    f"{moves.get('gripper_moves_after', 'n/a')}",
+                ],
+                [
+                    "hold poses found optax / ring",
+                    f"{hold['optax_found']} / {hold['ring_found']} of {hold['n_holds']}",
+                ],
+                [
+                    "median rotation optax / ring [deg]",
+                    f"{hold['median_angle_deg_optax']} / {hold['median_angle_deg_ring']}",
+                ],
+            ],
+        )
+    )
     figure(out.figure("refinement"), board, mesh, moves)
-    data = {"device": device_string(), "quick": bool(args.quick), "seed": args.seed,
-            "board": board["json"], "mesh": mesh["json"], "moves": moves, "hold_poses": hold,
-            "notes": "margins are friction/force-limit margins without arm joint-torque limits"}
+    data = {
+        "device": device_string(),
+        "quick": bool(args.quick),
+        "seed": args.seed,
+        "board": board["json"],
+        "mesh": mesh["json"],
+        "moves": moves,
+        "hold_poses": hold,
+        "notes": "margins are friction/force-limit margins without arm joint-torque limits",
+    }
     write_json(out.json, data)
     log(f"wrote {out.json} and {out.figure('refinement')}")
 

@@ -52,9 +52,12 @@ TASKS = ("drill-then-cut", "puncture-grid", "line-cut", "circular-cut-disc")
 def suite(quick: bool, seed: int, grasps: int | None, names=TASKS):
     """The suite's tasks; quick runs keep the first few operations of each."""
     base = common.load_builtin_task("circular_cut")
-    make = {"drill-then-cut": lambda: common.load_builtin_task("drill_then_cut"),
-            "puncture-grid": lambda: common.load_builtin_task("puncture_grid"),
-            "line-cut": lambda: line_cut_task(base), "circular-cut-disc": lambda: disc_circular_cut_task(base)}
+    make = {
+        "drill-then-cut": lambda: common.load_builtin_task("drill_then_cut"),
+        "puncture-grid": lambda: common.load_builtin_task("puncture_grid"),
+        "line-cut": lambda: line_cut_task(base),
+        "circular-cut-disc": lambda: disc_circular_cut_task(base),
+    }
     unknown = set(names) - set(make)
     if unknown:
         raise ValueError(f"unknown task(s) {sorted(unknown)}; expected some of {TASKS}")
@@ -69,9 +72,15 @@ def suite(quick: bool, seed: int, grasps: int | None, names=TASKS):
 
 
 def main(argv=None):
-    parser = common.add_common_arguments(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
-    parser.add_argument("--grasps", type=int, help="candidate grasps per arm (default: each task's; quick 16)")
-    parser.add_argument("--tasks", nargs="+", default=list(TASKS), help="tasks to plan (default: all)")
+    parser = common.add_common_arguments(
+        argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    )
+    parser.add_argument(
+        "--grasps", type=int, help="candidate grasps per arm (default: each task's; quick 16)"
+    )
+    parser.add_argument(
+        "--tasks", nargs="+", default=list(TASKS), help="tasks to plan (default: all)"
+    )
     args = parser.parse_args(argv)
     out = common.outputs(SCRIPT, args)
     progress = not args.no_progress
@@ -83,7 +92,9 @@ def main(argv=None):
 
     rows, failed = [], []
     wall = time.perf_counter()
-    bar = tqdm(suite(args.quick, args.seed, args.grasps, args.tasks), desc="tasks", disable=not progress)
+    bar = tqdm(
+        suite(args.quick, args.seed, args.grasps, args.tasks), desc="tasks", disable=not progress
+    )
     for task in bar:
         bar.set_postfix_str(task.name)
         try:
@@ -93,24 +104,56 @@ def main(argv=None):
             continue
         rows.append(summarize(task, plan, info))
         # partial results after each task: a long run that is stopped keeps what it finished
-        common.write_json(out.json, {"script": SCRIPT, "device": common.device_string(), "quick": bool(args.quick),
-                                     "seed": args.seed, "partial": True, "tasks": rows, "infeasible": failed})
+        common.write_json(
+            out.json,
+            {
+                "script": SCRIPT,
+                "device": common.device_string(),
+                "quick": bool(args.quick),
+                "seed": args.seed,
+                "partial": True,
+                "tasks": rows,
+                "infeasible": failed,
+            },
+        )
         if not args.quick:
-            plots.save_plan_figure(task, plan, out.figure(f"task_suite_{task.name}"), info["stable"],
-                                   margin=info["margin"],
-                                   sequences={"greedy": info["sequences"]["greedy"].configs,
-                                              "naive": info["sequences"]["naive"].configs})
+            plots.save_plan_figure(
+                task,
+                plan,
+                out.figure(f"task_suite_{task.name}"),
+                info["stable"],
+                margin=info["margin"],
+                sequences={
+                    "greedy": info["sequences"]["greedy"].configs,
+                    "naive": info["sequences"]["naive"].configs,
+                },
+            )
     figures = []
     if rows:
         fig, ax = plots.new_figure(1, 1, size=(7.5, 4.0))
-        plots.plot_grouped_bars([r["task"] for r in rows],
-                                {label: [r["moves"][key] for r in rows] for key, label in METHODS},
-                                ax=ax, ylabel="gripper moves (each gripper counted)")
-        ax.set_title(f"gripper moves per task ({rows[0]['model']} model, {rows[0]['n_grasps']} grasps per arm)",
-                     fontsize=9)
+        plots.plot_grouped_bars(
+            [r["task"] for r in rows],
+            {label: [r["moves"][key] for r in rows] for key, label in METHODS},
+            ax=ax,
+            ylabel="gripper moves (each gripper counted)",
+        )
+        ax.set_title(
+            f"gripper moves per task ({rows[0]['model']} model, {rows[0]['n_grasps']} grasps per "
+            "arm)",
+            fontsize=9,
+        )
         figures.append(str(plots.save_figure(fig, out.figure("task_suite"))))
-    result = {"script": SCRIPT, "device": common.device_string(), "quick": bool(args.quick), "seed": args.seed,
-              "partial": False, "tasks": rows, "infeasible": failed, "figures": figures, "wall_s": time.perf_counter() - wall}
+    result = {
+        "script": SCRIPT,
+        "device": common.device_string(),
+        "quick": bool(args.quick),
+        "seed": args.seed,
+        "partial": False,
+        "tasks": rows,
+        "infeasible": failed,
+        "figures": figures,
+        "wall_s": time.perf_counter() - wall,
+    }
     common.write_json(out.json, result)
     print(report(result))
     print(f"wrote {out.json}" + (f" and {', '.join(figures)}" if figures else ""))
@@ -118,8 +161,13 @@ def main(argv=None):
 
 
 def report(result) -> str:
-    lines = [f"device: {result['device']} (IK cache warm where a task was planned before)", "",
-             moves_table(result["tasks"]), "", timing_table(result["tasks"])]
+    lines = [
+        f"device: {result['device']} (IK cache warm where a task was planned before)",
+        "",
+        moves_table(result["tasks"]),
+        "",
+        timing_table(result["tasks"]),
+    ]
     for f in result["infeasible"]:
         lines.append(f"infeasible: {f['task']} ({f['n_grasps']} grasps per arm): {f['error']}")
     return "\n".join(lines)

@@ -9,7 +9,14 @@ Physics validation (MuJoCo) lives in :mod:`jaxforce.physics`, imported on demand
 
 from .contacts import ContactSet, contact_generators, outer_pyramid_mu, tangent_basis
 from .grasps import Configurations, Grasps, Gripper, dual_arm_configurations, sample_grasps
-from .kinematics import Reachability, Robot, default_object_poses, default_robot, load_robot, reachability
+from .kinematics import (
+    Reachability,
+    Robot,
+    default_object_poses,
+    default_robot,
+    load_robot,
+    reachability,
+)
 from .objects import Object, gravity_wrench, make_pose, rotation_matrix
 from .operations import (
     Operations,

@@ -1,6 +1,6 @@
 """Linearized contact models: friction pyramids and soft-finger torsion as wrench generators.
 
-Conventions (DESIGN.md):
+Conventions (the README's model section):
   * a wrench is ``[force (3); torque (3)]``, torque about the reference point the contact
     points are expressed relative to;
   * contact normals point *into* the object (the direction a finger pushes);
@@ -89,7 +89,9 @@ def contact_generators(points, normals, mu, *, edges: int = 8, torsion=None):
       ``[n; p x n + gamma n]`` and ``[n; p x n - gamma n]``.
     """
     xp = _namespace(points, normals, mu, torsion)
-    return xp.stack(generator_components(points, normals, mu, edges=edges, torsion=torsion), axis=-1)
+    return xp.stack(
+        generator_components(points, normals, mu, edges=edges, torsion=torsion), axis=-1
+    )
 
 
 def generator_components(points, normals, mu, *, edges: int = 8, torsion=None):
@@ -106,18 +108,25 @@ def generator_components(points, normals, mu, *, edges: int = 8, torsion=None):
     if not xp.issubdtype(points.dtype, xp.floating):
         points = points.astype(float)
     normals = xp.asarray(normals, dtype=points.dtype)
-    mu = xp.broadcast_to(xp.asarray(mu, dtype=points.dtype), normals.shape[:-1])[..., None]  # (..., C, 1)
+    mu = xp.broadcast_to(xp.asarray(mu, dtype=points.dtype), normals.shape[:-1])[
+        ..., None
+    ]  # (..., C, 1)
     t1, t2 = tangent_basis(normals)
     cos_l, sin_l = edge_angles(edges)
     extra = 0 if torsion is None else 2
     # the torsion columns: d = n + mu (0 t1 + 0 t2) = n exactly, and a spin of +-gamma n
     cos_l = xp.asarray(np.r_[cos_l, np.zeros(extra)], dtype=points.dtype)
     sin_l = xp.asarray(np.r_[sin_l, np.zeros(extra)], dtype=points.dtype)
-    d = [normals[..., i, None] + mu * (cos_l * t1[..., i, None] + sin_l * t2[..., i, None]) for i in range(3)]
+    d = [
+        normals[..., i, None] + mu * (cos_l * t1[..., i, None] + sin_l * t2[..., i, None])
+        for i in range(3)
+    ]
     p = [points[..., i, None] for i in range(3)]
     torques = [p[1] * d[2] - p[2] * d[1], p[2] * d[0] - p[0] * d[2], p[0] * d[1] - p[1] * d[0]]
     if torsion is not None:
-        gamma = xp.broadcast_to(xp.asarray(torsion, dtype=points.dtype), normals.shape[:-1])[..., None]
+        gamma = xp.broadcast_to(xp.asarray(torsion, dtype=points.dtype), normals.shape[:-1])[
+            ..., None
+        ]
         sign = xp.asarray(np.r_[np.zeros(edges), 1.0, -1.0], dtype=points.dtype)
         torques = [tau + sign * (gamma * normals[..., i, None]) for i, tau in enumerate(torques)]
     return (*d, *torques)
@@ -156,8 +165,14 @@ class ContactSet(NamedTuple):
         """The configurations at ``index`` (an int array or slice), as a new ``ContactSet``."""
         limits = None if self.limits is None else tuple(a[index] for a in self.limits)
         torsion = None if self.torsion is None else self.torsion[index]
-        return ContactSet(self.points[index], self.normals[index], self.mu[index], self.fmax[index],
-                          torsion, limits)
+        return ContactSet(
+            self.points[index],
+            self.normals[index],
+            self.mu[index],
+            self.fmax[index],
+            torsion,
+            limits,
+        )
 
     @staticmethod
     def create(points, normals, *, mu, fmax, torsion=None, limits=None) -> "ContactSet":
@@ -178,7 +193,9 @@ class ContactSet(NamedTuple):
         norms = np.linalg.norm(normals, axis=-1)
         if np.any(np.abs(norms - 1.0) > 1e-6):
             bad = np.argwhere(np.abs(norms - 1.0) > 1e-6)[0]
-            raise ValueError(f"contact normal {tuple(bad)} is not unit length (|n| = {norms[tuple(bad)]:.6g})")
+            raise ValueError(
+                f"contact normal {tuple(bad)} is not unit length (|n| = {norms[tuple(bad)]:.6g})"
+            )
         shape = points.shape[:2]
         mu = _positive_per_contact("mu", mu, shape)
         fmax = _positive_per_contact("fmax", fmax, shape)
@@ -191,7 +208,9 @@ class ContactSet(NamedTuple):
             if H.ndim == 2:
                 H, h = H[None], h[None]
             if H.shape[0] != shape[0] or h.shape != H.shape[:2]:
-                raise ValueError(f"limits H {H.shape} and h {h.shape} do not match {shape[0]} configurations")
+                raise ValueError(
+                    f"limits H {H.shape} and h {h.shape} do not match {shape[0]} configurations"
+                )
             if not (np.all(np.isfinite(H)) and np.all(np.isfinite(h))):
                 raise ValueError("limits H or h contain NaN or inf")
             if np.any(h < 0):

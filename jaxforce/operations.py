@@ -36,7 +36,11 @@ __all__ = [
 
 Kind = Literal["cut", "drill", "puncture"]
 CATEGORIES: tuple[str, ...] = ("cut", "drill", "puncture")
-DEFAULT_HALF_ANGLE = {"cut": np.deg2rad(30.0), "drill": np.deg2rad(20.0), "puncture": np.deg2rad(10.0)}
+DEFAULT_HALF_ANGLE = {
+    "cut": np.deg2rad(30.0),
+    "drill": np.deg2rad(20.0),
+    "puncture": np.deg2rad(10.0),
+}
 DEFAULT_CUT_FORCE, DEFAULT_PRESS_FORCE = 20.0, 10.0
 DEFAULT_DRILL_THRUST, DEFAULT_DRILL_TORQUE = 40.0, 0.5
 DEFAULT_PUNCTURE_THRUST = 30.0
@@ -65,19 +69,28 @@ class Operations:
         for k in self.kinds:
             if k not in CATEGORIES:
                 raise ValueError(f"unknown operation kind {k!r}; expected one of {CATEGORIES}")
-        for name, shape in (("points", (n, 3)), ("forces", (n, 3)), ("torques", (n,)), ("half_angles", (n,))):
+        for name, shape in (
+            ("points", (n, 3)),
+            ("forces", (n, 3)),
+            ("torques", (n,)),
+            ("half_angles", (n,)),
+        ):
             value = np.asarray(getattr(self, name), dtype=float)
             if value.shape != shape:
                 raise ValueError(f"operations {name} must have shape {shape}, got {value.shape}")
             if not np.all(np.isfinite(value)):
                 bad = np.unique(np.argwhere(~np.isfinite(value))[:, 0])
-                raise ValueError(f"operations {name} contain NaN or inf at operations {bad.tolist()}")
+                raise ValueError(
+                    f"operations {name} contain NaN or inf at operations {bad.tolist()}"
+                )
             object.__setattr__(self, name, value)
         if n == 0:
             raise ValueError("a task needs at least one operation")
         magnitude = np.linalg.norm(self.forces, axis=-1)
         if np.any(magnitude <= 0):
-            raise ValueError(f"operations {np.flatnonzero(magnitude <= 0).tolist()} have zero force")
+            raise ValueError(
+                f"operations {np.flatnonzero(magnitude <= 0).tolist()} have zero force"
+            )
         if np.any(self.half_angles < 0) or np.any(self.half_angles >= np.pi / 2):
             raise ValueError("cone half-angles must lie in [0, pi/2)")
 
@@ -118,8 +131,15 @@ def _batch(points, *vectors):
     return (points,) + tuple(np.broadcast_to(np.atleast_2d(v), points.shape) for v in vectors)
 
 
-def cutting(points, cut_directions, press_directions, *, cut_force=DEFAULT_CUT_FORCE,
-            press_force=DEFAULT_PRESS_FORCE, half_angle=DEFAULT_HALF_ANGLE["cut"]) -> Operations:
+def cutting(
+    points,
+    cut_directions,
+    press_directions,
+    *,
+    cut_force=DEFAULT_CUT_FORCE,
+    press_force=DEFAULT_PRESS_FORCE,
+    half_angle=DEFAULT_HALF_ANGLE["cut"],
+) -> Operations:
     """Cutting: ``cut_force`` along the cut direction plus ``press_force`` into the surface.
 
     Args:
@@ -128,31 +148,47 @@ def cutting(points, cut_directions, press_directions, *, cut_force=DEFAULT_CUT_F
       press_directions: ``(n, 3)`` or ``(3,)`` directions into the object (inward normal).
     """
     points, cut, press = _batch(points, cut_directions, press_directions)
-    force = cut_force * _unit(cut, "cut_directions") + press_force * _unit(press, "press_directions")
+    force = cut_force * _unit(cut, "cut_directions") + press_force * _unit(
+        press, "press_directions"
+    )
     n = len(points)
     return Operations(("cut",) * n, points, force, np.zeros(n), np.full(n, half_angle))
 
 
-def drilling(points, axes, *, thrust=DEFAULT_DRILL_THRUST, torque=DEFAULT_DRILL_TORQUE,
-             half_angle=DEFAULT_HALF_ANGLE["drill"]) -> Operations:
+def drilling(
+    points,
+    axes,
+    *,
+    thrust=DEFAULT_DRILL_THRUST,
+    torque=DEFAULT_DRILL_TORQUE,
+    half_angle=DEFAULT_HALF_ANGLE["drill"],
+) -> Operations:
     """Drilling: ``thrust`` along the drill axis (into the object) and ``torque`` about it."""
     points, axes = _batch(points, axes)
     n = len(points)
-    return Operations(("drill",) * n, points, thrust * _unit(axes, "axes"), np.full(n, float(torque)),
-                      np.full(n, half_angle))
+    return Operations(
+        ("drill",) * n,
+        points,
+        thrust * _unit(axes, "axes"),
+        np.full(n, float(torque)),
+        np.full(n, half_angle),
+    )
 
 
-def puncturing(points, axes, *, thrust=DEFAULT_PUNCTURE_THRUST,
-               half_angle=DEFAULT_HALF_ANGLE["puncture"]) -> Operations:
+def puncturing(
+    points, axes, *, thrust=DEFAULT_PUNCTURE_THRUST, half_angle=DEFAULT_HALF_ANGLE["puncture"]
+) -> Operations:
     """Puncturing: ``thrust`` along the tool axis (into the object)."""
     points, axes = _batch(points, axes)
     n = len(points)
-    return Operations(("puncture",) * n, points, thrust * _unit(axes, "axes"), np.zeros(n),
-                      np.full(n, half_angle))
+    return Operations(
+        ("puncture",) * n, points, thrust * _unit(axes, "axes"), np.zeros(n), np.full(n, half_angle)
+    )
 
 
-def circular_cut(center, radius, *, normal=(0.0, 0.0, 1.0), n_forces=20, clockwise=False,
-                 **cutting_kwargs) -> Operations:
+def circular_cut(
+    center, radius, *, normal=(0.0, 0.0, 1.0), n_forces=20, clockwise=False, **cutting_kwargs
+) -> Operations:
     """``n_forces`` cutting forces evenly along a circle on a face.
 
     Args:
@@ -183,8 +219,16 @@ def line_cut(start, end, *, normal=(0.0, 0.0, 1.0), n_forces=10, **cutting_kwarg
     return cutting(points, direction, -_unit(normal, "normal"), **cutting_kwargs)
 
 
-def operations_on_face(mesh: trimesh.Trimesh, kind: Kind, n: int, *, face_normal=(0.0, 0.0, 1.0),
-                       margin=0.02, seed=0, **kwargs) -> Operations:
+def operations_on_face(
+    mesh: trimesh.Trimesh,
+    kind: Kind,
+    n: int,
+    *,
+    face_normal=(0.0, 0.0, 1.0),
+    margin=0.02,
+    seed=0,
+    **kwargs,
+) -> Operations:
     """``n`` operations of one kind spread evenly over the mesh faces whose outward normal is
     ``face_normal``, keeping ``margin`` metres from the face's edge.
 
@@ -202,7 +246,9 @@ def operations_on_face(mesh: trimesh.Trimesh, kind: Kind, n: int, *, face_normal
     edge_distance = _distance_to_boundary(face_mesh, dense)
     dense = dense[edge_distance >= margin]
     if len(dense) < n:
-        raise ValueError(f"face with normal {face_normal.tolist()} is too small for margin {margin} m")
+        raise ValueError(
+            f"face with normal {face_normal.tolist()} is too small for margin {margin} m"
+        )
     chosen = [int(rng.integers(len(dense)))]
     distance = np.linalg.norm(dense - dense[chosen[0]], axis=1)
     for _ in range(n - 1):
@@ -227,11 +273,18 @@ def operations_on_face(mesh: trimesh.Trimesh, kind: Kind, n: int, *, face_normal
 def _distance_to_boundary(face_mesh, points):
     """Distance of points on a planar face patch to the patch's outline."""
     outline = face_mesh.outline()
-    segments = np.concatenate([outline.vertices[e.points[[i, i + 1]]][None]
-                               for e in outline.entities for i in range(len(e.points) - 1)])
+    segments = np.concatenate(
+        [
+            outline.vertices[e.points[[i, i + 1]]][None]
+            for e in outline.entities
+            for i in range(len(e.points) - 1)
+        ]
+    )
     a, b = segments[:, 0], segments[:, 1]
     ab = b - a
-    t = np.clip(np.einsum("pij,ij->pi", points[:, None] - a, ab) / np.einsum("ij,ij->i", ab, ab), 0, 1)
+    t = np.clip(
+        np.einsum("pij,ij->pi", points[:, None] - a, ab) / np.einsum("ij,ij->i", ab, ab), 0, 1
+    )
     closest = a + t[..., None] * ab
     return np.linalg.norm(points[:, None] - closest, axis=-1).min(axis=1)
 
@@ -240,7 +293,8 @@ def primitive_forces(forces, half_angles, n_primitives: int):
     """Primitive forces on each operation's cone.
 
     ``f_k = F (cos(theta) d + sin(theta) (cos(phi_k) t1(d) + sin(phi_k) t2(d)))``,
-    ``phi_k = 2 pi k / nF``, with ``d = f / |f|`` and the tangent-basis rule of DESIGN.md.
+    ``phi_k = 2 pi k / nF``, with ``d = f / |f|`` and the tangent-basis rule (the README's model
+    section).
 
     Args:
       forces: ``(n_ops, 3)`` nominal forces.
@@ -260,8 +314,9 @@ def primitive_forces(forces, half_angles, n_primitives: int):
     return magnitude[:, None, None] * (np.cos(theta) * d[:, None] + np.sin(theta) * around)
 
 
-def operation_wrenches(ops: Operations, com, *, model: Literal["ideal", "conic"] = "conic",
-                       n_primitives: int = 4):
+def operation_wrenches(
+    ops: Operations, com, *, model: Literal["ideal", "conic"] = "conic", n_primitives: int = 4
+):
     """The operation wrenches of a force model, about the centre of mass, in the object frame.
 
     Args:
@@ -278,8 +333,12 @@ def operation_wrenches(ops: Operations, com, *, model: Literal["ideal", "conic"]
         forces = ops.forces[:, None]
     elif model == "conic":
         if n_primitives < 3:
-            raise ValueError(f"the conic model needs n_primitives >= 3 to span a cone, got {n_primitives}")
-        forces = np.concatenate([ops.forces[:, None], primitive_forces(ops.forces, ops.half_angles, n_primitives)], 1)
+            raise ValueError(
+                f"the conic model needs n_primitives >= 3 to span a cone, got {n_primitives}"
+            )
+        forces = np.concatenate(
+            [ops.forces[:, None], primitive_forces(ops.forces, ops.half_angles, n_primitives)], 1
+        )
     else:
         raise ValueError(f"unknown force model {model!r}; expected 'ideal' or 'conic'")
     arm = ops.points - np.asarray(com, dtype=float)

@@ -32,7 +32,9 @@ def boxes_overlap(c_a, R_a, h_a, c_b, R_b, h_b, *, tol=0.0):
 
     ``tol`` [m] > 0 also reports boxes closer than ``tol`` as overlapping.
     """
-    c_a, R_a, h_a, c_b, R_b, h_b = (np.asarray(x, dtype=float) for x in (c_a, R_a, h_a, c_b, R_b, h_b))
+    c_a, R_a, h_a, c_b, R_b, h_b = (
+        np.asarray(x, dtype=float) for x in (c_a, R_a, h_a, c_b, R_b, h_b)
+    )
     R = np.einsum("...ji,...jk->...ik", R_a, R_b)  # b's axes in a's frame
     absR = np.abs(R) + _PARALLEL_EPS
     t = np.einsum("...ji,...j->...i", R_a, c_b - c_a)  # centre offset in a's frame
@@ -74,7 +76,9 @@ class ConvexPolytope:
         self.normal_lo, self.normal_hi = proj.min(axis=0), proj.max(axis=0)
         # e_k x v for every edge direction and vertex: the projection of vertex v on the axis
         # b x e_k is b . (e_k x v), one matrix product for all boxes
-        self._edge_cross_vertex = np.cross(self.edges[:, None, :], vertices[None, :, :])  # (E, V, 3)
+        self._edge_cross_vertex = np.cross(
+            self.edges[:, None, :], vertices[None, :, :]
+        )  # (E, V, 3)
 
     @property
     def n_axes(self) -> int:
@@ -118,17 +122,28 @@ def box_overlaps_polytope(c, R, h, poly: ConvexPolytope, *, tol=0.0, chunk=1 << 
     if n == 0:
         return out
     size = min(int(chunk), 1 << max(0, n - 1).bit_length())
-    polytope = (poly.normals, poly.normal_lo, poly.normal_hi, poly.vertices, poly.edges, poly._edge_cross_vertex)
+    polytope = (
+        poly.normals,
+        poly.normal_lo,
+        poly.normal_hi,
+        poly.vertices,
+        poly.edges,
+        poly._edge_cross_vertex,
+    )
     with jax.enable_x64(True):
         for lo in range(0, n, size):
             hi = min(lo + size, n)
             k = np.minimum(np.arange(lo, lo + size), hi - 1)  # padded by repeating the last box
-            out[lo:hi] = np.asarray(_box_polytope_jit(c[k], R[k], h[k], *polytope, float(tol)))[: hi - lo]
+            out[lo:hi] = np.asarray(_box_polytope_jit(c[k], R[k], h[k], *polytope, float(tol)))[
+                : hi - lo
+            ]
     return out
 
 
 @jax.jit
-def _box_polytope_jit(c, R, h, normals, normal_lo, normal_hi, vertices, edges, edge_cross_vertex, tol):
+def _box_polytope_jit(
+    c, R, h, normals, normal_lo, normal_hi, vertices, edges, edge_cross_vertex, tol
+):
     # The polytope is the intersection of its face slabs [lo, hi] (each outward face's plane is
     # its slab's far side), so the largest slab excess bounds the centre's distance from below.
     centre = c @ normals.T  # (n, F)
@@ -138,22 +153,36 @@ def _box_polytope_jit(c, R, h, normals, normal_lo, normal_hi, vertices, edges, e
     b = jnp.swapaxes(R, 1, 2)  # (n, 3, 3): row j is box axis b_j
     # the polytope's face normals: fixed intervals, the box's radius varies
     radius = jnp.einsum("njf,nj->nf", jnp.abs(b @ normals.T), h)  # sum_j h_j |b_j . f|
-    separated = jnp.any((centre - radius > normal_hi + tol) | (centre + radius < normal_lo - tol), axis=1)
+    separated = jnp.any(
+        (centre - radius > normal_hi + tol) | (centre + radius < normal_lo - tol), axis=1
+    )
     # the box's face normals b_j: project the vertices
     proj = b @ vertices.T  # (n, 3, V)
     centre_b = jnp.einsum("nji,ni->nj", b, c)
-    separated |= jnp.any((centre_b - h > proj.max(axis=2) + tol) | (centre_b + h < proj.min(axis=2) - tol), axis=1)
+    separated |= jnp.any(
+        (centre_b - h > proj.max(axis=2) + tol) | (centre_b + h < proj.min(axis=2) - tol), axis=1
+    )
     if edges.shape[0]:
         # axes b_j x e_k, unnormalized (|b_j x e_k| = sin of their angle; 0 when parallel, and
         # then every projection below is 0 and the axis separates nothing)
         proj = jnp.einsum("nji,kvi->njkv", b, edge_cross_vertex)  # b_j . (e_k x v)
         lo, hi = proj.min(axis=3), proj.max(axis=3)  # (n, 3, E)
-        centre_e = jnp.einsum("nji,nki->njk", b, jnp.cross(edges[None, :, :], c[:, None, :]))  # c . (b_j x e_k)
+        centre_e = jnp.einsum(
+            "nji,nki->njk", b, jnp.cross(edges[None, :, :], c[:, None, :])
+        )  # c . (b_j x e_k)
         cos = b @ edges.T  # (n, 3, E): b_m . e_k
         dots = jnp.abs(cos)
-        radius = jnp.stack([h[:, (j + 1) % 3, None] * dots[:, (j + 2) % 3] + h[:, (j + 2) % 3, None] * dots[:, (j + 1) % 3]
-                            for j in range(3)], axis=1)
-        length = jnp.sqrt(jnp.maximum(0.0, 1.0 - cos ** 2))
-        separated |= jnp.any((centre_e - radius > hi + tol * length) | (centre_e + radius < lo - tol * length),
-                             axis=(1, 2))
+        radius = jnp.stack(
+            [
+                h[:, (j + 1) % 3, None] * dots[:, (j + 2) % 3]
+                + h[:, (j + 2) % 3, None] * dots[:, (j + 1) % 3]
+                for j in range(3)
+            ],
+            axis=1,
+        )
+        length = jnp.sqrt(jnp.maximum(0.0, 1.0 - cos**2))
+        separated |= jnp.any(
+            (centre_e - radius > hi + tol * length) | (centre_e + radius < lo - tol * length),
+            axis=(1, 2),
+        )
     return inside | (near & ~separated)

@@ -12,10 +12,12 @@ in the world, loaded by gravity (-z world) and one operation wrench. The protoco
      still pushes with ``fmax`` where it is, a finger pushed back keeps pushing with ``fmax`` (it
      yields), and a finger the object moves away from follows stiffly with less force. So every
      finger's normal force stays in ``[0, fmax]`` while the gripper resists loads along its
-     closing axis -- the LP's per-contact limit ``sum(lam) <= fmax`` (DESIGN.md), not a
+     closing axis -- the LP's per-contact limit ``sum(lam) <= fmax`` (the README's model section),
+     not a
      force-controlled gripper (which cannot resist a push along its closing axis) and not a
      mechanically coupled one (whose fingers can exceed ``fmax``);
-  3. load (``ramp_time`` 0.3 s then ``hold_time`` 1 s): the operation wrench grows linearly from zero and
+  3. load (``ramp_time`` 0.3 s then ``hold_time`` 1 s): the operation wrench grows linearly from
+  zero and
      is held; it is applied through ``xfrc_applied`` (force and torque about the body's COM) in
      the world directions it has at the object's initial pose (the person pushes in a fixed
      direction; slips under threshold change it by a second-order amount).
@@ -92,8 +94,16 @@ _PADS = ("sphere", "capsule", "box")
 _OBJECT_GEOMS = ("auto", "box", "cylinder", "mesh")
 # MJX's collision table (mujoco/mjx/_src/collision_driver.py, 4.2) for the pad x object pairs
 # this module builds; the C backend collides every pair.
-_MJX_PAIRS = {("sphere", "box"), ("sphere", "mesh"), ("sphere", "cylinder"), ("capsule", "box"),
-              ("capsule", "mesh"), ("capsule", "cylinder"), ("box", "box"), ("box", "mesh")}
+_MJX_PAIRS = {
+    ("sphere", "box"),
+    ("sphere", "mesh"),
+    ("sphere", "cylinder"),
+    ("capsule", "box"),
+    ("capsule", "mesh"),
+    ("capsule", "cylinder"),
+    ("box", "box"),
+    ("box", "mesh"),
+}
 STATUS_OK, STATUS_NONFINITE = 0, 1
 # Settling servo target, in units of fmax / kp past the finger's initial (touching) position: the
 # finger pushes with fmax until it has closed 0.5 fmax / kp (0.35 mm by default; pad penetration
@@ -148,8 +158,21 @@ class SimParams:
     mjx_float64: bool = True
 
     def __post_init__(self):
-        for name in ("mu", "fmax", "pad_radius", "pad_thickness", "finger_mass", "kp", "kv", "timestep",
-                     "settle_time", "ramp_time", "slip_translation", "slip_rotation", "impratio"):
+        for name in (
+            "mu",
+            "fmax",
+            "pad_radius",
+            "pad_thickness",
+            "finger_mass",
+            "kp",
+            "kv",
+            "timestep",
+            "settle_time",
+            "ramp_time",
+            "slip_translation",
+            "slip_rotation",
+            "impratio",
+        ):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"SimParams.{name} must be finite and > 0, got {value!r}")
@@ -160,28 +183,40 @@ class SimParams:
         if self.pad not in _PADS:
             raise ValueError(f"SimParams.pad must be one of {_PADS}, got {self.pad!r}")
         if self.object_geom not in _OBJECT_GEOMS:
-            raise ValueError(f"SimParams.object_geom must be one of {_OBJECT_GEOMS}, got {self.object_geom!r}")
+            raise ValueError(
+                f"SimParams.object_geom must be one of {_OBJECT_GEOMS}, got {self.object_geom!r}"
+            )
         if self.iterations < 1 or self.ls_iterations < 1:
             raise ValueError("SimParams.iterations and ls_iterations must be >= 1")
 
     @property
     def gamma(self) -> float:
         """The torsional friction coefficient [m] the scene and the matching LP use."""
-        return (2.0 / 3.0) * self.mu * self.pad_radius if self.torsion is None else float(self.torsion)
+        return (
+            (2.0 / 3.0) * self.mu * self.pad_radius if self.torsion is None else float(self.torsion)
+        )
 
     @property
     def steps(self) -> tuple[int, int, int]:
         """``(n_settle, n_ramp, n_hold)`` step counts."""
-        return tuple(max(1, int(round(t / self.timestep))) if i < 2 else int(round(t / self.timestep))
-                     for i, t in enumerate((self.settle_time, self.ramp_time, self.hold_time)))
+        return tuple(
+            max(1, int(round(t / self.timestep))) if i < 2 else int(round(t / self.timestep))
+            for i, t in enumerate((self.settle_time, self.ramp_time, self.hold_time))
+        )
 
     @staticmethod
     def from_gripper(gripper, **overrides) -> "SimParams":
-        """Parameters from a ``jaxforce.grasps.Gripper`` (its ``mu``, ``fmax`` and ``pad_radius``)."""
+        """Parameters from a ``jaxforce.grasps.Gripper`` (its ``mu``, ``fmax``, ``pad_radius``)."""
         fmax = getattr(gripper, "fmax", getattr(gripper, "force_limit", None))
         if fmax is None or not hasattr(gripper, "mu") or not hasattr(gripper, "pad_radius"):
-            raise ValueError(f"{type(gripper).__name__} lacks mu, fmax (or force_limit) or pad_radius")
-        kwargs = {"mu": float(gripper.mu), "fmax": float(fmax), "pad_radius": float(gripper.pad_radius)}
+            raise ValueError(
+                f"{type(gripper).__name__} lacks mu, fmax (or force_limit) or pad_radius"
+            )
+        kwargs = {
+            "mu": float(gripper.mu),
+            "fmax": float(fmax),
+            "pad_radius": float(gripper.pad_radius),
+        }
         kwargs.update(overrides)
         return SimParams(**kwargs)
 
@@ -219,7 +254,9 @@ def _object_shape(obj, params: SimParams):
     box_volume = float(np.prod(hi - lo))
     is_box = len(mesh.vertices) == 8 and abs(mesh.volume - box_volume) <= 1e-9 + 1e-6 * box_volume
     if params.object_geom == "box" and not is_box:
-        raise ValueError(f"object {obj.name!r} is not an axis-aligned box; use object_geom='mesh' or 'auto'")
+        raise ValueError(
+            f"object {obj.name!r} is not an axis-aligned box; use object_geom='mesh' or 'auto'"
+        )
     if is_box and params.object_geom in ("auto", "box"):
         return "box", (lo + hi) / 2, (hi - lo) / 2
     if params.object_geom == "cylinder":
@@ -228,14 +265,17 @@ def _object_shape(obj, params: SimParams):
         on_caps = np.isclose(mesh.vertices[:, 2], lo[2]) | np.isclose(mesh.vertices[:, 2], hi[2])
         rim = radial[radial > 1e-9]  # trimesh's cylinders also hold the two cap centres
         if not (np.all(on_caps) and len(rim) and np.ptp(rim) <= 1e-6 + 1e-3 * rim.max()):
-            raise ValueError(f"object {obj.name!r} is not a z-axis cylinder (prism of a regular polygon); "
-                             f"use object_geom='mesh' or 'auto'")
+            raise ValueError(
+                f"object {obj.name!r} is not a z-axis cylinder (prism of a regular polygon); "
+                f"use object_geom='mesh' or 'auto'"
+            )
         return "cylinder", centre, np.array([radial.max(), (hi[2] - lo[2]) / 2])
     if not mesh.is_convex:
         # MuJoCo collides a mesh through its convex hull: a non-convex object would be simulated
         # as a different shape, so refuse instead of answering for the hull.
         raise ValueError(
-            f"object {obj.name!r}: non-convex meshes are not supported (MuJoCo and MJX collide a mesh "
+            f"object {obj.name!r}: non-convex meshes are not supported (MuJoCo and MJX collide a "
+            "mesh "
             f"through its convex hull); decompose it or pass its convex hull"
         )
     return "mesh", np.asarray(mesh.vertices, float), np.asarray(mesh.faces, int)
@@ -243,9 +283,11 @@ def _object_shape(obj, params: SimParams):
 
 def _check_pairs(obj_kind: str, params: SimParams, backend: str):
     if backend == "mjx" and (params.pad, obj_kind) not in _MJX_PAIRS:
-        raise ValueError(f"MJX has no collision function for {params.pad} pads against a {obj_kind} object "
-                         f"(mujoco.mjx 4.2 collision table); use sphere/capsule pads, another object_geom, "
-                         f"or backend='c'")
+        raise ValueError(
+            f"MJX has no collision function for {params.pad} pads against a {obj_kind} object "
+            f"(mujoco.mjx 4.2 collision table); use sphere/capsule pads, another object_geom, "
+            f"or backend='c'"
+        )
 
 
 def _pad_offset(params: SimParams) -> float:
@@ -294,16 +336,21 @@ def build_scene_xml(obj, object_pose, grasp_poses, widths, params: SimParams = S
     elif kind == "cylinder":
         object_geom = f'type="cylinder" pos="{_fmt(a)}" size="{_fmt(b)}"'
     else:
-        asset = f'<asset><mesh name="object" vertex="{_fmt(a)}" face="{" ".join(map(str, b.ravel()))}"/></asset>'
+        faces = " ".join(map(str, b.ravel()))
+        asset = f'<asset><mesh name="object" vertex="{_fmt(a)}" face="{faces}"/></asset>'
         object_geom = 'type="mesh" mesh="object"'
     if params.pad == "sphere":
         pad_geom = f'type="sphere" size="{params.pad_radius:.10g}"'
     elif params.pad == "capsule":
         pad_geom = f'type="capsule" size="{params.pad_radius:.10g} {params.pad_radius:.10g}"'
     else:
-        pad_geom = f'type="box" size="{params.pad_thickness / 2:.10g} {params.pad_radius:.10g} {params.pad_radius:.10g}"'
-    pad_contact = (f'contype="2" conaffinity="1" priority="1" condim="4" friction="{params.mu:.10g} {gamma:.10g} 0.0001" '
-                   f'solref="0.004 1" solimp="0.95 0.99 0.001 0.5 2"')
+        r = params.pad_radius
+        pad_geom = f'type="box" size="{params.pad_thickness / 2:.10g} {r:.10g} {r:.10g}"'
+    pad_contact = (
+        f'contype="2" conaffinity="1" priority="1" condim="4" friction="{params.mu:.10g} '
+        f'{gamma:.10g} 0.0001" '
+        f'solref="0.004 1" solimp="0.95 0.99 0.001 0.5 2"'
+    )
 
     grippers, actuators = [], []
     world_grasps = object_pose[None] @ grasp_poses
@@ -315,24 +362,33 @@ def build_scene_xml(obj, object_pose, grasp_poses, widths, params: SimParams = S
             fingers.append(
                 f'<body name="{name}" pos="{sign * (width / 2 + offset):.10g} 0 0" gravcomp="1">'
                 f'<joint name="{name}" type="slide" axis="{-sign:.0f} 0 0"/>'
-                f'<inertial pos="0 0 0" mass="{params.finger_mass:.10g}" diaginertia="1e-4 1e-4 1e-4"/>'
+                f'<inertial pos="0 0 0" mass="{params.finger_mass:.10g}" diaginertia="1e-4 1e-4 '
+                '1e-4"/>'
                 f'<geom name="{name}" {pad_geom} {pad_contact} rgba="0.2 0.2 0.8 1"/></body>'
             )
-            actuators.append(f'<position name="{name}" joint="{name}" kp="{params.kp:.10g}" kv="{params.kv:.10g}" '
-                             f'forcerange="0 {params.fmax:.10g}"/>')
-        grippers.append(f'<body name="gripper{g}" pos="{_fmt(pose[:3, 3])}" quat="{_fmt(quat)}">{"".join(fingers)}</body>')
+            actuators.append(
+                f'<position name="{name}" joint="{name}" kp="{params.kp:.10g}" '
+                f'kv="{params.kv:.10g}" '
+                f'forcerange="0 {params.fmax:.10g}"/>'
+            )
+        grippers.append(
+            f'<body name="gripper{g}" pos="{_fmt(pose[:3, 3])}" '
+            f'quat="{_fmt(quat)}">{"".join(fingers)}</body>'
+        )
 
     obj_quat = _quat_wxyz(object_pose[:3, :3])
     return f"""<mujoco model="jaxforce_physics">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{params.timestep:.10g}" gravity="0 0 -9.81" cone="elliptic" impratio="{params.impratio:.10g}"
-          integrator="implicitfast" solver="Newton" iterations="{params.iterations}" ls_iterations="{params.ls_iterations}"/>
+  <option timestep="{params.timestep:.10g}" gravity="0 0 -9.81" cone="elliptic"
+          impratio="{params.impratio:.10g}" integrator="implicitfast" solver="Newton"
+          iterations="{params.iterations}" ls_iterations="{params.ls_iterations}"/>
   {asset}
   <worldbody>
     <body name="object" pos="{_fmt(object_pose[:3, 3])}" quat="{_fmt(obj_quat)}">
       <freejoint name="object"/>
       <inertial pos="{_fmt(obj.com)}" mass="{obj.mass:.10g}" fullinertia="{_fmt(inertia)}"/>
-      <geom name="object" {object_geom} contype="1" conaffinity="2" condim="4" friction="{params.mu:.10g} {gamma:.10g} 0.0001" rgba="0.8 0.6 0.3 1"/>
+      <geom name="object" {object_geom} contype="1" conaffinity="2" condim="4"
+            friction="{params.mu:.10g} {gamma:.10g} 0.0001" rgba="0.8 0.6 0.3 1"/>
     </body>
     {"".join(grippers)}
   </worldbody>
@@ -341,12 +397,16 @@ def build_scene_xml(obj, object_pose, grasp_poses, widths, params: SimParams = S
 
 
 def _object_inertia(obj):
-    """``(6,)`` full inertia (xx yy zz xy xz yz) about the object's COM, uniform density scaled to its mass."""
+    """``(6,)`` inertia (xx yy zz xy xz yz) about the COM, uniform density scaled to its mass."""
     mesh = obj.mesh
     inertia = np.asarray(mesh.moment_inertia, float) * (obj.mass / mesh.mass)
-    shift = obj.com - np.asarray(mesh.center_mass, float)  # parallel-axis term when com is user-given
+    shift = obj.com - np.asarray(
+        mesh.center_mass, float
+    )  # parallel-axis term when com is user-given
     inertia = inertia + obj.mass * (np.dot(shift, shift) * np.eye(3) - np.outer(shift, shift))
-    return np.array([inertia[0, 0], inertia[1, 1], inertia[2, 2], inertia[0, 1], inertia[0, 2], inertia[1, 2]])
+    return np.array(
+        [inertia[0, 0], inertia[1, 1], inertia[2, 2], inertia[0, 1], inertia[0, 2], inertia[1, 2]]
+    )
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -362,7 +422,8 @@ def gripper_poses_from_contacts(points, normals=None):
 
     Returns:
       ``(poses (..., 4, 4), widths (...,))``: origin midway, x from contact 0 to contact 1,
-      z = ``t1(x)`` of DESIGN.md's tangent-basis rule (the approach is free for round pads).
+      z = ``t1(x)`` of the tangent-basis rule of the README's model section (the approach is free
+      for round pads).
     """
     points = np.asarray(points, float)
     if points.shape[-2:] != (2, 3):
@@ -379,9 +440,13 @@ def gripper_poses_from_contacts(points, normals=None):
         if normals.shape != points.shape:
             raise ValueError(f"normals {normals.shape} must match points {points.shape}")
         # finger 0 pushes along +x and finger 1 along -x
-        if np.any(np.einsum("...i,...i->...", normals[..., 0, :], x) <= 0) or \
-                np.any(np.einsum("...i,...i->...", normals[..., 1, :], x) >= 0):
-            raise ValueError("contact normals must point towards the other finger (inward, along the closing axis)")
+        if np.any(np.einsum("...i,...i->...", normals[..., 0, :], x) <= 0) or np.any(
+            np.einsum("...i,...i->...", normals[..., 1, :], x) >= 0
+        ):
+            raise ValueError(
+                "contact normals must point towards the other finger (inward, along the closing "
+                "axis)"
+            )
     e = np.eye(3)[np.argmin(np.abs(x), axis=-1)]
     z = np.cross(x, e)
     z /= np.linalg.norm(z, axis=-1, keepdims=True)
@@ -394,12 +459,19 @@ def gripper_poses_from_contacts(points, normals=None):
 
 
 def _grasp_arrays(grasps, widths):
-    """``(poses (n_cases, n_grippers, 4, 4), widths (n_cases, n_grippers))`` from the accepted forms."""
+    """``(poses (n_cases, n_grippers, 4, 4), widths (n_cases, n_grippers))`` from accepted forms."""
     if hasattr(grasps, "poses") and hasattr(grasps, "widths"):  # a jaxforce.grasps.Grasps
-        poses, widths = np.asarray(grasps.poses, float)[:, None], np.asarray(grasps.widths, float)[:, None]
-    elif isinstance(grasps, (list, tuple)) and grasps and hasattr(grasps[0], "poses"):  # one Grasps per gripper
+        poses, widths = (
+            np.asarray(grasps.poses, float)[:, None],
+            np.asarray(grasps.widths, float)[:, None],
+        )
+    elif (
+        isinstance(grasps, (list, tuple)) and grasps and hasattr(grasps[0], "poses")
+    ):  # one Grasps per gripper
         if len({len(g.widths) for g in grasps}) != 1:
-            raise ValueError("the Grasps of the grippers must have the same length (one grasp per case)")
+            raise ValueError(
+                "the Grasps of the grippers must have the same length (one grasp per case)"
+            )
         poses = np.stack([np.asarray(g.poses, float) for g in grasps], axis=1)
         widths = np.stack([np.asarray(g.widths, float) for g in grasps], axis=1)
     else:
@@ -418,7 +490,9 @@ def _grasp_arrays(grasps, widths):
     if np.any(widths <= 0):
         raise ValueError(f"grasp widths must be > 0, got min {widths.min():.3g}")
     R = poses[..., :3, :3]
-    if np.any(np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)) > 1e-6) or np.any(np.linalg.det(R) < 0):
+    if np.any(np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)) > 1e-6) or np.any(
+        np.linalg.det(R) < 0
+    ):
         raise ValueError("grasp poses must hold proper rotations")
     return poses, widths
 
@@ -487,16 +561,22 @@ def _prepare(obj, object_pose, grasps, widths, wrenches, params, backend):
     if object_pose.shape == (4, 4):
         object_pose = np.broadcast_to(object_pose, (n_cases, 4, 4))
     if object_pose.shape != (n_cases, 4, 4) or not np.all(np.isfinite(object_pose)):
-        raise ValueError(f"object_pose must be a finite (4, 4) or (n_cases, 4, 4) = ({n_cases}, 4, 4); "
-                         f"got {object_pose.shape}")
+        raise ValueError(
+            f"object_pose must be a finite (4, 4) or (n_cases, 4, 4) = ({n_cases}, 4, 4); "
+            f"got {object_pose.shape}"
+        )
     R = object_pose[:, :3, :3]
-    if np.any(np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)) > 1e-6) or np.any(np.linalg.det(R) < 0):
+    if np.any(np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)) > 1e-6) or np.any(
+        np.linalg.det(R) < 0
+    ):
         raise ValueError("object_pose must hold proper rotations")
     wrenches = np.asarray(wrenches, float)
     if wrenches.shape == (6,):
         wrenches = np.broadcast_to(wrenches, (n_cases, 6))
     if wrenches.shape != (n_cases, 6) or not np.all(np.isfinite(wrenches)):
-        raise ValueError(f"wrenches must be finite (6,) or (n_cases, 6) = ({n_cases}, 6); got {wrenches.shape}")
+        raise ValueError(
+            f"wrenches must be finite (6,) or (n_cases, 6) = ({n_cases}, 6); got {wrenches.shape}"
+        )
     if np.any(widths > 1.0):
         raise ValueError(f"grasp width {widths.max():.3g} m is beyond any parallel-jaw gripper")
 
@@ -504,8 +584,13 @@ def _prepare(obj, object_pose, grasps, widths, wrenches, params, backend):
     _check_pairs(kind, params, backend)
     # A template at canonical placements: what a case changes is only body placements and the
     # object's initial qpos, so one compiled model (and one MJX compilation) serves every case.
-    xml = build_scene_xml(obj, np.eye(4), np.broadcast_to(np.eye(4), (n_grippers, 4, 4)),
-                          np.full(n_grippers, 0.05), params)
+    xml = build_scene_xml(
+        obj,
+        np.eye(4),
+        np.broadcast_to(np.eye(4), (n_grippers, 4, 4)),
+        np.full(n_grippers, 0.05),
+        params,
+    )
     model = mujoco.MjModel.from_xml_string(xml)
 
     # MJX vmaps over body_pos/body_quat; C copies the model per case.
@@ -526,26 +611,41 @@ def _prepare(obj, object_pose, grasps, widths, wrenches, params, backend):
     body_quat[:, object_id] = _quat_wxyz(R)
     qpos = np.broadcast_to(model.qpos0, (n_cases, model.nq)).copy()
     adr = model.jnt_qposadr[model.joint("object").id]
-    qpos[:, adr:adr + 3] = object_pose[:, :3, 3]
-    qpos[:, adr + 3:adr + 7] = _quat_wxyz(R)
+    qpos[:, adr : adr + 3] = object_pose[:, :3, 3]
+    qpos[:, adr + 3 : adr + 7] = _quat_wxyz(R)
 
-    wrench_world = np.concatenate([np.einsum("nij,nj->ni", R, wrenches[:, :3]),
-                                   np.einsum("nij,nj->ni", R, wrenches[:, 3:])], axis=1)
+    wrench_world = np.concatenate(
+        [np.einsum("nij,nj->ni", R, wrenches[:, :3]), np.einsum("nij,nj->ni", R, wrenches[:, 3:])],
+        axis=1,
+    )
     support = np.broadcast_to(-obj.mass * np.asarray(model.opt.gravity), (n_cases, 3)).copy()
     # The grasp centre: the mean of all finger contacts, in the object frame.
     contacts = poses[..., :3, 3][:, :, None] + np.stack(
-        [-(widths / 2)[..., None] * poses[..., :3, 0], (widths / 2)[..., None] * poses[..., :3, 0]], axis=2)
+        [-(widths / 2)[..., None] * poses[..., :3, 0], (widths / 2)[..., None] * poses[..., :3, 0]],
+        axis=2,
+    )
     centre = contacts.reshape(n_cases, -1, 3).mean(axis=1)
     return xml, model, _Cases(body_pos, body_quat, qpos, wrench_world, support, centre)
 
 
-def validate(obj, object_pose, grasps, wrenches, *, widths=None, params: SimParams = SimParams(),
-             backend: str = "auto", chunk_size: int | None = None, progress: bool = False) -> PhysicsResult:
+def validate(
+    obj,
+    object_pose,
+    grasps,
+    wrenches,
+    *,
+    widths=None,
+    params: SimParams = SimParams(),
+    backend: str = "auto",
+    chunk_size: int | None = None,
+    progress: bool = False,
+) -> PhysicsResult:
     """Simulate each case and report whether the grasp held.
 
     Args:
       obj: ``jaxforce.objects.Object`` (box or convex mesh).
-      object_pose: ``(4, 4)`` or ``(n_cases, 4, 4)`` object frame in the world (gravity is -z world).
+      object_pose: ``(4, 4)`` or ``(n_cases, 4, 4)`` object frame in the world (gravity is -z
+      world).
       grasps: gripper frames in the object frame: ``(n_cases, n_grippers, 4, 4)`` or
         ``(n_cases, 4, 4)`` arrays (then ``widths`` is needed), a ``jaxforce.grasps.Grasps``
         (one gripper) or a sequence of them (one per gripper, one grasp per case).
@@ -576,7 +676,9 @@ def validate(obj, object_pose, grasps, wrenches, *, widths=None, params: SimPara
     else:
         # An explicit chunk_size pads every batch to it (one compilation for all calls); otherwise a
         # small batch is padded to a power of two, so varying sizes reuse few compilations.
-        size = chunk if chunk_size is not None else min(chunk, 1 << max(0, n_cases - 1).bit_length())
+        size = (
+            chunk if chunk_size is not None else min(chunk, 1 << max(0, n_cases - 1).bit_length())
+        )
         key = (xml, params, size)
         if key not in _MJX_RUNNERS:  # jit once per scene template, parameters and chunk size
             _MJX_RUNNERS[key] = _make_mjx_runner(model, params, key[2])
@@ -588,13 +690,20 @@ def validate(obj, object_pose, grasps, wrenches, *, widths=None, params: SimPara
 
         starts = tqdm(starts, desc=f"physics ({backend})", unit="chunk")
     for start in starts:
-        part = _Cases(*(a[start:start + chunk] for a in cases))
+        part = _Cases(*(a[start : start + chunk] for a in cases))
         outputs.append(run(model, part, params) if backend == "c" else run(part))
     settle, settle_rot, trans, rot, status = (np.concatenate(x) for x in zip(*outputs))
     bad = (status != STATUS_OK) | ~np.isfinite(settle) | ~np.isfinite(settle_rot)
-    trans, rot, settle, settle_rot = (np.where(bad, np.inf, a) for a in (trans, rot, settle, settle_rot))
-    held = ((~bad) & (trans <= params.slip_translation) & (rot <= params.slip_rotation)
-            & (settle <= params.slip_translation) & (settle_rot <= params.slip_rotation))
+    trans, rot, settle, settle_rot = (
+        np.where(bad, np.inf, a) for a in (trans, rot, settle, settle_rot)
+    )
+    held = (
+        (~bad)
+        & (trans <= params.slip_translation)
+        & (rot <= params.slip_rotation)
+        & (settle <= params.slip_translation)
+        & (settle_rot <= params.slip_rotation)
+    )
     status = np.where(bad, STATUS_NONFINITE, STATUS_OK).astype(np.int32)
     return PhysicsResult(held, trans, rot, settle, settle_rot, status)
 
@@ -605,7 +714,10 @@ def point_wrenches(com, points, forces, torques=None):
     ``[f; (p - com) x f + tau]`` in the object frame, ``torques (n, 3)`` optional pure torques
     (a drill's); :func:`validate` applies the result about the body's COM through ``xfrc_applied``.
     """
-    points, forces = np.atleast_2d(np.asarray(points, float)), np.atleast_2d(np.asarray(forces, float))
+    points, forces = (
+        np.atleast_2d(np.asarray(points, float)),
+        np.atleast_2d(np.asarray(forces, float)),
+    )
     if points.shape != forces.shape or points.shape[-1] != 3:
         raise ValueError(f"points {points.shape} and forces {forces.shape} must both be (n, 3)")
     torque = np.cross(points - np.asarray(com, float), forces)
@@ -617,7 +729,9 @@ def point_wrenches(com, points, forces, torques=None):
     return out
 
 
-def validate_contacts(obj, object_pose, points, wrenches, *, normals=None, **kwargs) -> PhysicsResult:
+def validate_contacts(
+    obj, object_pose, points, wrenches, *, normals=None, **kwargs
+) -> PhysicsResult:
     """:func:`validate` with grippers placed from their contacts.
 
     Args:
@@ -646,7 +760,9 @@ def _ramp_profile(params: SimParams):
 
 def _quat_angle_np(q0, q):
     """Rotation angle between unit quaternions ``(..., 4)``."""
-    dot = np.abs(np.sum(q0 * q, axis=-1)) / (np.linalg.norm(q0, axis=-1) * np.linalg.norm(q, axis=-1))
+    dot = np.abs(np.sum(q0 * q, axis=-1)) / (
+        np.linalg.norm(q0, axis=-1) * np.linalg.norm(q, axis=-1)
+    )
     return 2.0 * np.arccos(np.clip(dot, 0.0, 1.0))
 
 
@@ -681,7 +797,7 @@ def _run_c(model, cases: _Cases, params: SimParams):
         m.body_quat[:] = cases.body_quat[i]
         # qpos0 far away: if MuJoCo resets a diverged simulation, the reset reads as a huge slip
         # instead of "the object never moved".
-        m.qpos0[obj_adr:obj_adr + 3] = 1e3
+        m.qpos0[obj_adr : obj_adr + 3] = 1e3
         models.append(m)
     nthread = max(1, min(os.cpu_count() or 1, n))
     datas = [mujoco.MjData(model) for _ in range(nthread)]
@@ -703,36 +819,48 @@ def _run_c(model, cases: _Cases, params: SimParams):
         out = np.empty((n, steps, ncontrol))
         ctrl = np.broadcast_to(ctrl[:, None] if ctrl.ndim == 2 else ctrl, (n, steps, model.nu))
         # mj_getState orders CTRL before XFRC_APPLIED (mjtState bit order)
-        out[..., :model.nu] = ctrl
+        out[..., : model.nu] = ctrl
         xfrc = np.zeros((n, steps, model.nbody, 6))
         xfrc[:, :, object_id] = xfrc_object
-        out[..., model.nu:] = xfrc.reshape(n, steps, -1)
+        out[..., model.nu :] = xfrc.reshape(n, steps, -1)
         return out
 
     settle_target = np.full((n, model.nu), _SETTLE_TARGET * params.fmax / params.kp)
-    xfrc_settle = np.concatenate([cases.support[:, None] * support_profile[None, :, None],
-                                  np.zeros((n, n_settle, 3))], axis=2)
-    state_settle, _ = rollout.rollout(models, datas, initial, controls(settle_target, xfrc_settle),
-                                      control_spec=ctrl_spec)
+    xfrc_settle = np.concatenate(
+        [cases.support[:, None] * support_profile[None, :, None], np.zeros((n, n_settle, 3))],
+        axis=2,
+    )
+    state_settle, _ = rollout.rollout(
+        models, datas, initial, controls(settle_target, xfrc_settle), control_spec=ctrl_spec
+    )
     last = state_settle[:, -1]
     q_settle = last[:, qpos_off + finger_qadr]
     lock_target = q_settle + 1.02 * params.fmax / params.kp
     xfrc_load = cases.wrench_world[:, None] * load_profile[None, :, None]
-    state_load, _ = rollout.rollout(models, datas, last, controls(lock_target, xfrc_load), control_spec=ctrl_spec)
+    state_load, _ = rollout.rollout(
+        models, datas, last, controls(lock_target, xfrc_load), control_spec=ctrl_spec
+    )
 
-    obj0 = initial[:, qpos_off + obj_adr:qpos_off + obj_adr + 7]
-    obj_s = last[:, qpos_off + obj_adr:qpos_off + obj_adr + 7]
-    traj = state_load[:, :, qpos_off + obj_adr:qpos_off + obj_adr + 7]
+    obj0 = initial[:, qpos_off + obj_adr : qpos_off + obj_adr + 7]
+    obj_s = last[:, qpos_off + obj_adr : qpos_off + obj_adr + 7]
+    traj = state_load[:, :, qpos_off + obj_adr : qpos_off + obj_adr + 7]
     finite = np.all(np.isfinite(state_load), axis=(1, 2)) & np.all(np.isfinite(last), axis=1)
     with np.errstate(invalid="ignore", over="ignore"):
         p_s = _point_np(obj_s, cases.centre)
-        trans = np.max(np.linalg.norm(_point_np(traj, cases.centre[:, None]) - p_s[:, None], axis=-1), axis=1)
+        trans = np.max(
+            np.linalg.norm(_point_np(traj, cases.centre[:, None]) - p_s[:, None], axis=-1), axis=1
+        )
         rot = np.max(_quat_angle_np(obj_s[:, None, 3:], traj[..., 3:]), axis=1)
         settle = np.linalg.norm(p_s - _point_np(obj0, cases.centre), axis=-1)
         settle_rot = _quat_angle_np(obj0[:, 3:], obj_s[:, 3:])
     status = np.where(finite & np.isfinite(trans) & np.isfinite(rot), STATUS_OK, STATUS_NONFINITE)
-    return (np.nan_to_num(settle, nan=np.inf), np.nan_to_num(settle_rot, nan=np.inf),
-            np.nan_to_num(trans, nan=np.inf), np.nan_to_num(rot, nan=np.inf), status)
+    return (
+        np.nan_to_num(settle, nan=np.inf),
+        np.nan_to_num(settle_rot, nan=np.inf),
+        np.nan_to_num(trans, nan=np.inf),
+        np.nan_to_num(rot, nan=np.inf),
+        status,
+    )
 
 
 # ----------------------------------------------------------------------------- MJX backend
@@ -747,6 +875,7 @@ def _make_mjx_runner(model, params: SimParams, chunk: int):
     import jax.numpy as jnp
 
     mjx = _import_mjx()
+
     # x64 is switched on only inside this runner (tracing and every call), as jaxforce.solver does
     def precision():
         return jax.enable_x64(bool(params.mjx_float64))
@@ -759,7 +888,9 @@ def _build_mjx_runner(jax, jnp, mjx, model, params, chunk, precision):
     support_profile, load_profile = _ramp_profile(params)
     obj_adr = int(model.jnt_qposadr[model.joint("object").id])
     object_id = int(model.body("object").id)
-    finger_qadr = np.asarray([model.jnt_qposadr[model.actuator_trnid[a, 0]] for a in range(model.nu)])
+    finger_qadr = np.asarray(
+        [model.jnt_qposadr[model.actuator_trnid[a, 0]] for a in range(model.nu)]
+    )
     mx = mjx.put_model(model)
     d0 = mjx.make_data(mx)
     support_profile = jnp.asarray(support_profile, dtype=d0.qpos.dtype)
@@ -772,9 +903,9 @@ def _build_mjx_runner(jax, jnp, mjx, model, params, chunk, precision):
         return v + 2.0 * jnp.cross(u, jnp.cross(u, v) + w * v)
 
     def point(qpos, centre):
-        q = qpos[obj_adr + 3:obj_adr + 7]
+        q = qpos[obj_adr + 3 : obj_adr + 7]
         q = q / jnp.linalg.norm(q)
-        return qpos[obj_adr:obj_adr + 3] + quat_rotate(q, centre)
+        return qpos[obj_adr : obj_adr + 3] + quat_rotate(q, centre)
 
     def angle(qa, qb):
         dot = jnp.abs(jnp.dot(qa, qb)) / (jnp.linalg.norm(qa) * jnp.linalg.norm(qb))
@@ -802,13 +933,15 @@ def _build_mjx_runner(jax, jnp, mjx, model, params, chunk, precision):
             d = mjx.step(m, d.replace(ctrl=ctrl, xfrc_applied=xfrc))
             ok = jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
             p = point(d.qpos, centre)
-            quat = d.qpos[obj_adr + 3:obj_adr + 7]
+            quat = d.qpos[obj_adr + 3 : obj_adr + 7]
             end_of_settle = i == n_settle - 1
             q_lock = jnp.where(end_of_settle, d.qpos[finger_qadr] + lock_offset, q_lock)
             p_s = jnp.where(end_of_settle, p, p_s)
             quat_s = jnp.where(end_of_settle, quat, quat_s)
             settle = jnp.where(end_of_settle, jnp.linalg.norm(p - p_0), settle)
-            settle_rot = jnp.where(end_of_settle, angle(qpos[obj_adr + 3:obj_adr + 7], quat), settle_rot)
+            settle_rot = jnp.where(
+                end_of_settle, angle(qpos[obj_adr + 3 : obj_adr + 7], quat), settle_rot
+            )
             # a non-finite step would poison the max; keep the maxima finite and flag the case
             measure = loading & ok
             trans = jnp.where(measure, jnp.maximum(trans, jnp.linalg.norm(p - p_s)), trans)
@@ -816,12 +949,28 @@ def _build_mjx_runner(jax, jnp, mjx, model, params, chunk, precision):
             return (d, q_lock, p_s, quat_s, settle, settle_rot, trans, rot, finite & ok), None
 
         zero = jnp.zeros((), d.qpos.dtype)
-        init = (d, jnp.zeros(len(finger_qadr), d.qpos.dtype), p_0, qpos[obj_adr + 3:obj_adr + 7], zero, zero, zero,
-                zero, jnp.array(True))
+        init = (
+            d,
+            jnp.zeros(len(finger_qadr), d.qpos.dtype),
+            p_0,
+            qpos[obj_adr + 3 : obj_adr + 7],
+            zero,
+            zero,
+            zero,
+            zero,
+            jnp.array(True),
+        )
         (d, _, _, _, settle, settle_rot, trans, rot, finite), _ = jax.lax.scan(
-            step, init, (steps, support_scale, load_scale))
+            step, init, (steps, support_scale, load_scale)
+        )
         status = jnp.where(finite, STATUS_OK, STATUS_NONFINITE).astype(jnp.int32)
-        return jnp.where(finite, settle, 0.0), jnp.where(finite, settle_rot, 0.0), trans, rot, status
+        return (
+            jnp.where(finite, settle, 0.0),
+            jnp.where(finite, settle_rot, 0.0),
+            trans,
+            rot,
+            status,
+        )
 
     batched = jax.jit(jax.vmap(one_case))
     dtype = np.dtype(d0.qpos.dtype)
@@ -829,7 +978,9 @@ def _build_mjx_runner(jax, jnp, mjx, model, params, chunk, precision):
     def run(cases: _Cases):
         n = len(cases.qpos)
         pad = chunk - n
-        arrays = [np.concatenate([a, np.repeat(a[-1:], pad, axis=0)]) if pad > 0 else a for a in cases]
+        arrays = [
+            np.concatenate([a, np.repeat(a[-1:], pad, axis=0)]) if pad > 0 else a for a in cases
+        ]
         with precision():
             out = batched(*(jnp.asarray(a, dtype=dtype) for a in arrays))
             out = [np.asarray(o) for o in out]

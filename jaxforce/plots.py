@@ -28,8 +28,9 @@ def _box_faces(extents, pose):
     return corners[np.array(quads)]
 
 
-def plot_grasps(obj, grasps, configuration=None, ax=None, *, gripper=None, max_grasps=300,
-                approach_length=0.03):
+def plot_grasps(
+    obj, grasps, configuration=None, ax=None, *, gripper=None, max_grasps=300, approach_length=0.03
+):
     """Draw an object, its grasps, and optionally one dual-arm configuration's two grippers.
 
     Args:
@@ -56,8 +57,14 @@ def plot_grasps(obj, grasps, configuration=None, ax=None, *, gripper=None, max_g
         fig = plt.figure(figsize=(7, 6))
         ax = fig.add_subplot(projection="3d")
     mesh = obj.mesh
-    ax.add_collection3d(Poly3DCollection(mesh.triangles, facecolor=(0.8, 0.65, 0.45, 0.35),
-                                         edgecolor=(0.5, 0.4, 0.3, 0.3), linewidth=0.3))
+    ax.add_collection3d(
+        Poly3DCollection(
+            mesh.triangles,
+            facecolor=(0.8, 0.65, 0.45, 0.35),
+            edgecolor=(0.5, 0.4, 0.3, 0.3),
+            linewidth=0.3,
+        )
+    )
     stride = max(1, int(np.ceil(len(grasps) / max_grasps)))
     idx = np.arange(0, len(grasps), stride)
     pts = grasps.points[idx].reshape(-1, 3)
@@ -69,11 +76,20 @@ def plot_grasps(obj, grasps, configuration=None, ax=None, *, gripper=None, max_g
     if configuration is not None:
         for g, colour, name in zip(configuration, ("tab:blue", "tab:red"), ("left", "right")):
             g = int(g)
-            faces = np.concatenate([_box_faces(e, grasps.poses[g] @ local)
-                                    for e, local in gripper.boxes(grasps.widths[g])])
-            ax.add_collection3d(Poly3DCollection(faces, facecolor=colour, alpha=0.35, edgecolor=colour,
-                                                 linewidth=0.5))
-            ax.plot([], [], color=colour, linewidth=6, alpha=0.5, label=f"{name} gripper (grasp {g})")
+            faces = np.concatenate(
+                [
+                    _box_faces(e, grasps.poses[g] @ local)
+                    for e, local in gripper.boxes(grasps.widths[g])
+                ]
+            )
+            ax.add_collection3d(
+                Poly3DCollection(
+                    faces, facecolor=colour, alpha=0.35, edgecolor=colour, linewidth=0.5
+                )
+            )
+            ax.plot(
+                [], [], color=colour, linewidth=6, alpha=0.5, label=f"{name} gripper (grasp {g})"
+            )
     lo, hi = mesh.bounds
     span = max(hi - lo) / 2 + 0.08
     mid = (lo + hi) / 2
@@ -183,20 +199,32 @@ def plot_top_view(task, configs, grasps, *, ax, colors=None, arrow_scale=None, l
     scale = arrow_scale or (0.12 * size / max(float(planar_norm.max()), 1e-9))
     op_color = _np.empty(len(ops), dtype=object)
     for (cfg, first, last), color in zip(runs, palette):
-        op_color[first:last + 1] = color
+        op_color[first : last + 1] = color
     every = label_every or max(1, len(ops) // 10)
     for i, (p, f) in enumerate(zip(ops.points, ops.forces)):
         vertical = abs(f[2]) > 0.7 * _np.linalg.norm(f)
         if planar_norm[i] > 1e-9 and not (vertical and planar_norm[i] < 0.3 * _np.linalg.norm(f)):
-            ax.annotate("", xy=(p[0] + scale * f[0], p[1] + scale * f[1]), xytext=(p[0], p[1]),
-                        arrowprops=dict(arrowstyle="->", color=op_color[i], lw=1.4), zorder=4)
+            ax.annotate(
+                "",
+                xy=(p[0] + scale * f[0], p[1] + scale * f[1]),
+                xytext=(p[0], p[1]),
+                arrowprops=dict(arrowstyle="->", color=op_color[i], lw=1.4),
+                zorder=4,
+            )
         if vertical:
             ax.plot(p[0], p[1], marker="o", ms=8, mfc="white", mec=op_color[i], mew=1.4, zorder=4)
             ax.plot(p[0], p[1], marker="x", ms=5, color=op_color[i], mew=1.4, zorder=5)
         else:
             ax.plot(p[0], p[1], ".", color=op_color[i], ms=4, zorder=4)
         if i % every == 0 or i == len(ops) - 1:
-            ax.annotate(str(i), (p[0], p[1]), textcoords="offset points", xytext=(4, 4), fontsize=7, color="0.2")
+            ax.annotate(
+                str(i),
+                (p[0], p[1]),
+                textcoords="offset points",
+                xytext=(4, 4),
+                fontsize=7,
+                color="0.2",
+            )
     # Earlier configurations are drawn wider, so a grasp kept across runs stays visible below.
     n = len(runs)
     for k, ((pose, left, right), first, last) in enumerate(runs):
@@ -206,20 +234,51 @@ def plot_top_view(task, configs, grasps, *, ax, colors=None, arrow_scale=None, l
             pts = grasps.points[g]
             centre = grasps.poses[g, :3, 3]
             approach = grasps.poses[g, :3, 2]
-            ax.plot(pts[:, 0], pts[:, 1], style, color=color, lw=width, solid_capstyle="round", zorder=6)
+            ax.plot(
+                pts[:, 0], pts[:, 1], style, color=color, lw=width, solid_capstyle="round", zorder=6
+            )
             # a pinch through a thin board projects to a point: mark the contacts themselves
-            ax.plot(pts[:, 0].mean(), pts[:, 1].mean(), "o" if arm == "L" else "s", color=color,
-                    ms=3 + width, mec="k", mew=0.5, zorder=7)
+            ax.plot(
+                pts[:, 0].mean(),
+                pts[:, 1].mean(),
+                "o" if arm == "L" else "s",
+                color=color,
+                ms=3 + width,
+                mec="k",
+                mew=0.5,
+                zorder=7,
+            )
             # the palm sits behind the contacts, against the approach direction
             palm = centre - 0.05 * approach
-            ax.plot([centre[0], palm[0]], [centre[1], palm[1]], style, color=color, lw=max(1.0, width / 2), zorder=6)
-            ax.annotate(arm, (palm[0], palm[1]), fontsize=7, color=color, ha="center", va="center", zorder=7,
-                        bbox=dict(boxstyle="circle,pad=0.15", fc="white", ec=color, lw=0.8))
-    handles = [Patch(color=c, label=f"config {k + 1}: {_span_label(f, l)}")
-               for k, ((_, f, l), c) in enumerate(zip(runs, palette))]
-    handles += [Line2D([], [], color="0.3", ls="-", label="left grasp"),
-                Line2D([], [], color="0.3", ls="--", label="right grasp")]
-    ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+            ax.plot(
+                [centre[0], palm[0]],
+                [centre[1], palm[1]],
+                style,
+                color=color,
+                lw=max(1.0, width / 2),
+                zorder=6,
+            )
+            ax.annotate(
+                arm,
+                (palm[0], palm[1]),
+                fontsize=7,
+                color=color,
+                ha="center",
+                va="center",
+                zorder=7,
+                bbox=dict(boxstyle="circle,pad=0.15", fc="white", ec=color, lw=0.8),
+            )
+    handles = [
+        Patch(color=c, label=f"config {k + 1}: {_span_label(first, last)}")
+        for k, ((_, first, last), c) in enumerate(zip(runs, palette))
+    ]
+    handles += [
+        Line2D([], [], color="0.3", ls="-", label="left grasp"),
+        Line2D([], [], color="0.3", ls="--", label="right grasp"),
+    ]
+    ax.legend(
+        handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False
+    )
     ax.set_aspect("equal")
     ax.set_xlabel("x [m] (object frame)")
     ax.set_ylabel("y [m]")
@@ -272,8 +331,12 @@ def feasibility_columns(stable, sequences, *, max_columns=24):
     lookup = {c: k for k, c in enumerate(columns)}
     paths = {}
     for name, configs in sequences.items():
-        paths[name] = _np.array([lookup[int(_np.ravel_multi_index(tuple(int(v) for v in c), shape))]
-                                 for c in _np.asarray(configs)])
+        paths[name] = _np.array(
+            [
+                lookup[int(_np.ravel_multi_index(tuple(int(v) for v in c), shape))]
+                for c in _np.asarray(configs)
+            ]
+        )
     return _np.array(columns, dtype=int), flat[:, columns], paths
 
 
@@ -295,24 +358,47 @@ def plot_feasibility(matrix, *, ax, column_labels=None, paths=None, margins=None
     n_ops, n_cols = matrix.shape
     if margins is not None:
         shade = _np.where(matrix, _np.clip(_np.asarray(margins, dtype=float), 1.0, 3.0), _np.nan)
-        im = ax.imshow(shade, cmap="Greens", vmin=0.5, vmax=3.0, aspect="auto", interpolation="nearest",
-                       origin="upper")
+        im = ax.imshow(
+            shade,
+            cmap="Greens",
+            vmin=0.5,
+            vmax=3.0,
+            aspect="auto",
+            interpolation="nearest",
+            origin="upper",
+        )
         cbar = ax.figure.colorbar(im, ax=ax, shrink=0.8, pad=0.01)
         cbar.set_label("margin s* (stable cells, clipped to 3)", fontsize=7)
         cbar.ax.tick_params(labelsize=7)
     else:
-        ax.imshow(matrix, cmap=ListedColormap(["white", "#7fc97f"]), vmin=0, vmax=1, aspect="auto",
-                  interpolation="nearest", origin="upper")
+        ax.imshow(
+            matrix,
+            cmap=ListedColormap(["white", "#7fc97f"]),
+            vmin=0,
+            vmax=1,
+            aspect="auto",
+            interpolation="nearest",
+            origin="upper",
+        )
     ax.set_xticks(_np.arange(n_cols + 1) - 0.5, minor=True)
     ax.set_yticks(_np.arange(n_ops + 1) - 0.5, minor=True)
     ax.grid(which="minor", color="0.85", lw=0.4)
     ax.tick_params(which="minor", length=0)
-    styles = [dict(color="crimson", lw=2.2, marker="o", ms=4), dict(color="navy", ls="none", marker="s", ms=3.5),
-              dict(color="darkorange", ls="none", marker="^", ms=3.5), dict(color="purple", ls="none", marker="D", ms=3)]
+    styles = [
+        dict(color="crimson", lw=2.2, marker="o", ms=4),
+        dict(color="navy", ls="none", marker="s", ms=3.5),
+        dict(color="darkorange", ls="none", marker="^", ms=3.5),
+        dict(color="purple", ls="none", marker="D", ms=3),
+    ]
     for k, (name, cols) in enumerate((paths or {}).items()):
         offset = 0.0 if k == 0 else (0.22 * (1 if k % 2 else -1))
-        ax.plot(_np.asarray(cols) + offset, _np.arange(n_ops), label=name, zorder=3 + (k == 0),
-                **styles[min(k, len(styles) - 1)])
+        ax.plot(
+            _np.asarray(cols) + offset,
+            _np.arange(n_ops),
+            label=name,
+            zorder=3 + (k == 0),
+            **styles[min(k, len(styles) - 1)],
+        )
     if paths:
         ax.legend(fontsize=7, loc="lower right", framealpha=0.9)
     if column_labels is not None:
@@ -338,12 +424,20 @@ def _plan_stable_columns(task, plan):
     from .stability import configuration_margins
 
     states = sorted({tuple(int(v) for v in c) for c in plan.configurations})
-    reach = K.reachability(task.load_robot(), plan.object_poses[: plan.n_task_poses], plan.grasps, progress=False)
+    reach = K.reachability(
+        task.load_robot(), plan.object_poses[: plan.n_task_poses], plan.grasps, progress=False
+    )
     cfg = Configurations(*(_np.array(v) for v in zip(*states)))
     contacts = cfg.contact_set(task.gripper, plan.grasps, reach)
-    result = configuration_margins(contacts, task.operations, task.object,
-                                   reach.object_poses[cfg.pose_index, :3, :3], model=task.model,
-                                   n_primitives=task.n_primitives, progress=False)
+    result = configuration_margins(
+        contacts,
+        task.operations,
+        task.object,
+        reach.object_poses[cfg.pose_index, :3, :3],
+        model=task.model,
+        n_primitives=task.n_primitives,
+        progress=False,
+    )
     return states, result.stable, result.margin
 
 
@@ -368,8 +462,14 @@ def plot_plan(task, plan, stable=None, *, margin=None, sequences=None, ax=None, 
     import numpy as _np
 
     if ax is None:
-        n_cols = max_columns if stable is not None else len({tuple(c) for c in _np.asarray(plan.configurations).tolist()})
-        fig, ax = new_figure(1, 2, size=(13.0, 5.2), width_ratios=[1.15, max(0.6, min(1.4, 0.06 * n_cols))])
+        n_cols = (
+            max_columns
+            if stable is not None
+            else len({tuple(c) for c in _np.asarray(plan.configurations).tolist()})
+        )
+        fig, ax = new_figure(
+            1, 2, size=(13.0, 5.2), width_ratios=[1.15, max(0.6, min(1.4, 0.06 * n_cols))]
+        )
     else:
         fig = ax[0].figure
     top, mat = ax
@@ -388,7 +488,10 @@ def plot_plan(task, plan, stable=None, *, margin=None, sequences=None, ax=None, 
         if margin is not None:
             shade = _np.asarray(margin).reshape(len(configs), -1)[:, columns]
         n_total = int(_np.asarray(stable).reshape(len(configs), -1).any(axis=0).sum())
-        title = f"feasibility: {len(columns)} shown of the {n_total} configurations stable for some operation"
+        title = (
+            f"feasibility: {len(columns)} shown of the {n_total} configurations stable "
+            "for some operation"
+        )
     else:
         states, matrix, shade = _plan_stable_columns(task, plan)
         lookup = {s: k for k, s in enumerate(states)}
@@ -404,7 +507,9 @@ def save_plan_figure(task, plan, path, stable=None, **kwargs):
     return save_figure(plot_plan(task, plan, stable, **kwargs), path)
 
 
-def plot_grouped_bars(groups, series, *, ax, ylabel=None, annotate=True, reference=None, fmt="{:g}"):
+def plot_grouped_bars(
+    groups, series, *, ax, ylabel=None, annotate=True, reference=None, fmt="{:g}"
+):
     """Grouped bars: ``groups`` labels along x, one bar per series in each group.
 
     Args:
@@ -426,13 +531,27 @@ def plot_grouped_bars(groups, series, *, ax, ylabel=None, annotate=True, referen
         if annotate:
             for b, v in zip(bars, values):
                 if _np.isfinite(v):
-                    ax.annotate(fmt.format(v), (b.get_x() + b.get_width() / 2, b.get_height()),
-                                textcoords="offset points", xytext=(0, 2), ha="center", fontsize=7)
+                    ax.annotate(
+                        fmt.format(v),
+                        (b.get_x() + b.get_width() / 2, b.get_height()),
+                        textcoords="offset points",
+                        xytext=(0, 2),
+                        ha="center",
+                        fontsize=7,
+                    )
     for k, (name, values) in enumerate((reference or {}).items()):
         for xi, v in zip(x, values):
             if v is not None:
-                ax.plot([xi - 0.42, xi + 0.42], [v, v], color="k", ls=":" if k else "--", lw=1.3,
-                        label=name if xi == x[[i for i, w in enumerate(values) if w is not None][0]] else None)
+                ax.plot(
+                    [xi - 0.42, xi + 0.42],
+                    [v, v],
+                    color="k",
+                    ls=":" if k else "--",
+                    lw=1.3,
+                    label=name
+                    if xi == x[[i for i, w in enumerate(values) if w is not None][0]]
+                    else None,
+                )
     ax.set_xticks(x)
     ax.set_xticklabels(groups)
     if ylabel:
@@ -446,9 +565,14 @@ def plot_curves(x, curves, *, ax, xlabel=None, ylabel=None, logx=False, logy=Fal
     import numpy as _np
 
     for k, (name, y) in enumerate(curves.items()):
-        xs, ys = (y if isinstance(y, tuple) else (x, y))
-        ax.plot(_np.asarray(xs, dtype=float), _np.asarray(ys, dtype=float), marker="o" if markers else None,
-                ms=4, label=name)
+        xs, ys = y if isinstance(y, tuple) else (x, y)
+        ax.plot(
+            _np.asarray(xs, dtype=float),
+            _np.asarray(ys, dtype=float),
+            marker="o" if markers else None,
+            ms=4,
+            label=name,
+        )
     if logx:
         ax.set_xscale("log")
     if logy:

@@ -97,7 +97,9 @@ def _rodrigues(omega):
     theta = jnp.sqrt(safe2)
     a = jnp.where(small, 1.0 - theta2 / 6.0, jnp.sin(theta) / theta)
     b = jnp.where(small, 0.5 - theta2 / 24.0, (1.0 - jnp.cos(theta)) / safe2)
-    K = jnp.array([[0.0, -omega[2], omega[1]], [omega[2], 0.0, -omega[0]], [-omega[1], omega[0], 0.0]])
+    K = jnp.array(
+        [[0.0, -omega[2], omega[1]], [omega[2], 0.0, -omega[0]], [-omega[1], omega[0], 0.0]]
+    )
     return jnp.eye(3) + a * K + b * (K @ K)
 
 
@@ -119,8 +121,11 @@ def _line_np(theta, base):
     angle = np.linalg.norm(omega, axis=-1, keepdims=True)
     k = omega / np.maximum(angle, 1e-300)
     # Rodrigues' formula applied to a vector
-    axis = (a0 * np.cos(angle) + np.cross(k, a0) * np.sin(angle)
-            + k * np.sum(k * a0, axis=-1, keepdims=True) * (1.0 - np.cos(angle)))
+    axis = (
+        a0 * np.cos(angle)
+        + np.cross(k, a0) * np.sin(angle)
+        + k * np.sum(k * a0, axis=-1, keepdims=True) * (1.0 - np.cos(angle))
+    )
     return centre, axis / np.linalg.norm(axis, axis=-1, keepdims=True)
 
 
@@ -220,8 +225,12 @@ def _project(obj, gripper, centres, axes, approach, todo=None):
     p1 = np.where(ok[:, None], p1, centres + 1e-3 * axes)
     n0 = np.where(ok[:, None], n0, axes)
     n1 = np.where(ok[:, None], n1, -axes)
-    grasps = Grasps(_pose_from(p0, p1, approach), np.stack([p0, p1], 1), np.stack([n0, n1], 1),
-                    np.linalg.norm(p1 - p0, axis=-1))
+    grasps = Grasps(
+        _pose_from(p0, p1, approach),
+        np.stack([p0, p1], 1),
+        np.stack([n0, n1], 1),
+        np.linalg.norm(p1 - p0, axis=-1),
+    )
     if ok.any():
         idx = np.flatnonzero(ok)
         ok[idx[gripper_in_collision(obj, gripper, grasps.subset(idx))]] = False
@@ -231,8 +240,12 @@ def _project(obj, gripper, centres, axes, approach, todo=None):
 def _merge(a: Grasps, b: Grasps, take_b) -> Grasps:
     """Rows of ``b`` where ``take_b (n,)``, else of ``a``."""
     m3 = take_b[:, None, None]
-    return Grasps(np.where(m3, b.poses, a.poses), np.where(m3, b.points, a.points),
-                  np.where(m3, b.normals, a.normals), np.where(take_b, b.widths, a.widths))
+    return Grasps(
+        np.where(m3, b.poses, a.poses),
+        np.where(m3, b.points, a.points),
+        np.where(m3, b.normals, a.normals),
+        np.where(take_b, b.widths, a.widths),
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -252,8 +265,16 @@ def _make_step(edges, soft, s_max, temperature):
         n_cfg = pts.shape[0]
         points = pts.reshape(n_cfg, -1, 3) - com
         nrm = normals.reshape(n_cfg, -1, 3)
-        s = differentiable_safety_factor(points[:, None], nrm[:, None], loads, mu=mu[:, None], fmax=fmax[:, None],
-                                         edges=edges, torsion=torsion[:, None] if soft else 0.0, s_max=s_max)
+        s = differentiable_safety_factor(
+            points[:, None],
+            nrm[:, None],
+            loads,
+            mu=mu[:, None],
+            fmax=fmax[:, None],
+            edges=edges,
+            torsion=torsion[:, None] if soft else 0.0,
+            s_max=s_max,
+        )
         soft_min = _soft_min(s, temperature)
         return jnp.sum(soft_min), (soft_min, jnp.min(s, axis=-1))
 
@@ -283,8 +304,18 @@ def _adam_fn(learning_rate, max_offset, max_tilt):
             updates, state = tx.update(-g, state)  # ascent
             proposal = optax.apply_updates(theta, updates)
             off, tilt = proposal[..., :2], proposal[..., 2:]
-            off = off * jnp.minimum(1.0, max_offset / jnp.maximum(jnp.linalg.norm(off, axis=-1), 1e-12))[..., None]
-            tilt = tilt * jnp.minimum(1.0, max_tilt / jnp.maximum(jnp.linalg.norm(tilt, axis=-1), 1e-12))[..., None]
+            off = (
+                off
+                * jnp.minimum(1.0, max_offset / jnp.maximum(jnp.linalg.norm(off, axis=-1), 1e-12))[
+                    ..., None
+                ]
+            )
+            tilt = (
+                tilt
+                * jnp.minimum(1.0, max_tilt / jnp.maximum(jnp.linalg.norm(tilt, axis=-1), 1e-12))[
+                    ..., None
+                ]
+            )
             return jnp.concatenate([off, tilt], axis=-1), state
 
         _ADAMS[key] = (adam, jax.jit(tx.init))
@@ -306,18 +337,27 @@ def _hands(configurations, n_grasps):
         if idx.ndim == 1:
             idx = idx[:, None]
     if idx.ndim != 2 or idx.shape[0] == 0 or not np.issubdtype(idx.dtype, np.integer):
-        raise ValueError(f"configurations must be a Configurations or an int array (n_cfg, n_hands); got "
-                         f"shape {np.shape(idx)} of {np.asarray(idx).dtype}")
+        raise ValueError(
+            f"configurations must be a Configurations or an int array (n_cfg, n_hands); got "
+            f"shape {np.shape(idx)} of {np.asarray(idx).dtype}"
+        )
     if idx.min() < 0 or idx.max() >= n_grasps:
-        raise ValueError(f"configurations index grasps in [0, {n_grasps}); got range [{idx.min()}, {idx.max()}]")
+        raise ValueError(
+            f"configurations index grasps in [0, {n_grasps}); got range [{idx.min()}, {idx.max()}]"
+        )
     return idx.astype(np.int64)
 
 
 def _contact_set(gripper, hands, soft):
     points = np.concatenate([g.points for g in hands], axis=1)
     normals = np.concatenate([g.normals for g in hands], axis=1)
-    return ContactSet.create(points, normals, mu=gripper.mu, fmax=gripper.fmax,
-                             torsion=gripper.torsion() if soft else None)
+    return ContactSet.create(
+        points,
+        normals,
+        mu=gripper.mu,
+        fmax=gripper.fmax,
+        torsion=gripper.torsion() if soft else None,
+    )
 
 
 def refine_grasps(
@@ -370,8 +410,12 @@ def refine_grasps(
     for name, value in (("steps", steps),):
         if int(value) != value or value < 0:
             raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
-    for name, value in (("learning_rate", learning_rate), ("temperature", temperature),
-                        ("max_offset", max_offset), ("max_tilt", max_tilt)):
+    for name, value in (
+        ("learning_rate", learning_rate),
+        ("temperature", temperature),
+        ("max_offset", max_offset),
+        ("max_tilt", max_tilt),
+    ):
         if not (np.isfinite(value) and value > 0):
             raise ValueError(f"{name} must be finite and > 0, got {value!r}")
     if (robot is None) != (object_poses is None):
@@ -389,7 +433,14 @@ def refine_grasps(
 
     original = [grasps.subset(idx[:, h]) for h in range(n_hands)]
     # Exact margins below 1 too (screen=False): refinement compares them before and after.
-    stab_kw = dict(model=model, n_primitives=n_primitives, edges=edges, s_max=s_max, progress=False, screen=False)
+    stab_kw = dict(
+        model=model,
+        n_primitives=n_primitives,
+        edges=edges,
+        s_max=s_max,
+        progress=False,
+        screen=False,
+    )
     before = configuration_margins(_contact_set(gripper, original, soft), ops, obj, R, **stab_kw)
 
     # loads of every configuration: gravity alone, then gravity + each force (as stability.py)
@@ -398,8 +449,12 @@ def refine_grasps(
     loads = np.concatenate([w_g[:, None], w_g[:, None] + w_ops[None]], axis=1)
 
     # per-gripper state (n_cfg, n_hands, ...): base frame fixed, faces and grasps updated
-    flat = lambda a: a.reshape((n_cfg * n_hands,) + a.shape[2:])  # noqa: E731
-    unflat = lambda a: a.reshape((n_cfg, n_hands) + a.shape[1:])  # noqa: E731
+    def flat(a):
+        return a.reshape((n_cfg * n_hands,) + a.shape[2:])
+
+    def unflat(a):
+        return a.reshape((n_cfg, n_hands) + a.shape[1:])
+
     pts0 = np.stack([g.points for g in original], 1)  # (n_cfg, H, 2, 3)
     nrm0 = np.stack([g.normals for g in original], 1)
     c0 = pts0.mean(axis=2)
@@ -416,25 +471,44 @@ def refine_grasps(
     base_np = tuple(flat(np.asarray(b)) for b in (c0, a0, b1, b2))
     with jax.enable_x64(True):
         opt_state = init(jnp.asarray(theta))
-        const = dict(loads=jnp.asarray(loads), com=jnp.asarray(obj.com),
-                     mu=jnp.full((n_cfg, 2 * n_hands), gripper.mu), fmax=jnp.full((n_cfg, 2 * n_hands), gripper.fmax),
-                     torsion=jnp.full((n_cfg, 2 * n_hands), gripper.torsion()))
+        const = dict(
+            loads=jnp.asarray(loads),
+            com=jnp.asarray(obj.com),
+            mu=jnp.full((n_cfg, 2 * n_hands), gripper.mu),
+            fmax=jnp.full((n_cfg, 2 * n_hands), gripper.fmax),
+            torsion=jnp.full((n_cfg, 2 * n_hands), gripper.torsion()),
+        )
         history = np.zeros((steps + 1, n_cfg))
         best = np.full(n_cfg, -np.inf)
         best_pts, best_nrm, best_pose = cur_pts.copy(), cur_nrm.copy(), cur_pose.copy()
         rejected = np.zeros(n_cfg, dtype=int)
         for it in range(steps + 1):
-            soft_min, exact, g = step_fn(jnp.asarray(theta), base, (jnp.asarray(cur_pts), jnp.asarray(cur_nrm)),
-                                         jnp.asarray(cur_nrm), const["loads"], const["com"], const["mu"],
-                                         const["fmax"], const["torsion"])
+            soft_min, exact, g = step_fn(
+                jnp.asarray(theta),
+                base,
+                (jnp.asarray(cur_pts), jnp.asarray(cur_nrm)),
+                jnp.asarray(cur_nrm),
+                const["loads"],
+                const["com"],
+                const["mu"],
+                const["fmax"],
+                const["torsion"],
+            )
             exact = np.asarray(exact)
             history[it] = exact
             better = exact > best
             best = np.where(better, exact, best)
-            best_pts[better], best_nrm[better], best_pose[better] = cur_pts[better], cur_nrm[better], cur_pose[better]
+            best_pts[better], best_nrm[better], best_pose[better] = (
+                cur_pts[better],
+                cur_nrm[better],
+                cur_pose[better],
+            )
             if progress:
-                print(f"refine step {it:3d}: min margin mean {exact.mean():.4f}, best mean {best.mean():.4f}, "
-                      f"soft-min mean {float(jnp.mean(soft_min)):.4f}")
+                print(
+                    f"refine step {it:3d}: min margin mean {exact.mean():.4f}, best mean "
+                    f"{best.mean():.4f}, "
+                    f"soft-min mean {float(jnp.mean(soft_min)):.4f}"
+                )
             if it == steps:
                 break
             proposal, opt_state = adam(g, opt_state, jnp.asarray(theta))
@@ -445,7 +519,9 @@ def refine_grasps(
             for _ in range(3):
                 todo = ~ok
                 centres, axes = _line_np(flat(proposal), base_np)
-                ok_try, grasps_try = _project(obj, gripper, centres, axes, flat(approach), flat(todo))
+                ok_try, grasps_try = _project(
+                    obj, gripper, centres, axes, flat(approach), flat(todo)
+                )
                 ok_try = unflat(ok_try) & todo
                 proj = grasps_try if proj is None else _merge(proj, grasps_try, flat(ok_try))
                 ok |= ok_try
@@ -454,9 +530,15 @@ def refine_grasps(
                 proposal = np.where(ok[..., None], proposal, 0.5 * (proposal + theta))
             if n_hands == 2:  # the two grippers must stay apart (pose independent)
                 new_pose = np.where(ok[..., None, None], unflat(proj.poses), cur_pose)
-                new_width = np.where(ok, unflat(proj.widths), np.linalg.norm(cur_pts[:, :, 1] - cur_pts[:, :, 0], axis=-1))
+                new_width = np.where(
+                    ok,
+                    unflat(proj.widths),
+                    np.linalg.norm(cur_pts[:, :, 1] - cur_pts[:, :, 0], axis=-1),
+                )
                 for i in np.flatnonzero(ok.any(axis=1)):
-                    if grippers_collide(gripper, new_pose[i, 0], new_width[i, 0], new_pose[i, 1], new_width[i, 1]):
+                    if grippers_collide(
+                        gripper, new_pose[i, 0], new_width[i, 0], new_pose[i, 1], new_width[i, 1]
+                    ):
                         ok[i] = False
             rejected += (~ok).sum(axis=1)
             theta = np.where(ok[..., None], proposal, theta)
@@ -465,13 +547,26 @@ def refine_grasps(
             cur_pose = np.where(ok[..., None, None], unflat(proj.poses), cur_pose)
 
     changed = np.any(np.abs(best_pts - pts0) > 1e-12, axis=(1, 2, 3))
-    refined = [Grasps(best_pose[:, h], best_pts[:, h], best_nrm[:, h],
-                      np.linalg.norm(best_pts[:, h, 1] - best_pts[:, h, 0], axis=-1)) for h in range(n_hands)]
+    refined = [
+        Grasps(
+            best_pose[:, h],
+            best_pts[:, h],
+            best_nrm[:, h],
+            np.linalg.norm(best_pts[:, h, 1] - best_pts[:, h, 0], axis=-1),
+        )
+        for h in range(n_hands)
+    ]
     if robot is not None and changed.any():
         changed &= _reachable(robot, object_poses, refined, changed)
-    refined = [Grasps(np.where(changed[:, None, None], r.poses, o.poses), np.where(changed[:, None, None], r.points, o.points),
-                      np.where(changed[:, None, None], r.normals, o.normals), np.where(changed, r.widths, o.widths))
-               for r, o in zip(refined, original)]
+    refined = [
+        Grasps(
+            np.where(changed[:, None, None], r.poses, o.poses),
+            np.where(changed[:, None, None], r.points, o.points),
+            np.where(changed[:, None, None], r.normals, o.normals),
+            np.where(changed, r.widths, o.widths),
+        )
+        for r, o in zip(refined, original)
+    ]
     contacts_after = _contact_set(gripper, refined, soft)
     after = configuration_margins(contacts_after, ops, obj, R, **stab_kw)
     margin_before = before.margin.min(axis=0)
@@ -481,10 +576,15 @@ def refine_grasps(
     worse = margin_after < margin_before
     if worse.any():
         changed &= ~worse
-        refined = [Grasps(np.where(changed[:, None, None], r.poses, o.poses),
-                          np.where(changed[:, None, None], r.points, o.points),
-                          np.where(changed[:, None, None], r.normals, o.normals), np.where(changed, r.widths, o.widths))
-                   for r, o in zip(refined, original)]
+        refined = [
+            Grasps(
+                np.where(changed[:, None, None], r.poses, o.poses),
+                np.where(changed[:, None, None], r.points, o.points),
+                np.where(changed[:, None, None], r.normals, o.normals),
+                np.where(changed, r.widths, o.widths),
+            )
+            for r, o in zip(refined, original)
+        ]
         contacts_after = _contact_set(gripper, refined, soft)
         op_after = np.where(changed[None], after.margin, before.margin)
     else:
@@ -556,9 +656,17 @@ def _make_pose_ascent(edges, soft, s_max, mass, use_limits, goal, steps, learnin
         R = jax.vmap(_rodrigues)(omega) @ R0  # (n, 3, 3)
         force = mass * jnp.einsum("nji,j->ni", R, jnp.asarray(GRAVITY))
         w = jnp.concatenate([force, jnp.zeros_like(force)], axis=-1)
-        s = differentiable_safety_factor(points, normals, w, mu=mu, fmax=fmax, edges=edges,
-                                         torsion=torsion if soft else 0.0, s_max=s_max,
-                                         limits=(H, h) if use_limits else None)
+        s = differentiable_safety_factor(
+            points,
+            normals,
+            w,
+            mu=mu,
+            fmax=fmax,
+            edges=edges,
+            torsion=torsion if soft else 0.0,
+            s_max=s_max,
+            limits=(H, h) if use_limits else None,
+        )
         return jnp.sum(s), s
 
     grad = jax.value_and_grad(margin, has_aux=True)
@@ -568,8 +676,17 @@ def _make_pose_ascent(edges, soft, s_max, mass, use_limits, goal, steps, learnin
         n = R0.shape[0]
         omega = jnp.zeros((n, 3), R0.dtype)
         never = jnp.full((n,), -jnp.inf, R0.dtype)
-        carry = dict(k=0, omega=omega, opt=tx.init(omega), reached=jnp.zeros(n, bool), pick=omega,
-                     pick_margin=never, best=omega, best_margin=never, start=never)
+        carry = dict(
+            k=0,
+            omega=omega,
+            opt=tx.init(omega),
+            reached=jnp.zeros(n, bool),
+            pick=omega,
+            pick_margin=never,
+            best=omega,
+            best_margin=never,
+            start=never,
+        )
 
         def running(c):
             return (c["k"] <= steps) & ~jnp.all(c["reached"])
@@ -581,17 +698,24 @@ def _make_pose_ascent(edges, soft, s_max, mass, use_limits, goal, steps, learnin
             updates, opt = tx.update(-g, c["opt"])
             omega = optax.apply_updates(c["omega"], updates)
             norm = jnp.linalg.norm(omega, axis=-1, keepdims=True)
-            return dict(k=c["k"] + 1, omega=omega * jnp.minimum(1.0, max_angle / jnp.maximum(norm, 1e-12)), opt=opt,
-                        reached=c["reached"] | first,
-                        pick=jnp.where(first[:, None], c["omega"], c["pick"]),
-                        pick_margin=jnp.where(first, s, c["pick_margin"]),
-                        best=jnp.where(better[:, None], c["omega"], c["best"]),
-                        best_margin=jnp.where(better, s, c["best_margin"]),
-                        start=jnp.where(c["k"] == 0, s, c["start"]))
+            return dict(
+                k=c["k"] + 1,
+                omega=omega * jnp.minimum(1.0, max_angle / jnp.maximum(norm, 1e-12)),
+                opt=opt,
+                reached=c["reached"] | first,
+                pick=jnp.where(first[:, None], c["omega"], c["pick"]),
+                pick_margin=jnp.where(first, s, c["pick_margin"]),
+                best=jnp.where(better[:, None], c["omega"], c["best"]),
+                best_margin=jnp.where(better, s, c["best_margin"]),
+                start=jnp.where(c["k"] == 0, s, c["start"]),
+            )
 
         c = jax.lax.while_loop(running, step, carry)
-        return (jnp.where(c["reached"][:, None], c["pick"], c["best"]),
-                jnp.where(c["reached"], c["pick_margin"], c["best_margin"]), c["start"])
+        return (
+            jnp.where(c["reached"][:, None], c["pick"], c["best"]),
+            jnp.where(c["reached"], c["pick_margin"], c["best_margin"]),
+            c["start"],
+        )
 
     return ascent
 
@@ -655,19 +779,41 @@ def optimize_hold_pose(
     if use_limits and contacts.limits is None:
         raise ValueError("use_limits needs contacts with limits")
     if int(inactive_limit_rows) != inactive_limit_rows or inactive_limit_rows < 0:
-        raise ValueError(f"inactive_limit_rows must be an integer >= 0, got {inactive_limit_rows!r}")
+        raise ValueError(
+            f"inactive_limit_rows must be an integer >= 0, got {inactive_limit_rows!r}"
+        )
     soft = contacts.torsion is not None
     R0 = T0[:, :3, :3]
-    key = (int(edges), soft, float(s_max), float(obj.mass), bool(use_limits), float(goal), int(steps),
-           float(learning_rate), float(max_angle))
+    key = (
+        int(edges),
+        soft,
+        float(s_max),
+        float(obj.mass),
+        bool(use_limits),
+        float(goal),
+        int(steps),
+        float(learning_rate),
+        float(max_angle),
+    )
     if key not in _POSE_ASCENTS:
         _POSE_ASCENTS[key] = _make_pose_ascent(*key)
     K = edges + (2 if soft else 0)
     H, h = contacts.limits if use_limits else (np.zeros((n, 0, 2 * K)), np.zeros((n, 0)))
     # a few holds: one LP each per step, latency-bound on an accelerator (see host_device_for)
     with jax.enable_x64(True), jax.default_device(solver.host_device_for(n)):
-        args = [jnp.asarray(a) for a in (R0, contacts.points - obj.com, contacts.normals, contacts.mu, contacts.fmax,
-                                         contacts.torsion if soft else np.zeros_like(contacts.mu), H, h)]
+        args = [
+            jnp.asarray(a)
+            for a in (
+                R0,
+                contacts.points - obj.com,
+                contacts.normals,
+                contacts.mu,
+                contacts.fmax,
+                contacts.torsion if soft else np.zeros_like(contacts.mu),
+                H,
+                h,
+            )
+        ]
         omega_best, margin_pick, margin_start = (np.asarray(x) for x in _POSE_ASCENTS[key](*args))
     angle = np.linalg.norm(omega_best, axis=-1)
     with jax.enable_x64(True):
@@ -682,16 +828,34 @@ def optimize_hold_pose(
     limits = None
     reachable = np.ones(n, dtype=bool)
     if robot is not None:
-        limits, reachable = _limits_at(robot, poses, np.asarray(grasp_poses, dtype=float), contacts, arm, edges, soft)
+        limits, reachable = _limits_at(
+            robot, poses, np.asarray(grasp_poses, dtype=float), contacts, arm, edges, soft
+        )
     elif inactive_limit_rows:
         rows = int(inactive_limit_rows)
         limits = (np.zeros((n, rows, contacts.points.shape[1] * K)), np.ones((n, rows)))
-    s_new = np.asarray(solver.certified_safety_factor(
-        contacts.points - obj.com, contacts.normals, gravity_wrench(obj.mass, rot), mu=contacts.mu,
-        fmax=contacts.fmax, edges=edges, torsion=contacts.torsion, s_max=s_max, limits=limits))
+    s_new = np.asarray(
+        solver.certified_safety_factor(
+            contacts.points - obj.com,
+            contacts.normals,
+            gravity_wrench(obj.mass, rot),
+            mu=contacts.mu,
+            fmax=contacts.fmax,
+            edges=edges,
+            torsion=contacts.torsion,
+            s_max=s_max,
+            limits=limits,
+        )
+    )
     found = (s_new >= 1.0) & reachable & (margin_pick >= goal)
-    return HoldPoses(rotations=rot, poses=poses, margin_start=margin_start, margin=s_new, angle=angle,
-                     found=found)
+    return HoldPoses(
+        rotations=rot,
+        poses=poses,
+        margin_start=margin_start,
+        margin=s_new,
+        angle=angle,
+        found=found,
+    )
 
 
 def _limits_at(robot, poses, grasp_poses, contacts, arm, edges, soft):
@@ -702,15 +866,20 @@ def _limits_at(robot, poses, grasp_poses, contacts, arm, edges, soft):
     from .kinematics import reachability
 
     n = len(poses)
-    K = edges + (2 if soft else 0)
     H_all, h_all, ok = [], [], np.zeros(n, dtype=bool)
     for i in range(n):
         rc = reachability(robot, poses[i][None], grasp_poses[i][None], progress=False)
         ok[i] = bool(getattr(rc, f"reachable_{arm}")[0, 0])
-        g = Grasps(grasp_poses[i][None], contacts.points[i][None], contacts.normals[i][None],
-                   np.linalg.norm(contacts.points[i, 1] - contacts.points[i, 0])[None])
+        g = Grasps(
+            grasp_poses[i][None],
+            contacts.points[i][None],
+            contacts.normals[i][None],
+            np.linalg.norm(contacts.points[i, 1] - contacts.points[i, 0])[None],
+        )
         gripper = _GripperView(contacts, i)
-        A = joint_torque_map(gripper, g, rc, np.zeros(1, int), np.zeros(1, int), arm, edges=edges, soft=soft)[0]
+        A = joint_torque_map(
+            gripper, g, rc, np.zeros(1, int), np.zeros(1, int), arm, edges=edges, soft=soft
+        )[0]
         tau = getattr(rc, f"tau_max_{arm}")
         H_all.append(np.concatenate([A, -A], axis=0))
         h_all.append(np.concatenate([tau, tau]))

@@ -6,9 +6,10 @@ multipliers ``u, v`` from the primal solution and the equality multiplier alone,
 independent route that the tests check against HiGHS's marginals and use to validate the
 gradients (``tests/test_sensitivity.py``). The theory, for both:
 
-The LP (DESIGN.md "Safety factor")::
+The LP (the README's model section)::
 
-    s* = max s  s.t.  G lam + s w = 0,  lam >= 0,  sum_k lam_ck <= fmax_c,  H lam <= h,  0 <= s <= s_max
+    s* = max s  s.t.  G lam + s w = 0,  lam >= 0,  sum_k lam_ck <= fmax_c,  H lam <= h,  0 <= s <=
+    s_max
 
 has the Lagrangian
 
@@ -35,7 +36,8 @@ neighbourhood and good enough for ascent, but not a derivative. A saturated opti
 (``s* = s_max``) gets an exactly zero gradient: small changes of the data leave ``s*`` at the cap.
 
 ``solver.safety_factor`` is differentiable in forward and reverse mode (``jax.jvp``,
-``jax.grad``), under ``jit`` and ``vmap``. The solve and the forward pass run in float64 (the solver's scoped x64); call
+``jax.grad``), under ``jit`` and ``vmap``. The solve and the forward pass run in float64 (the
+solver's scoped x64); call
 ``jax.grad`` inside ``jax.enable_x64(True)`` for a float64 backward pass too (outside it, the
 transposed Lagrangian term runs in float32, ~1e-7 relative). Checked on jax 0.10.2 (CPU) and
 0.11.2 (CUDA, one H100) against central finite differences.
@@ -47,7 +49,6 @@ import numbers
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from . import solver
 from .contacts import contact_generators, generators_per_contact
@@ -65,6 +66,7 @@ _SATURATION_TOL = 1e-9
 # active set leaves some multiplier undetermined (a degenerate vertex) without moving the
 # determined ones measurably.
 _RIDGE = 1e-12
+
 
 def _generators_flat(points, normals, mu, torsion, edges, soft):
     """``(..., C*K, 6)`` generator columns, contact-major, from the (broadcast) data."""
@@ -93,13 +95,17 @@ def _inequality_duals(G, lam, y, fmax, H, h, C, K):
     active = lam_ck > _ACTIVE_TOL * fmax_b[..., None]  # (..., C, K)
     budget_tight = fmax_b - jnp.sum(lam_ck, axis=-1) <= _ACTIVE_TOL * fmax_b  # (..., C)
     # Row i of H in units of its own size at full budget, so that tightness is scale free.
-    row_size = jnp.sum(jnp.abs(H).reshape(H.shape[:-1] + (C, K)) * fmax_b[..., None, :, None], axis=(-2, -1))
+    row_size = jnp.sum(
+        jnp.abs(H).reshape(H.shape[:-1] + (C, K)) * fmax_b[..., None, :, None], axis=(-2, -1)
+    )
     row_size = jnp.where(row_size > 0, row_size, 1.0)  # (..., m)
     Hlam = jnp.einsum("...ij,...j->...i", H, lam)
     row_tight = h - Hlam <= _ACTIVE_TOL * row_size
     # Unknowns z = [u (C); v * row_size (m)]; equations on the active columns.
     Hn = H / row_size[..., :, None]  # (..., m, C*K)
-    B = jnp.broadcast_to(jnp.repeat(jnp.eye(C, dtype=G.dtype), K, axis=1), Hn.shape[:-2] + (C, C * K))
+    B = jnp.broadcast_to(
+        jnp.repeat(jnp.eye(C, dtype=G.dtype), K, axis=1), Hn.shape[:-2] + (C, C * K)
+    )
     M = jnp.concatenate([B, Hn], axis=-2)  # (..., C + m, C*K): column j of M^T is [B_j; Hn_j]
     weight = active.reshape(active.shape[:-2] + (C * K,)).astype(G.dtype)
     free = jnp.concatenate([budget_tight, row_tight], axis=-1).astype(G.dtype)  # (..., C + m)
@@ -118,8 +124,16 @@ def _inequality_duals(G, lam, y, fmax, H, h, C, K):
 
 def _solve(points, normals, wrench, mu, fmax, torsion, H, h, edges, soft, s_max):
     sol = solver.solve_safety_factor(
-        points, normals, wrench, mu=mu, fmax=fmax, edges=edges, torsion=torsion if soft else None,
-        s_max=s_max, limits=(H, h) if H.shape[-2] else None, dtype=jnp.float64,
+        points,
+        normals,
+        wrench,
+        mu=mu,
+        fmax=fmax,
+        edges=edges,
+        torsion=torsion if soft else None,
+        s_max=s_max,
+        limits=(H, h) if H.shape[-2] else None,
+        dtype=jnp.float64,
     )
     return sol
 
@@ -133,7 +147,9 @@ def _per_contact(name, value, C):
     return jnp.broadcast_to(arr, arr.shape[:-1] + (C,))
 
 
-def lagrangian_duals(points, normals, wrench, *, mu, fmax, edges=8, torsion=0.0, s_max=10.0, limits=None):
+def lagrangian_duals(
+    points, normals, wrench, *, mu, fmax, edges=8, torsion=0.0, s_max=10.0, limits=None
+):
     """The primal-dual solution the gradients use: ``(s, lam, y, u, v)``.
 
     ``s (...,)``, ``lam (..., C*K)``, ``y (..., 6)`` (equality multiplier), ``u (..., C)`` (budget
@@ -152,8 +168,19 @@ def lagrangian_duals(points, normals, wrench, *, mu, fmax, edges=8, torsion=0.0,
             H, h = jnp.zeros((0, C * K)), jnp.zeros((0,))
         else:
             H, h = (jnp.asarray(a, jnp.float64) for a in limits)
-        sol = _solve(points, normals, jnp.asarray(wrench, jnp.float64), mu_a, fmax_a, tors, H, h, int(edges), soft,
-                     float(s_max))
+        sol = _solve(
+            points,
+            normals,
+            jnp.asarray(wrench, jnp.float64),
+            mu_a,
+            fmax_a,
+            tors,
+            H,
+            h,
+            int(edges),
+            soft,
+            float(s_max),
+        )
         G = _generators_flat(points, normals, mu_a, tors, int(edges), soft)
         u, v = _inequality_duals(G, sol.lam, sol.dual, fmax_a, H, h, C, K)
         return sol.s, sol.lam, sol.dual, u, v

@@ -42,13 +42,16 @@ def test_common_outputs_never_overwrite_results(tmp_path, monkeypatch):
 
     import common
 
-    # the --quick folder is a fresh temporary one; keep it under tmp_path so the test leaves none behind
+    # the --quick folder is a fresh temporary one; keep it under tmp_path so the test leaves none
+    # behind
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     args = common.add_common_arguments(argparse.ArgumentParser()).parse_args(["--quick"])
     out = common.outputs("x", args)
     assert common.RESULTS not in out.json.parents and common.FIGURES != out.figure_dir
     assert tmp_path in out.json.parents
-    args = common.add_common_arguments(argparse.ArgumentParser()).parse_args(["--out", str(tmp_path / "r.json")])
+    args = common.add_common_arguments(argparse.ArgumentParser()).parse_args(
+        ["--out", str(tmp_path / "r.json")]
+    )
     assert common.outputs("x", args).figure("f") == tmp_path / "f.png"
     with pytest.raises(ValueError, match="non-finite"):
         common.write_json(tmp_path / "bad.json", {"x": float("nan")})
@@ -68,7 +71,10 @@ def test_conic_vs_idealized_quick(tmp_path):
     for kind, c in data["categories"].items():
         n = c["checked"]
         assert n == sum(c["drawn_per_op"]) and 0 < n <= p["n_ops"] * p["n_draw"]
-        assert all(d <= min(p["n_draw"], s) for d, s in zip(c["drawn_per_op"], c["ideal_stable_candidates_per_op"]))
+        assert all(
+            d <= min(p["n_draw"], s)
+            for d, s in zip(c["drawn_per_op"], c["ideal_stable_candidates_per_op"])
+        )
         # drawn from the idealized-stable ones, and the pair check reproduces the matrix check
         assert c["ideal_stable"] == n
         assert c["pair_vs_matrix_max_abs_diff"] < 1e-6
@@ -146,7 +152,9 @@ def test_bench_scaling_quick_and_merge(tmp_path):
     import bench_scaling as script
 
     out = tmp_path / "bench.json"
-    script.main(["--quick", "--no-progress", "--skip-planning", "--batches", "64", "--out", str(out)])
+    script.main(
+        ["--quick", "--no-progress", "--skip-planning", "--batches", "64", "--out", str(out)]
+    )
     data = _load(out)
     assert {r["dtype"] for r in data["throughput"]} == {"float32", "float64"}
     for r in data["throughput"]:
@@ -158,7 +166,17 @@ def test_bench_scaling_quick_and_merge(tmp_path):
     other["throughput"] = [dict(r, device="GPU test-device") for r in data["throughput"]]
     other["highs"] = []
     (tmp_path / "gpu.json").write_text(json.dumps(other))
-    script.main(["--quick", "--no-progress", "--no-measure", "--merge", str(tmp_path / "gpu.json"), "--out", str(out)])
+    script.main(
+        [
+            "--quick",
+            "--no-progress",
+            "--no-measure",
+            "--merge",
+            str(tmp_path / "gpu.json"),
+            "--out",
+            str(out),
+        ]
+    )
     merged = json.loads(out.read_text())
     assert len(merged["throughput"]) == 2 * len(data["throughput"])
     assert {r["device"] for r in merged["throughput"]} == {data["device"], "GPU test-device"}
@@ -182,22 +200,46 @@ def test_bench_streaming_counts_what_highs_counts(tmp_path, draw):
     import bench_streaming as script
 
     out = tmp_path / "not-yet" / "stream.json"  # a folder the run must create
-    script.main(["--quick", "--no-progress", "--n", "1500", "--chunk", "512", "--draw", draw, "--out", str(out)])
+    script.main(
+        [
+            "--quick",
+            "--no-progress",
+            "--n",
+            "1500",
+            "--chunk",
+            "512",
+            "--draw",
+            draw,
+            "--out",
+            str(out),
+        ]
+    )
     data = _load(out)
-    assert [r["lps"] for r in data["records"]] == [512, 512, 476] and data["records"][-1]["lps_done"] == 1500
+    assert [r["lps"] for r in data["records"]] == [512, 512, 476] and data["records"][-1][
+        "lps_done"
+    ] == 1500
     reference = _stream_by_highs(script, data, draw)
     totals = data["totals"]
     assert totals["stable"] == int(np.sum(reference >= 1.0)) and 0 < totals["stable"] < 1500
     assert sum(totals["histogram"]) == 1500
     assert abs(totals["s_min"] - reference.min()) <= 1e-6 * max(1.0, reference.min())
     fallbacks = totals["fallbacks"]
-    assert fallbacks == {kind: sum(r["fallbacks"][kind] for r in data["records"]) for kind in fallbacks}
-    assert fallbacks["highs_default_tolerances"] <= fallbacks["highs"] <= fallbacks["float64"] <= 1500
+    assert fallbacks == {
+        kind: sum(r["fallbacks"][kind] for r in data["records"]) for kind in fallbacks
+    }
+    assert (
+        fallbacks["highs_default_tolerances"] <= fallbacks["highs"] <= fallbacks["float64"] <= 1500
+    )
     summary = data["summary"]
     assert all(rate > 0 for rate in summary["lp_per_s"].values())
     peaks = summary["resident_mib_peak_by_tenth"]
-    assert 0 < peaks["first"] <= summary["resident_mib_peak"] and max(peaks.values()) <= summary["resident_mib_peak"]
-    assert (summary["device_mib_peak"] is None) == (jax.default_backend() == "cpu")  # JAX reports no CPU memory
+    assert (
+        0 < peaks["first"] <= summary["resident_mib_peak"]
+        and max(peaks.values()) <= summary["resident_mib_peak"]
+    )
+    assert (summary["device_mib_peak"] is None) == (
+        jax.default_backend() == "cpu"
+    )  # JAX reports no CPU memory
     _assert_pngs(data["figures"])
 
 
@@ -206,8 +248,22 @@ def test_bench_streaming_mixed_decides_as_highs_and_counts_its_rechecks(tmp_path
     from jaxforce import solver
 
     out = tmp_path / "stream.json"
-    script.main(["--quick", "--no-progress", "--n", "1000", "--chunk", "500", "--draw", "host", "--precision", "mixed",
-                 "--out", str(out)])
+    script.main(
+        [
+            "--quick",
+            "--no-progress",
+            "--n",
+            "1000",
+            "--chunk",
+            "500",
+            "--draw",
+            "host",
+            "--precision",
+            "mixed",
+            "--out",
+            str(out),
+        ]
+    )
     data = _load(out)
     assert data["precision"] == "mixed"
     reference = _stream_by_highs(script, data, "host")
@@ -225,7 +281,20 @@ def test_bench_streaming_stops_at_its_time_limit_and_says_so(tmp_path):
     import bench_streaming as script
 
     out = tmp_path / "stream.json"
-    script.main(["--quick", "--no-progress", "--n", "3000", "--chunk", "500", "--max-seconds", "0", "--out", str(out)])
+    script.main(
+        [
+            "--quick",
+            "--no-progress",
+            "--n",
+            "3000",
+            "--chunk",
+            "500",
+            "--max-seconds",
+            "0",
+            "--out",
+            str(out),
+        ]
+    )
     data = _load(out)
     # the first chunk always runs; the limit is checked before each further one
     assert [r["lps"] for r in data["records"]] == [500]
@@ -242,38 +311,40 @@ def test_bench_iterations_quick(tmp_path):
     full = rows["float64", max(script.BUDGETS)]
     assert full["converged"] == 1.0 and full["max_abs_diff_vs_float64_40"] == 0.0
     # too few iterations leave LPs unconverged and s visibly off; more never converge fewer
-    assert rows["float64", 8]["converged"] < 0.9 and rows["float64", 8]["max_abs_diff_vs_float64_40"] > 1e-4
+    assert (
+        rows["float64", 8]["converged"] < 0.9
+        and rows["float64", 8]["max_abs_diff_vs_float64_40"] > 1e-4
+    )
     shares = [rows["float64", k]["converged"] for k in script.BUDGETS]
     assert shares == sorted(shares)
 
 
 def test_bench_solver_quick_runs_every_row_and_agrees_with_highs(tmp_path):
-    """The benchmark's own main (its mixed row once broke on a changed private signature)."""
+    """The benchmark's own main, every row: the solvers against HiGHS, and the block kernel (off a
+    GPU in Pallas's interpreter) timed from host memory and on the device, deciding as float64."""
     import bench_solver as script
 
     out = tmp_path / "bench.json"
-    script.main(["--quick", "--no-fused", "--batch", "256", "--out", str(out)])
+    script.main(
+        ["--quick", "--no-fused", "--batch", "32", "--n-highs", "32", "--kernels", "blocks"]
+        + ["--out", str(out)]
+    )
     data = _load(out)
     methods = [r["method"] for r in data["rows"]]
     assert methods[:2] == ["linprog(highs), one at a time", "highspy, one reused model"]
-    assert any(m.startswith("jaxforce mixed") for m in methods) and methods[-1].startswith("naive vmapped IPM")
+    assert any(m.startswith("jaxforce mixed") for m in methods) and methods[-1].startswith(
+        "naive vmapped IPM"
+    )
     assert all(r["lps"] > 0 for r in data["rows"])
     decisions = data["decisions"]
     assert decisions["float64_vs_highs"] == decisions["simplex_vs_highs"] == decisions["mixed"] == 0
     assert data["partial"] is False
-
-
-def test_bench_solver_times_the_block_kernel_from_host_memory_and_on_the_device(tmp_path):
-    """Off a GPU the block kernel runs in Pallas's interpreter: a few LPs, enough to check both rows
-    of each precision and that the kernel's decisions are float64's."""
-    import bench_solver as script
-
-    out = tmp_path / "bench.json"
-    script.main(["--quick", "--no-fused", "--batch", "32", "--n-highs", "32", "--kernels", "blocks", "--out", str(out)])
-    data = _load(out)
     kernel_rows = {r["method"]: r for r in data["rows"] if r["method"].startswith("simplex blocks")}
-    assert sorted(kernel_rows) == sorted(f"simplex blocks {p} (CPU stand-in{where})" for p in ("float64", "float32")
-                                         for where in ("", ", LPs on the device"))
+    assert sorted(kernel_rows) == sorted(
+        f"simplex blocks {p} (CPU stand-in{where})"
+        for p in ("float64", "float32")
+        for where in ("", ", LPs on the device")
+    )
     assert all(r["lps"] > 0 and r["batch"] == 32 for r in kernel_rows.values())
     assert all(k["decision_mismatches_vs_float64"] == 0 for k in data["kernels"].values())
 
@@ -289,10 +360,14 @@ def test_bench_solver_cut_short_leaves_the_rows_it_measured(tmp_path, monkeypatc
     monkeypatch.setattr(script, "bench_naive", cut)
     out = tmp_path / "bench.json"
     with pytest.raises(KeyboardInterrupt):
-        script.main(["--quick", "--no-fused", "--batch", "128", "--n-highs", "64", "--out", str(out)])
+        script.main(
+            ["--quick", "--no-fused", "--batch", "128", "--n-highs", "64", "--out", str(out)]
+        )
     data = _load(out)
     methods = [r["method"] for r in data["rows"]]
     assert data["partial"] is True and data["device"] and "decisions" not in data
     assert methods[:2] == ["linprog(highs), one at a time", "highspy, one reused model"]
-    assert any(m.startswith("jaxforce mixed") for m in methods) and not any(m.startswith("naive") for m in methods)
+    assert any(m.startswith("jaxforce mixed") for m in methods) and not any(
+        m.startswith("naive") for m in methods
+    )
     assert all(r["lps"] > 0 for r in data["rows"])

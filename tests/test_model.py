@@ -1,4 +1,4 @@
-"""The physical model: objects, contact generators and force models (DESIGN.md conventions)."""
+"""The physical model: objects, contact generators and force models (the README's model section)."""
 
 import numpy as np
 import pytest
@@ -44,9 +44,9 @@ def test_generator_columns_match_design_formula():
     assert G.shape == (3, k + 2, 6)
     t1, t2 = (np.asarray(t) for t in tangent_basis(n))
     for c in range(3):
-        for l in range(k):
-            d = n[c] + mu * (np.cos(2 * np.pi * l / k) * t1[c] + np.sin(2 * np.pi * l / k) * t2[c])
-            assert np.allclose(G[c, l], np.r_[d, np.cross(p[c], d)], atol=TOL)
+        for j in range(k):
+            d = n[c] + mu * (np.cos(2 * np.pi * j / k) * t1[c] + np.sin(2 * np.pi * j / k) * t2[c])
+            assert np.allclose(G[c, j], np.r_[d, np.cross(p[c], d)], atol=TOL)
         assert np.allclose(G[c, k], np.r_[n[c], np.cross(p[c], n[c]) + gamma * n[c]], atol=TOL)
         assert np.allclose(G[c, k + 1], np.r_[n[c], np.cross(p[c], n[c]) - gamma * n[c]], atol=TOL)
     # Unit normal component: the normal force is the sum of coefficients.
@@ -90,8 +90,11 @@ def test_objects_mass_com_and_errors():
     open_mesh.faces = open_mesh.faces[:-2]
     with pytest.raises(ValueError, match="not watertight"):
         Object.from_mesh(open_mesh, mass=1.0)
-    flat = trimesh.Trimesh(vertices=[[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]],
-                           faces=[[0, 1, 2], [1, 3, 2], [0, 2, 1], [1, 2, 3]], process=False)
+    flat = trimesh.Trimesh(
+        vertices=[[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]],
+        faces=[[0, 1, 2], [1, 3, 2], [0, 2, 1], [1, 2, 3]],
+        process=False,
+    )
     with pytest.raises(ValueError, match="(zero|not watertight)"):
         Object.from_mesh(flat, mass=1.0)
     bad = trimesh.creation.box([0.1, 0.1, 0.1])
@@ -125,7 +128,9 @@ def test_operation_wrenches_torques_about_com():
     w = operation_wrenches(ops, com=np.zeros(3), model="ideal")
     assert w.shape == (1, 1, 6)
     f = np.array([0, 0, -40.0])
-    assert np.allclose(w[0, 0], np.r_[f, np.cross([0.1, 0, 0.01], f) + 0.5 * np.array([0, 0, -1.0])])
+    assert np.allclose(
+        w[0, 0], np.r_[f, np.cross([0.1, 0, 0.01], f) + 0.5 * np.array([0, 0, -1.0])]
+    )
     wc = operation_wrenches(ops, com=np.zeros(3), model="conic", n_primitives=4)
     assert wc.shape == (1, 5, 6) and np.allclose(wc[:, 0], w[:, 0])
     # The drilling torque follows the deviated axis.
@@ -153,7 +158,10 @@ def test_operations_on_face_spread_and_errors():
     assert np.all(np.abs(ops.points[:, 0]) <= 0.2 - 0.02 + 1e-9)
     pairwise = np.linalg.norm(ops.points[:, None] - ops.points[None], axis=-1) + np.eye(20)
     assert pairwise.min() > 0.03  # spread out, not clumped
-    assert operations_on_face(board.mesh, "puncture", 20, seed=0).points.tolist() == ops.points.tolist()
+    assert (
+        operations_on_face(board.mesh, "puncture", 20, seed=0).points.tolist()
+        == ops.points.tolist()
+    )
     with pytest.raises(ValueError, match="no face"):
         operations_on_face(board.mesh, "drill", 3, face_normal=(1, 1, 0))
 

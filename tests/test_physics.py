@@ -26,7 +26,7 @@ PARAMS = physics.SimParams(mu=0.5, fmax=70.0, pad_radius=0.01)
 
 
 def highs_safety_factor(points, normals, wrench, *, mu, fmax, gamma, edges=8, s_max=10.0):
-    """DESIGN.md's safety-factor LP, solved by HiGHS (independent of jaxforce.solver)."""
+    """The safety-factor LP (README's model section) by HiGHS, independent of jaxforce.solver."""
     G = np.asarray(contact_generators(points, normals, mu, edges=edges, torsion=gamma))
     C, K, _ = G.shape
     n = C * K + 1
@@ -35,9 +35,16 @@ def highs_safety_factor(points, normals, wrench, *, mu, fmax, gamma, edges=8, s_
     A_eq = np.hstack([G.reshape(C * K, 6).T, wrench[:, None]])
     A_ub = np.zeros((C, n))
     for c in range(C):
-        A_ub[c, c * K:(c + 1) * K] = 1.0
-    res = linprog(cost, A_ub=A_ub, b_ub=np.full(C, fmax), A_eq=A_eq, b_eq=np.zeros(6),
-                  bounds=[(0, None)] * (C * K) + [(0, s_max)], method="highs")
+        A_ub[c, c * K : (c + 1) * K] = 1.0
+    res = linprog(
+        cost,
+        A_ub=A_ub,
+        b_ub=np.full(C, fmax),
+        A_eq=A_eq,
+        b_eq=np.zeros(6),
+        bounds=[(0, None)] * (C * K) + [(0, s_max)],
+        method="highs",
+    )
     assert res.status == 0
     return res.x[-1]
 
@@ -80,10 +87,24 @@ def test_lp_decisions_far_from_the_boundary_agree():
         direction = rng.normal(size=6)
         direction[3:] *= 0.02  # torques of the size a 2 cm lever gives
         w = direction / np.linalg.norm(direction[:3]) * rng.uniform(5, 150)
-        margin = min(highs_safety_factor(POINTS - BOX.com, NORMALS, gravity + w, mu=PARAMS.mu, fmax=PARAMS.fmax,
-                                         gamma=PARAMS.gamma),
-                     highs_safety_factor(POINTS - BOX.com, NORMALS, gravity, mu=PARAMS.mu, fmax=PARAMS.fmax,
-                                         gamma=PARAMS.gamma))
+        margin = min(
+            highs_safety_factor(
+                POINTS - BOX.com,
+                NORMALS,
+                gravity + w,
+                mu=PARAMS.mu,
+                fmax=PARAMS.fmax,
+                gamma=PARAMS.gamma,
+            ),
+            highs_safety_factor(
+                POINTS - BOX.com,
+                NORMALS,
+                gravity,
+                mu=PARAMS.mu,
+                fmax=PARAMS.fmax,
+                gamma=PARAMS.gamma,
+            ),
+        )
         if abs(margin - 1) > CLEAR_MARGIN:
             wrenches.append(w)
             s.append(margin)
@@ -96,8 +117,9 @@ def test_lp_decisions_far_from_the_boundary_agree():
 def test_force_far_beyond_the_safety_factor_slips():
     gravity = np.concatenate([BOX.mass * GRAVITY, np.zeros(3)])
     w = np.array([0.0, 150.0, -100.0, 0.0, 0.0, 0.0])
-    s = highs_safety_factor(POINTS - BOX.com, NORMALS, gravity + w, mu=PARAMS.mu, fmax=PARAMS.fmax,
-                            gamma=PARAMS.gamma)
+    s = highs_safety_factor(
+        POINTS - BOX.com, NORMALS, gravity + w, mu=PARAMS.mu, fmax=PARAMS.fmax, gamma=PARAMS.gamma
+    )
     assert s < 0.5  # the load is more than twice what the LP allows
     result = run(w)
     assert not result.held[0]
@@ -119,8 +141,12 @@ def test_two_grippers_hold_what_one_cannot():
     one = np.array([[[-0.1, -0.03, 0.0], [-0.1, 0.03, 0.0]]])
     two = np.array([[[-0.1, -0.03, 0.0], [-0.1, 0.03, 0.0]], [[0.1, -0.03, 0.0], [0.1, 0.03, 0.0]]])
     w = np.array([[0.0, 0.0, -100.0, 0.0, 0.0, 0.0]])
-    held_one = physics.validate_contacts(obj, POSE, one[None], w, params=PARAMS, backend="c").held[0]
-    held_two = physics.validate_contacts(obj, POSE, two[None], w, params=PARAMS, backend="c").held[0]
+    held_one = physics.validate_contacts(obj, POSE, one[None], w, params=PARAMS, backend="c").held[
+        0
+    ]
+    held_two = physics.validate_contacts(obj, POSE, two[None], w, params=PARAMS, backend="c").held[
+        0
+    ]
     assert not held_one and held_two
 
 
@@ -129,7 +155,9 @@ def test_convex_mesh_object_and_rotated_pose_hold():
     pose = make_pose(rotation_matrix([1.0, 1.0, 0.0], 0.7), [0.1, -0.2, 0.4])
     # contacts at the centres of two opposite facets of the 48-gon prism (not on its edges)
     a = np.pi / 48
-    points = 0.03 * np.cos(a) * np.array([[-np.cos(a), -np.sin(a), 0.0], [np.cos(a), np.sin(a), 0.0]])
+    points = (
+        0.03 * np.cos(a) * np.array([[-np.cos(a), -np.sin(a), 0.0], [np.cos(a), np.sin(a), 0.0]])
+    )
     result = run(np.zeros((1, 6)), points=points, obj=cyl, pose=pose)
     assert result.held[0], result
     # gravity has a component along the tilted closing axis: the settling fingers must not let the
@@ -138,7 +166,9 @@ def test_convex_mesh_object_and_rotated_pose_hold():
 
 
 def test_batch_equals_singles_and_is_deterministic():
-    wrenches = np.array([[0, 0, -20.0, 0, 0, 0], [10.0, 0, 0, 0, 0.2, 0], [0, 40.0, -50.0, 0, 0, 0]])
+    wrenches = np.array(
+        [[0, 0, -20.0, 0, 0, 0], [10.0, 0, 0, 0, 0.2, 0], [0, 40.0, -50.0, 0, 0, 0]]
+    )
     batch = run(wrenches)
     again = run(wrenches)
     for a, b in zip(batch, again):
@@ -146,7 +176,9 @@ def test_batch_equals_singles_and_is_deterministic():
     for i, w in enumerate(wrenches):
         single = run(w)
         np.testing.assert_array_equal(single.held[0], batch.held[i])
-        np.testing.assert_allclose(single.slip_translation[0], batch.slip_translation[i], rtol=1e-12, atol=0)
+        np.testing.assert_allclose(
+            single.slip_translation[0], batch.slip_translation[i], rtol=1e-12, atol=0
+        )
 
 
 def test_a_point_force_is_applied_about_the_com():
@@ -155,7 +187,9 @@ def test_a_point_force_is_applied_about_the_com():
     np.testing.assert_allclose(w, [[0, 0, -10.0, 0, 0.5, 0]], atol=1e-12)
     # far from the grasp axis, a force whose torque exceeds the torsional friction slips; the same
     # force through the grasp axis holds
-    far = physics.point_wrenches(BOX.com, [[0.0, 0.03, 0.0]], [[0.0, 0.0, -30.0]])  # 0.9 N m about x
+    far = physics.point_wrenches(
+        BOX.com, [[0.0, 0.03, 0.0]], [[0.0, 0.0, -30.0]]
+    )  # 0.9 N m about x
     near = physics.point_wrenches(BOX.com, [[0.0, 0.0, 0.0]], [[0.0, 0.0, -30.0]])
     result = run(np.concatenate([far, near]))
     np.testing.assert_array_equal(result.held, [False, True])
@@ -191,30 +225,52 @@ def test_experiment_sampling_is_deterministic_for_a_seed():
 def test_grasps_as_pose_arrays_match_contacts():
     poses, widths = physics.gripper_poses_from_contacts(POINTS, NORMALS)
     w = np.array([[0, 0, -30.0, 0, 0, 0]])
-    a = physics.validate(BOX, POSE, poses[None, None], w, widths=widths[None, None], params=PARAMS, backend="c")
+    a = physics.validate(
+        BOX, POSE, poses[None, None], w, widths=widths[None, None], params=PARAMS, backend="c"
+    )
     b = run(w)
     np.testing.assert_array_equal(a.slip_translation, b.slip_translation)
 
 
 def test_unsupported_geometry_is_refused():
     # two separate blocks: watertight, but MuJoCo would collide their convex hull
-    mesh = trimesh.util.concatenate([trimesh.creation.box((0.02, 0.1, 0.02)),
-                                     trimesh.creation.box((0.02, 0.1, 0.02), transform=make_pose(translation=[0.08, 0, 0]))])
+    mesh = trimesh.util.concatenate(
+        [
+            trimesh.creation.box((0.02, 0.1, 0.02)),
+            trimesh.creation.box((0.02, 0.1, 0.02), transform=make_pose(translation=[0.08, 0, 0])),
+        ]
+    )
     obj = Object.from_mesh(mesh, mass=0.3, name="L")
     with pytest.raises(ValueError, match="non-convex"):
-        physics.validate_contacts(obj, POSE, np.array([[[0.0, 0.01, 0.01], [0.1, 0.01, 0.01]]]), np.zeros(6))
+        physics.validate_contacts(
+            obj, POSE, np.array([[[0.0, 0.01, 0.01], [0.1, 0.01, 0.01]]]), np.zeros(6)
+        )
     cyl = Object.cylinder(0.03, 0.1, mass=0.4)
     with pytest.raises(ValueError, match="not an axis-aligned box"):
-        physics.validate_contacts(cyl, POSE, POINTS[None], np.zeros(6),
-                                  params=physics.SimParams(object_geom="box"), backend="c")
+        physics.validate_contacts(
+            cyl,
+            POSE,
+            POINTS[None],
+            np.zeros(6),
+            params=physics.SimParams(object_geom="box"),
+            backend="c",
+        )
 
 
 def test_pairs_mjx_cannot_collide_are_refused_before_simulation():
     cyl = Object.cylinder(0.03, 0.1, mass=0.4)
     params = physics.SimParams(pad="box", object_geom="cylinder")
-    with pytest.raises(ValueError, match="MJX has no collision function for box pads against a cylinder"):
-        physics.validate_contacts(cyl, POSE, np.array([[[-0.03, 0, 0], [0.03, 0, 0]]]), np.zeros(6), params=params,
-                                  backend="mjx")
+    with pytest.raises(
+        ValueError, match="MJX has no collision function for box pads against a cylinder"
+    ):
+        physics.validate_contacts(
+            cyl,
+            POSE,
+            np.array([[[-0.03, 0, 0], [0.03, 0, 0]]]),
+            np.zeros(6),
+            params=params,
+            backend="mjx",
+        )
 
 
 def test_cylinder_primitive_holds_like_its_mesh():
@@ -227,17 +283,22 @@ def test_cylinder_primitive_holds_like_its_mesh():
     np.testing.assert_array_equal(mesh.held, prim.held)
 
 
-@pytest.mark.parametrize("bad, match", [
-    (dict(wrenches=np.full(6, np.nan)), "wrenches"),
-    (dict(wrenches=np.zeros((2, 6))), "wrenches"),
-    (dict(backend="gpu"), "backend"),
-    (dict(pose=np.eye(3)), "object_pose"),
-])
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        (dict(wrenches=np.full(6, np.nan)), "wrenches"),
+        (dict(wrenches=np.zeros((2, 6))), "wrenches"),
+        (dict(backend="gpu"), "backend"),
+        (dict(pose=np.eye(3)), "object_pose"),
+    ],
+)
 def test_bad_inputs_name_the_culprit(bad, match):
     kwargs = dict(wrenches=np.zeros(6), backend="c", pose=POSE)
     kwargs.update(bad)
     with pytest.raises(ValueError, match=match):
-        physics.validate_contacts(BOX, kwargs["pose"], POINTS[None], kwargs["wrenches"], backend=kwargs["backend"])
+        physics.validate_contacts(
+            BOX, kwargs["pose"], POINTS[None], kwargs["wrenches"], backend=kwargs["backend"]
+        )
 
 
 def test_bad_params_and_contacts_are_refused():
@@ -262,8 +323,14 @@ def test_params_from_a_gripper_and_grasps_objects():
     w = np.array([[0, 0, -30.0, 0, 0, 0]])
     one = physics.validate(BOX, POSE, grasps, w, params=PARAMS, backend="c")
     shifted = physics.gripper_poses_from_contacts(POINTS[None] + [0.0, 0.02, 0.0], NORMALS[None])
-    both = physics.validate(BOX, POSE, [grasps, SimpleNamespace(poses=shifted[0], widths=shifted[1])], w,
-                            params=PARAMS, backend="c")
+    both = physics.validate(
+        BOX,
+        POSE,
+        [grasps, SimpleNamespace(poses=shifted[0], widths=shifted[1])],
+        w,
+        params=PARAMS,
+        backend="c",
+    )
     np.testing.assert_array_equal(one.slip_translation, run(w).slip_translation)
     assert one.held[0] and both.held[0]
 
@@ -272,7 +339,9 @@ def test_scene_xml_compiles_with_the_documented_settings():
     import mujoco
 
     poses, widths = physics.gripper_poses_from_contacts(POINTS, NORMALS)
-    model = mujoco.MjModel.from_xml_string(physics.build_scene_xml(BOX, POSE, poses[None], widths[None], PARAMS))
+    model = mujoco.MjModel.from_xml_string(
+        physics.build_scene_xml(BOX, POSE, poses[None], widths[None], PARAMS)
+    )
     assert model.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
     assert model.opt.impratio == pytest.approx(PARAMS.impratio)
     pad = model.geom("g0f0")
@@ -286,5 +355,7 @@ def test_physics_is_not_imported_by_the_package():
     import sys
 
     code = "import jaxforce, sys; print('jaxforce.physics' in sys.modules, 'mujoco' in sys.modules)"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout
     assert out.split()[0] == "False"

@@ -31,7 +31,9 @@ def board_setup():
     pairs = []
     while len(pairs) < 4:
         a, b = (int(v) for v in rng.integers(0, len(grasps), 2))
-        if a != b and not grippers_collide(gripper, grasps.poses[a], grasps.widths[a], grasps.poses[b], grasps.widths[b]):
+        if a != b and not grippers_collide(
+            gripper, grasps.poses[a], grasps.widths[a], grasps.poses[b], grasps.widths[b]
+        ):
             pairs.append((a, b))
     ops = O.circular_cut((0.0, 0.0, 0.01), 0.08, n_forces=3)
     return obj, gripper, grasps, np.array(pairs), ops
@@ -40,7 +42,9 @@ def board_setup():
 @pytest.fixture(scope="module")
 def refined(board_setup):
     obj, gripper, grasps, pairs, ops = board_setup
-    return refine_grasps(obj, gripper, grasps, pairs, ops, model="ideal", steps=6, learning_rate=0.2)
+    return refine_grasps(
+        obj, gripper, grasps, pairs, ops, model="ideal", steps=6, learning_rate=0.2
+    )
 
 
 def test_refinement_never_lowers_the_smallest_margin(refined):
@@ -51,7 +55,9 @@ def test_refinement_never_lowers_the_smallest_margin(refined):
     assert r.changed.any()
     assert np.any(r.margin_after[r.changed] > r.margin_before[r.changed] * (1 + 1e-6))
     # unchanged configurations keep their grasps exactly
-    np.testing.assert_array_equal(r.op_margin_after[:, ~r.changed], r.op_margin_before[:, ~r.changed])
+    np.testing.assert_array_equal(
+        r.op_margin_after[:, ~r.changed], r.op_margin_before[:, ~r.changed]
+    )
 
 
 def test_refined_margins_match_highs(board_setup, refined):
@@ -63,7 +69,9 @@ def test_refined_margins_match_highs(board_setup, refined):
     for i in np.flatnonzero(refined.changed)[:2]:
         pts = cs.points[i] - obj.com
         s = min(
-            reference_safety_factor(pts, cs.normals[i], w, cs.mu[i], cs.fmax[i], EDGES, cs.torsion[i], 10.0)
+            reference_safety_factor(
+                pts, cs.normals[i], w, cs.mu[i], cs.fmax[i], EDGES, cs.torsion[i], 10.0
+            )
             for w in np.concatenate([w_g[None], w_g[None] + w_ops])
         )
         assert abs(s - refined.margin_after[i]) <= MARGIN_TOL * max(1.0, s)
@@ -90,11 +98,15 @@ def test_projected_grasps_stay_valid(board_setup, refined):
         np.testing.assert_allclose(hand.poses[:, :3, 3], hand.points.mean(axis=1), atol=1e-12)
         np.testing.assert_allclose(hand.poses[:, :3, 0], line, atol=1e-9)
         R = hand.poses[:, :3, :3]
-        np.testing.assert_allclose(np.einsum("nji,njk->nik", R, R), np.broadcast_to(np.eye(3), R.shape), atol=1e-9)
+        np.testing.assert_allclose(
+            np.einsum("nji,njk->nik", R, R), np.broadcast_to(np.eye(3), R.shape), atol=1e-9
+        )
         assert not gripper_in_collision(obj, gripper, hand).any()
     left, right = refined.grasps
     for i in range(len(left)):
-        assert not grippers_collide(gripper, left.poses[i], left.widths[i], right.poses[i], right.widths[i])
+        assert not grippers_collide(
+            gripper, left.poses[i], left.widths[i], right.poses[i], right.widths[i]
+        )
 
 
 def test_hold_pose_is_verified_by_a_fresh_solve():
@@ -102,7 +114,9 @@ def test_hold_pose_is_verified_by_a_fresh_solve():
     obj = Object.board()
     gripper = Gripper()
     grasps = sample_grasps(obj, gripper, 6, seed=2)
-    cs = ContactSet.create(grasps.points, grasps.normals, mu=gripper.mu, fmax=gripper.fmax, torsion=gripper.torsion())
+    cs = ContactSet.create(
+        grasps.points, grasps.normals, mu=gripper.mu, fmax=gripper.fmax, torsion=gripper.torsion()
+    )
     T0 = np.eye(4)
     T0[:3, 3] = (0.55, 0.0, 1.0)
     r = optimize_hold_pose(cs, obj, T0, steps=40, learning_rate=0.08)
@@ -110,15 +124,26 @@ def test_hold_pose_is_verified_by_a_fresh_solve():
     assert r.found.any()
     for i in range(len(grasps)):
         w = gravity_wrench(obj.mass, r.rotations[i])
-        s = reference_safety_factor(cs.points[i] - obj.com, cs.normals[i], w, cs.mu[i], cs.fmax[i], EDGES,
-                                    cs.torsion[i], 10.0)
+        s = reference_safety_factor(
+            cs.points[i] - obj.com,
+            cs.normals[i],
+            w,
+            cs.mu[i],
+            cs.fmax[i],
+            EDGES,
+            cs.torsion[i],
+            10.0,
+        )
         assert abs(s - r.margin[i]) <= MARGIN_TOL * max(1.0, s)
         assert r.found[i] == (s >= 1.0)
         # a rotation about the centre of mass, which stays where it was
         R = r.rotations[i]
         np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-9)
-        np.testing.assert_allclose(r.poses[i, :3, :3] @ obj.com + r.poses[i, :3, 3], T0[:3, :3] @ obj.com + T0[:3, 3],
-                                   atol=1e-12)
+        np.testing.assert_allclose(
+            r.poses[i, :3, :3] @ obj.com + r.poses[i, :3, 3],
+            T0[:3, :3] @ obj.com + T0[:3, 3],
+            atol=1e-12,
+        )
         assert r.angle[i] <= math.pi + 1e-9
     # rows that never bind (a planner's way to share a compilation) change nothing
     padded = optimize_hold_pose(cs, obj, T0, steps=40, learning_rate=0.08, inactive_limit_rows=14)
@@ -145,5 +170,9 @@ def test_refinement_and_hold_steps_compile_once(refined):
     """Every step of a run reuses one compilation (geometry changes values, not shapes)."""
     from jaxforce import refine
 
-    steps = list(refine._STEPS.values()) + [a for a, _ in refine._ADAMS.values()] + list(refine._POSE_ASCENTS.values())
+    steps = (
+        list(refine._STEPS.values())
+        + [a for a, _ in refine._ADAMS.values()]
+        + list(refine._POSE_ASCENTS.values())
+    )
     assert steps and all(f._cache_size() == 1 for f in steps)

@@ -42,13 +42,26 @@ def _case(rng, C=4, m=0):
     K = EDGES + 2
     H = rng.normal(size=(m, C * K))
     h = rng.uniform(20, 60, size=m)
-    return dict(points=p, normals=n, wrench=w, mu=mu, fmax=fmax, torsion=np.full(C, TORSION), H=H, h=h)
+    return dict(
+        points=p, normals=n, wrench=w, mu=mu, fmax=fmax, torsion=np.full(C, TORSION), H=H, h=h
+    )
 
 
 def _value(d):
     limits = (d["H"], d["h"]) if len(d["h"]) else None
-    return float(solver.safety_factor(d["points"], d["normals"], d["wrench"], mu=d["mu"], fmax=d["fmax"],
-                                      edges=EDGES, torsion=d["torsion"], s_max=S_MAX, limits=limits))
+    return float(
+        solver.safety_factor(
+            d["points"],
+            d["normals"],
+            d["wrench"],
+            mu=d["mu"],
+            fmax=d["fmax"],
+            edges=EDGES,
+            torsion=d["torsion"],
+            s_max=S_MAX,
+            limits=limits,
+        )
+    )
 
 
 @functools.lru_cache(maxsize=None)  # one compile per shape for the whole module
@@ -58,8 +71,17 @@ def _diff_fn(m):
 
     def f(points, normal_raw, wrench, mu, fmax, torsion, H, h):
         normals = normal_raw / jnp.linalg.norm(normal_raw, axis=-1, keepdims=True)
-        return differentiable_safety_factor(points, normals, wrench, mu=mu, fmax=fmax, edges=EDGES,
-                                            torsion=torsion, s_max=S_MAX, limits=(H, h) if m else None)
+        return differentiable_safety_factor(
+            points,
+            normals,
+            wrench,
+            mu=mu,
+            fmax=fmax,
+            edges=EDGES,
+            torsion=torsion,
+            s_max=S_MAX,
+            limits=(H, h) if m else None,
+        )
 
     return jax.jit(jax.value_and_grad(f, argnums=tuple(range(8))))
 
@@ -90,12 +112,20 @@ def test_gradients_match_finite_differences(m):
                 minus[name] = d[name] - step * direction
                 if name == "normals":
                     for e in (plus, minus):
-                        e["normals"] = e["normals"] / np.linalg.norm(e["normals"], axis=-1, keepdims=True)
+                        e["normals"] = e["normals"] / np.linalg.norm(
+                            e["normals"], axis=-1, keepdims=True
+                        )
                 fd = (_value(plus) - _value(minus)) / (2 * step)
                 analytic = float(np.sum(np.asarray(grads[i]) * direction))
-                floor = 1e-6 * float(np.linalg.norm(np.asarray(grads[i]))) * float(np.linalg.norm(direction))
+                floor = (
+                    1e-6
+                    * float(np.linalg.norm(np.asarray(grads[i])))
+                    * float(np.linalg.norm(direction))
+                )
                 assert abs(analytic - fd) <= GRAD_REL_TOL * max(abs(fd), floor, 1e-9), (
-                    f"seed {seed} d s*/d {name}: analytic {analytic:.10g} vs finite difference {fd:.10g}")
+                    f"seed {seed} d s*/d {name}: analytic {analytic:.10g} vs finite difference "
+                    f"{fd:.10g}"
+                )
                 checked += 1
     assert checked >= 3 * (6 if m == 0 else 8)
 
@@ -110,12 +140,19 @@ def _highs_marginals(d):
     c[-1] = -1.0
     budget = np.zeros((C, n + 1))
     for i in range(C):
-        budget[i, i * K:(i + 1) * K] = 1.0
+        budget[i, i * K : (i + 1) * K] = 1.0
     A_ub = np.vstack([budget, np.hstack([d["H"], np.zeros((len(d["h"]), 1))])])
     b_ub = np.concatenate([d["fmax"], d["h"]])
-    res = linprog(c, A_ub=A_ub, b_ub=b_ub, A_eq=np.hstack([G, d["wrench"][:, None]]), b_eq=np.zeros(6),
-                  bounds=[(0, None)] * n + [(0, S_MAX)], method="highs",
-                  options=dict(primal_feasibility_tolerance=1e-10, dual_feasibility_tolerance=1e-10))
+    res = linprog(
+        c,
+        A_ub=A_ub,
+        b_ub=b_ub,
+        A_eq=np.hstack([G, d["wrench"][:, None]]),
+        b_eq=np.zeros(6),
+        bounds=[(0, None)] * n + [(0, S_MAX)],
+        method="highs",
+        options=dict(primal_feasibility_tolerance=1e-10, dual_feasibility_tolerance=1e-10),
+    )
     assert res.status == 0
     marg = -res.ineqlin.marginals  # linprog minimizes -s: d(-s)/db = marginal
     return -res.fun, marg[:C], marg[C:]
@@ -126,13 +163,25 @@ def test_recovered_multipliers_match_highs(m):
     for seed in _SEEDS[m]:
         d = _case(np.random.default_rng(seed), m=m)
         s_ref, u_ref, v_ref = _highs_marginals(d)
-        s, lam, y, u, v = lagrangian_duals(d["points"], d["normals"], d["wrench"], mu=d["mu"], fmax=d["fmax"],
-                                           edges=EDGES, torsion=d["torsion"], s_max=S_MAX,
-                                           limits=(d["H"], d["h"]) if m else None)
+        s, lam, y, u, v = lagrangian_duals(
+            d["points"],
+            d["normals"],
+            d["wrench"],
+            mu=d["mu"],
+            fmax=d["fmax"],
+            edges=EDGES,
+            torsion=d["torsion"],
+            s_max=S_MAX,
+            limits=(d["H"], d["h"]) if m else None,
+        )
         scale = max(1e-3, float(np.max(np.abs(u_ref))))
-        np.testing.assert_allclose(np.asarray(u), u_ref, atol=DUAL_TOL * scale * 10, rtol=DUAL_TOL * 10)
+        np.testing.assert_allclose(
+            np.asarray(u), u_ref, atol=DUAL_TOL * scale * 10, rtol=DUAL_TOL * 10
+        )
         if m:
-            np.testing.assert_allclose(np.asarray(v), v_ref, atol=DUAL_TOL * scale * 10, rtol=DUAL_TOL * 10)
+            np.testing.assert_allclose(
+                np.asarray(v), v_ref, atol=DUAL_TOL * scale * 10, rtol=DUAL_TOL * 10
+            )
         # Strong duality with s* inside (0, s_max): fmax^T u + h^T v = s*.
         dual_obj = float(np.dot(u, d["fmax"]) + (np.dot(v, d["h"]) if m else 0.0))
         assert abs(dual_obj - s_ref) <= 1e-6 * max(1.0, s_ref)
@@ -150,7 +199,9 @@ def test_saturated_gradient_is_zero():
 
 
 def _single(points, normals, wrench):
-    return differentiable_safety_factor(points, normals, wrench, mu=0.5, fmax=40.0, torsion=TORSION, s_max=S_MAX)
+    return differentiable_safety_factor(
+        points, normals, wrench, mu=0.5, fmax=40.0, torsion=TORSION, s_max=S_MAX
+    )
 
 
 @functools.lru_cache(maxsize=None)
@@ -160,15 +211,21 @@ def _single_grad():
 
 def test_vmapped_gradients_equal_loop_over_singles():
     cases = [_case(np.random.default_rng(seed)) for seed in (2, 3, 4)]
-    stack = {a: jnp.asarray(np.stack([c[a] for c in cases])) for a in ("points", "normals", "wrench")}
+    stack = {
+        a: jnp.asarray(np.stack([c[a] for c in cases])) for a in ("points", "normals", "wrench")
+    }
     with jax.enable_x64(True):
-        vp, vw = jax.jit(jax.vmap(_single_grad()))(stack["points"], stack["normals"], stack["wrench"])
+        vp, vw = jax.jit(jax.vmap(_single_grad()))(
+            stack["points"], stack["normals"], stack["wrench"]
+        )
         for i, c in enumerate(cases):
             sp, sw = _single_grad()(*(jnp.asarray(c[a]) for a in ("points", "normals", "wrench")))
             assert np.any(np.asarray(sp) != 0)
             for batched, one in ((vp[i], sp), (vw[i], sw)):
                 scale = float(np.max(np.abs(np.asarray(one))))
-                np.testing.assert_allclose(np.asarray(batched), np.asarray(one), rtol=0, atol=BATCH_REL_TOL * scale)
+                np.testing.assert_allclose(
+                    np.asarray(batched), np.asarray(one), rtol=0, atol=BATCH_REL_TOL * scale
+                )
 
 
 def test_broadcast_configuration_against_many_wrenches():
@@ -182,9 +239,17 @@ def test_broadcast_configuration_against_many_wrenches():
 
     with jax.enable_x64(True):
         g = jax.jit(jax.grad(total))(jnp.asarray(c["points"]))
-        ref = sum(np.asarray(_single_grad()(jnp.asarray(c["points"]), jnp.asarray(c["normals"]), jnp.asarray(w))[0])
-                  for w in W)
-    np.testing.assert_allclose(np.asarray(g), ref, rtol=0, atol=BATCH_REL_TOL * float(np.max(np.abs(ref))))
+        ref = sum(
+            np.asarray(
+                _single_grad()(jnp.asarray(c["points"]), jnp.asarray(c["normals"]), jnp.asarray(w))[
+                    0
+                ]
+            )
+            for w in W
+        )
+    np.testing.assert_allclose(
+        np.asarray(g), ref, rtol=0, atol=BATCH_REL_TOL * float(np.max(np.abs(ref)))
+    )
 
 
 def test_bad_input_raises():
@@ -192,6 +257,8 @@ def test_bad_input_raises():
     with pytest.raises(ValueError, match="normals"):
         differentiable_safety_factor(d["points"], 2 * d["normals"], d["wrench"], mu=0.5, fmax=40.0)
     with pytest.raises(ValueError, match="edges"):
-        differentiable_safety_factor(d["points"], d["normals"], d["wrench"], mu=0.5, fmax=40.0, edges=2)
+        differentiable_safety_factor(
+            d["points"], d["normals"], d["wrench"], mu=0.5, fmax=40.0, edges=2
+        )
     with pytest.raises(ValueError, match="fmax"):
         differentiable_safety_factor(d["points"], d["normals"], d["wrench"], mu=0.5, fmax=-1.0)
