@@ -72,7 +72,15 @@ class Gripper:
     clearance: float = 1e-3
 
     def __post_init__(self):
-        for name in ("max_opening", "pad_radius", "mu", "fmax", "finger_length", "finger_thickness", "finger_width"):
+        for name in (
+            "max_opening",
+            "pad_radius",
+            "mu",
+            "fmax",
+            "finger_length",
+            "finger_thickness",
+            "finger_width",
+        ):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"Gripper.{name} must be finite and > 0, got {value!r}")
@@ -81,12 +89,18 @@ class Gripper:
             if not (np.isfinite(value) and value >= 0):
                 raise ValueError(f"Gripper.{name} must be finite and >= 0, got {value!r}")
         if self.min_opening >= self.max_opening:
-            raise ValueError(f"Gripper.min_opening {self.min_opening} must be < max_opening {self.max_opening}")
+            raise ValueError(
+                f"Gripper.min_opening {self.min_opening} must be < max_opening {self.max_opening}"
+            )
         palm = tuple(float(v) for v in self.palm_size)
         if len(palm) != 3 or not all(np.isfinite(v) and v > 0 for v in palm):
-            raise ValueError(f"Gripper.palm_size must be three positive lengths, got {self.palm_size!r}")
+            raise ValueError(
+                f"Gripper.palm_size must be three positive lengths, got {self.palm_size!r}"
+            )
         if self.pad_radius >= self.finger_length:
-            raise ValueError(f"Gripper.pad_radius {self.pad_radius} must be < finger_length {self.finger_length}")
+            raise ValueError(
+                f"Gripper.pad_radius {self.pad_radius} must be < finger_length {self.finger_length}"
+            )
         object.__setattr__(self, "palm_size", palm)
 
     def torsion(self) -> float:
@@ -146,7 +160,9 @@ class Grasps:
 
     def subset(self, index) -> "Grasps":
         """The grasps at ``index`` (an int array or a boolean mask)."""
-        return Grasps(self.poses[index], self.points[index], self.normals[index], self.widths[index])
+        return Grasps(
+            self.poses[index], self.points[index], self.normals[index], self.widths[index]
+        )
 
 
 def sample_grasps(
@@ -223,30 +239,37 @@ def sample_grasps(
         if found["poses"] is None:
             continue
         n_pairs += len(found["width"])
-        n_pool, n_checked = _collect_free(checker, gripper, found, pools, target, n_pool,
-                                          n_checked, max_fruitless_checks, rng)
+        n_pool, n_checked = _collect_free(
+            checker, gripper, found, pools, target, n_pool, n_checked, max_fruitless_checks, rng
+        )
         fruitless_rounds += n_pool == 0
-        if n_pool >= target or (n_pool == 0 and (n_checked >= max_fruitless_checks
-                                                 or fruitless_rounds >= max_fruitless_rounds)):
+        if n_pool >= target or (
+            n_pool == 0
+            and (n_checked >= max_fruitless_checks or fruitless_rounds >= max_fruitless_rounds)
+        ):
             break
     if n_pairs == 0:
         thin = _thickness(mesh, rng)
         thin = f"{thin:.4g} m" if np.isfinite(thin) else "unknown (no ray crossed the object)"
         raise ValueError(
-            f"no antipodal grasp on object {obj.name!r}: its thinnest section (1st percentile of the "
-            f"thickness along inward normals) is {thin}, the gripper opens {gripper.max_opening:.4g} m "
+            f"no antipodal grasp on object {obj.name!r}: its thinnest section (1st percentile "
+            f"of the thickness along inward normals) is {thin}, the gripper opens "
+            f"{gripper.max_opening:.4g} m "
             f"(mu = {gripper.mu})"
         )
     if n_pool == 0:
         raise ValueError(
-            f"no collision-free grasp on object {obj.name!r}: {n_pairs} antipodal pairs were found but "
+            f"no collision-free grasp on object {obj.name!r}: {n_pairs} antipodal pairs were "
+            "found but "
             f"all {n_checked} approaches of the gripper tested (finger length "
             f"{gripper.finger_length} m, palm {gripper.palm_size}) penetrate the object"
         )
     pool = {name: np.concatenate(parts)[:target] for name, parts in pools.items()}
 
     # even coverage: farthest-point sampling on centre + weighted approach direction
-    features = np.concatenate([pool["poses"][:, :3, 3], approach_weight * pool["poses"][:, :3, 2]], axis=1)
+    features = np.concatenate(
+        [pool["poses"][:, :3, 3], approach_weight * pool["poses"][:, :3, 2]], axis=1
+    )
     chosen = _farthest_points(features, min(n_grasps, len(features)))
     return Grasps(
         poses=pool["poses"][chosen],
@@ -276,13 +299,13 @@ def _collect_free(checker, gripper, found, pools, target, n_pool, n_checked, max
         if n_pool == 0 and n_checked >= max_fruitless:
             break
         if jitted:
-            batch = order[start:start + _CHECK_BATCH]
+            batch = order[start : start + _CHECK_BATCH]
             tested = np.resize(batch, _CHECK_BATCH)  # one shape for every call
         else:  # box by box: twice the missing count, so that little is tested beyond a full pool
-            batch = tested = order[start:start + max(256, 2 * (target - n_pool))]
+            batch = tested = order[start : start + max(256, 2 * (target - n_pool))]
         start += len(batch)
         hit = checker.in_collision(gripper, flat_poses[tested], width[tested // n_app])
-        free = batch[~hit[:len(batch)]]
+        free = batch[~hit[: len(batch)]]
         n_checked += len(batch)
         pools["poses"].append(flat_poses[free])
         for name in ("p0", "p1", "n0", "n1", "width"):
@@ -345,17 +368,30 @@ class Configurations:
     right: np.ndarray
 
     def __post_init__(self):
-        arrays = [np.asarray(getattr(self, n), dtype=np.int64).reshape(-1) for n in ("pose_index", "left", "right")]
+        arrays = [
+            np.asarray(getattr(self, n), dtype=np.int64).reshape(-1)
+            for n in ("pose_index", "left", "right")
+        ]
         if not (len(arrays[0]) == len(arrays[1]) == len(arrays[2])):
-            raise ValueError(f"pose_index, left, right must have equal lengths; got {[len(a) for a in arrays]}")
+            raise ValueError(
+                f"pose_index, left, right must have equal lengths; got {[len(a) for a in arrays]}"
+            )
         for name, a in zip(("pose_index", "left", "right"), arrays):
             object.__setattr__(self, name, a)
 
     def __len__(self) -> int:
         return len(self.pose_index)
 
-    def contact_set(self, gripper: Gripper, grasps: Grasps, reach, *, edges: int = 8, soft: bool = True,
-                    joint_limits: bool = True) -> ContactSet:
+    def contact_set(
+        self,
+        gripper: Gripper,
+        grasps: Grasps,
+        reach,
+        *,
+        edges: int = 8,
+        soft: bool = True,
+        joint_limits: bool = True,
+    ) -> ContactSet:
         """Each configuration's four contacts (left's two, then right's two) as a ``ContactSet``.
 
         mu and fmax come from the gripper; torsion ``gamma = (2/3) mu r`` when ``soft``. With
@@ -368,10 +404,16 @@ class Configurations:
         normals = np.concatenate([grasps.normals[self.left], grasps.normals[self.right]], axis=1)
         limits = None
         if joint_limits:
-            A_l = joint_torque_map(gripper, grasps, reach, self.pose_index, self.left, "left", edges=edges, soft=soft)
-            A_r = joint_torque_map(gripper, grasps, reach, self.pose_index, self.right, "right", edges=edges, soft=soft)
+            A_l = joint_torque_map(
+                gripper, grasps, reach, self.pose_index, self.left, "left", edges=edges, soft=soft
+            )
+            A_r = joint_torque_map(
+                gripper, grasps, reach, self.pose_index, self.right, "right", edges=edges, soft=soft
+            )
             n, dof, cols = A_l.shape
-            H = np.zeros((n, 4 * dof, 2 * cols))  # block-diagonal: each arm feels its own fingers only
+            H = np.zeros(
+                (n, 4 * dof, 2 * cols)
+            )  # block-diagonal: each arm feels its own fingers only
             H[:, :dof, :cols] = A_l
             H[:, dof : 2 * dof, cols:] = A_r
             H[:, 2 * dof :] = -H[:, : 2 * dof]
@@ -379,14 +421,29 @@ class Configurations:
             h = np.broadcast_to(np.concatenate([tau, tau]), (n, 4 * dof)).copy()
             limits = (H, h)
         return ContactSet.create(
-            points, normals, mu=gripper.mu, fmax=gripper.fmax,
-            torsion=gripper.torsion() if soft else None, limits=limits,
+            points,
+            normals,
+            mu=gripper.mu,
+            fmax=gripper.fmax,
+            torsion=gripper.torsion() if soft else None,
+            limits=limits,
         )
 
 
-def single_arm_contact_set(gripper: Gripper, grasps: Grasps, reach, pose_index, grasp_index, *, arm: str,
-                           edges: int = 8, soft: bool = True, joint_limits: bool = True) -> ContactSet:
-    """One gripper's two contacts as a ``ContactSet`` (the "remaining gripper alone" during a regrasp).
+def single_arm_contact_set(
+    gripper: Gripper,
+    grasps: Grasps,
+    reach,
+    pose_index,
+    grasp_index,
+    *,
+    arm: str,
+    edges: int = 8,
+    soft: bool = True,
+    joint_limits: bool = True,
+) -> ContactSet:
+    """One gripper's two contacts as a ``ContactSet`` (the "remaining gripper alone" during a
+    regrasp).
 
     Args:
       pose_index, grasp_index: ``(n,)`` object pose and grasp held by ``arm`` ("left"/"right").
@@ -398,23 +455,43 @@ def single_arm_contact_set(gripper: Gripper, grasps: Grasps, reach, pose_index, 
     pose_index = np.asarray(pose_index, dtype=np.int64).reshape(-1)
     grasp_index = np.asarray(grasp_index, dtype=np.int64).reshape(-1)
     if len(pose_index) != len(grasp_index):
-        raise ValueError(f"pose_index ({len(pose_index)}) and grasp_index ({len(grasp_index)}) differ in length")
+        raise ValueError(
+            f"pose_index ({len(pose_index)}) and grasp_index ({len(grasp_index)}) differ in length"
+        )
     if arm not in ("left", "right"):
         raise ValueError(f"arm must be 'left' or 'right', got {arm!r}")
     _check_indices(pose_index, *(grasp_index, grasp_index), grasps, reach, arms=(arm,))
     limits = None
     if joint_limits:
-        A = joint_torque_map(gripper, grasps, reach, pose_index, grasp_index, arm, edges=edges, soft=soft)
+        A = joint_torque_map(
+            gripper, grasps, reach, pose_index, grasp_index, arm, edges=edges, soft=soft
+        )
         tau = getattr(reach, f"tau_max_{arm}")
-        limits = (np.concatenate([A, -A], axis=1), np.broadcast_to(np.concatenate([tau, tau]), (len(A), 2 * len(tau))).copy())
+        limits = (
+            np.concatenate([A, -A], axis=1),
+            np.broadcast_to(np.concatenate([tau, tau]), (len(A), 2 * len(tau))).copy(),
+        )
     return ContactSet.create(
-        grasps.points[grasp_index], grasps.normals[grasp_index], mu=gripper.mu, fmax=gripper.fmax,
-        torsion=gripper.torsion() if soft else None, limits=limits,
+        grasps.points[grasp_index],
+        grasps.normals[grasp_index],
+        mu=gripper.mu,
+        fmax=gripper.fmax,
+        torsion=gripper.torsion() if soft else None,
+        limits=limits,
     )
 
 
-def joint_torque_map(gripper: Gripper, grasps: Grasps, reach, pose_index, grasp_index, arm: str, *,
-                     edges: int = 8, soft: bool = True) -> np.ndarray:
+def joint_torque_map(
+    gripper: Gripper,
+    grasps: Grasps,
+    reach,
+    pose_index,
+    grasp_index,
+    arm: str,
+    *,
+    edges: int = 8,
+    soft: bool = True,
+) -> np.ndarray:
     """Joint torques per unit generator coefficient: ``(n, n_dof, 2 K)``, columns contact-major.
 
     A generator coefficient ``lam`` of a finger is a force ``lam d`` (plus a torsion moment
@@ -433,26 +510,42 @@ def joint_torque_map(gripper: Gripper, grasps: Grasps, reach, pose_index, grasp_
     key = pose_index * reach.n_grasps + grasp_index
     unique, inverse = np.unique(key, return_inverse=True)
     if len(unique) < len(key):
-        A = joint_torque_map(gripper, grasps, reach, unique // reach.n_grasps, unique % reach.n_grasps, arm,
-                             edges=edges, soft=soft)
+        A = joint_torque_map(
+            gripper,
+            grasps,
+            reach,
+            unique // reach.n_grasps,
+            unique % reach.n_grasps,
+            arm,
+            edges=edges,
+            soft=soft,
+        )
         return A[inverse.reshape(-1)]
     J = getattr(reach, f"jacobian_{arm}")[pose_index, grasp_index]  # (n, 6, dof)
     R = reach.object_poses[pose_index, :3, :3]  # (n, 3, 3)
     origin = grasps.poses[grasp_index, :3, 3]  # (n, 3) object frame
     pts = grasps.points[grasp_index] - origin[:, None]
-    gens = np.asarray(contact_generators(
-        pts, grasps.normals[grasp_index], gripper.mu, edges=edges, torsion=gripper.torsion() if soft else None
-    ))  # (n, 2, K, 6)
+    gens = np.asarray(
+        contact_generators(
+            pts,
+            grasps.normals[grasp_index],
+            gripper.mu,
+            edges=edges,
+            torsion=gripper.torsion() if soft else None,
+        )
+    )  # (n, 2, K, 6)
     K = generators_per_contact(edges, soft)
     gens = gens.reshape(len(pts), 2 * K, 6)
     world = np.concatenate(
-        [np.einsum("nij,nkj->nki", R, gens[..., :3]), np.einsum("nij,nkj->nki", R, gens[..., 3:])], axis=-1
+        [np.einsum("nij,nkj->nki", R, gens[..., :3]), np.einsum("nij,nkj->nki", R, gens[..., 3:])],
+        axis=-1,
     )  # (n, 2K, 6)
     return np.einsum("nrj,nkr->njk", J, world)
 
 
-def dual_arm_configurations(obj, gripper: Gripper, grasps: Grasps, reach, *, distinct: bool = True,
-                            pose_indices=None) -> Configurations:
+def dual_arm_configurations(
+    obj, gripper: Gripper, grasps: Grasps, reach, *, distinct: bool = True, pose_indices=None
+) -> Configurations:
     """All (pose, left grasp, right grasp) triples that are physically possible.
 
     Valid: both arms reach their grasp at that pose (``reach``), the two grippers' boxes do not
@@ -478,8 +571,11 @@ def dual_arm_configurations(obj, gripper: Gripper, grasps: Grasps, reach, *, dis
             f"reach has {reach.reachable_left.shape[1]} grasps but grasps has {len(grasps)}: "
             f"compute reachability for these grasps"
         )
-    poses = (range(reach.n_poses) if pose_indices is None
-             else np.asarray(pose_indices, dtype=int).reshape(-1))
+    poses = (
+        range(reach.n_poses)
+        if pose_indices is None
+        else np.asarray(pose_indices, dtype=int).reshape(-1)
+    )
     out = []
     for p in poses:
         if not 0 <= p < reach.n_poses:
@@ -489,8 +585,9 @@ def dual_arm_configurations(obj, gripper: Gripper, grasps: Grasps, reach, *, dis
         if len(left) == 0 or len(right) == 0:
             continue
         world = reach.object_poses[p] @ grasps.poses
-        ok = ~_grippers_collide_all(gripper, world[left], grasps.widths[left], world[right],
-                                    grasps.widths[right])
+        ok = ~_grippers_collide_all(
+            gripper, world[left], grasps.widths[left], world[right], grasps.widths[right]
+        )
         if distinct:
             ok &= left[:, None] != right[None, :]
         ia, ib = np.nonzero(ok)
@@ -557,16 +654,18 @@ def _grippers_collide_all(gripper, poses_a, widths_a, poses_b, widths_b, *, chun
     gap = np.linalg.norm(sa[:, None] - sb[None], axis=2) - (ra[:, None] + rb[None])
     ia, ib = np.nonzero(gap <= 0)
     for s in range(0, len(ia), chunk):
-        i, j = ia[s:s + chunk], ib[s:s + chunk]
+        i, j = ia[s : s + chunk], ib[s : s + chunk]
         hit = np.zeros(len(i), dtype=bool)
         for u in range(3):
             for v in range(3):
-                near = ~hit & (np.linalg.norm(ca[i, u] - cb[j, v], axis=1)
-                               <= box_radius[u] + box_radius[v])
+                near = ~hit & (
+                    np.linalg.norm(ca[i, u] - cb[j, v], axis=1) <= box_radius[u] + box_radius[v]
+                )
                 k = np.flatnonzero(near)
                 if len(k):
-                    hit[k] |= boxes_overlap(ca[i[k], u], Ra[i[k]], half[u],
-                                            cb[j[k], v], Rb[j[k]], half[v])
+                    hit[k] |= boxes_overlap(
+                        ca[i[k], u], Ra[i[k]], half[u], cb[j[k], v], Rb[j[k]], half[v]
+                    )
         collide[i, j] = hit
     return collide
 
@@ -592,8 +691,9 @@ class _ObjectCollision:
                 return
         bvh = fcl.BVHModel()
         bvh.beginModel(len(mesh.vertices), len(mesh.faces))
-        bvh.addSubModel(np.asarray(mesh.vertices, dtype=float),
-                        np.asarray(mesh.faces, dtype=np.int32))
+        bvh.addSubModel(
+            np.asarray(mesh.vertices, dtype=float), np.asarray(mesh.faces, dtype=np.int32)
+        )
         bvh.endModel()
         self._bvh = bvh
         self._obj = fcl.CollisionObject(bvh, fcl.Transform())
@@ -678,8 +778,12 @@ def _contains(mesh, points, *, max_faces=4000, chunk=2_000_000):
         a, b, c = d[..., 0, :], d[..., 1, :], d[..., 2, :]
         la, lb, lc = (np.linalg.norm(v, axis=-1) for v in (a, b, c))
         det = np.einsum("pfi,pfi->pf", a, np.cross(b, c))
-        den = (la * lb * lc + np.einsum("pfi,pfi->pf", a, b) * lc
-               + np.einsum("pfi,pfi->pf", b, c) * la + np.einsum("pfi,pfi->pf", c, a) * lb)
+        den = (
+            la * lb * lc
+            + np.einsum("pfi,pfi->pf", a, b) * lc
+            + np.einsum("pfi,pfi->pf", b, c) * la
+            + np.einsum("pfi,pfi->pf", c, a) * lb
+        )
         winding = np.arctan2(det, den).sum(axis=1) / (2 * np.pi)  # = solid angle / (4 pi)
         out[todo[s : s + step]] = np.abs(winding) > 0.5
     return out
@@ -700,12 +804,15 @@ def _perturb_in_cone(n, half_angle, rng):
     cos_t = rng.uniform(math.cos(half_angle), 1.0, size=len(n))
     sin_t = np.sqrt(1 - cos_t**2)
     phi = rng.uniform(0, 2 * np.pi, size=len(n))
-    d = cos_t[:, None] * n + sin_t[:, None] * (np.cos(phi)[:, None] * t1 + np.sin(phi)[:, None] * t2)
+    d = cos_t[:, None] * n + sin_t[:, None] * (
+        np.cos(phi)[:, None] * t1 + np.sin(phi)[:, None] * t2
+    )
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
 def _exit_points(mesh, p0, dirs):
-    """First surface hit of rays from inside; returns (hit, p1, inward n1, thickness along the ray)."""
+    """First surface hit of rays from inside; returns (hit, p1, inward n1, thickness along the
+    ray)."""
     eps = 1e-6 * max(1.0, float(mesh.scale))
     origins = p0 + eps * dirs
     if mesh.is_convex:
@@ -754,19 +861,20 @@ def _convex_exits(mesh, origins, dirs, chunk=2_000_000):
     dist = np.full(len(origins), np.inf)
     step = max(1, chunk // len(normals))
     for s in range(0, len(origins), step):
-        o, d = origins[s:s + step], dirs[s:s + step]
+        o, d = origins[s : s + step], dirs[s : s + step]
         rate = d @ normals.T  # > 0: moving towards the outside of that face's plane
         gap = offsets[None] - o @ normals.T
         t = np.where(rate > 1e-12, gap / np.where(rate > 1e-12, rate, 1.0), np.inf)
         t = np.where(t >= 0, t, np.inf)
-        face[s:s + step] = np.argmin(t, axis=1)
-        dist[s:s + step] = t[np.arange(len(t)), face[s:s + step]]
+        face[s : s + step] = np.argmin(t, axis=1)
+        dist[s : s + step] = t[np.arange(len(t)), face[s : s + step]]
     ray = np.flatnonzero(np.isfinite(dist))
     return face[ray], ray, origins[ray] + dist[ray, None] * dirs[ray]
 
 
 def _thickness(mesh, rng, n=2000):
-    """The object's thin-section thickness: 1st percentile along inward normals (edges cut rays short)."""
+    """The object's thin-section thickness: 1st percentile along inward normals (edges cut rays
+    short)."""
     p, face = _sample_surface(mesh, n, rng)
     _, _, _, t = _exit_points(mesh, p, -mesh.face_normals[face])
     t = t[np.isfinite(t)]
@@ -790,9 +898,15 @@ def _check_indices(pose_index, left, right, grasps, reach, arms=("left", "right"
     n_poses, n_grasps = reach.reachable_left.shape
     if n_grasps != len(grasps):
         raise ValueError(f"reach has {n_grasps} grasps but grasps has {len(grasps)}")
-    for name, idx, bound in (("pose_index", pose_index, n_poses), ("left", left, n_grasps), ("right", right, n_grasps)):
+    for name, idx, bound in (
+        ("pose_index", pose_index, n_poses),
+        ("left", left, n_grasps),
+        ("right", right, n_grasps),
+    ):
         if len(idx) and (idx.min() < 0 or idx.max() >= bound):
-            raise ValueError(f"{name} indices must be in [0, {bound}); got range [{idx.min()}, {idx.max()}]")
+            raise ValueError(
+                f"{name} indices must be in [0, {bound}); got range [{idx.min()}, {idx.max()}]"
+            )
     for arm, idx in zip(("left", "right"), (left, right)):
         if arm not in arms:
             continue
@@ -800,6 +914,7 @@ def _check_indices(pose_index, left, right, grasps, reach, arms=("left", "right"
         if not np.all(ok):
             bad = int(np.argmin(ok))
             raise ValueError(
-                f"the {arm} arm does not reach grasp {idx[bad]} at pose {pose_index[bad]}: no Jacobian for its "
+                f"the {arm} arm does not reach grasp {idx[bad]} at pose {pose_index[bad]}: "
+                "no Jacobian for its "
                 f"joint-torque limits"
             )

@@ -35,7 +35,9 @@ def board_grasps(board, gripper):
 def board_reach(board, board_grasps, tmp_path_factory):
     robot = K.default_robot()
     poses = K.default_object_poses(board, 2)
-    reach = K.reachability(robot, poses, board_grasps, cache_dir=tmp_path_factory.mktemp("reach"), progress=False)
+    reach = K.reachability(
+        robot, poses, board_grasps, cache_dir=tmp_path_factory.mktemp("reach"), progress=False
+    )
     return robot, reach
 
 
@@ -73,12 +75,17 @@ def test_sampled_grasps_are_antipodal(make, gripper):
     closest, dist, tri = trimesh.proximity.closest_point(obj.mesh, p.reshape(-1, 3))
     assert dist.max() <= SURFACE_TOL
     inward = -obj.mesh.face_normals[tri].reshape(-1, 2, 3)
-    # on a cylinder's facets the nearest face can be a neighbour sharing the same point; allow facet angle
+    # on a cylinder's facets the nearest face can be a neighbour sharing the same point; allow
+    # the facet angle
     assert np.all(np.einsum("gci,gci->gc", inward, n) >= math.cos(2 * math.pi / 48) - 1e-9)
     # gripper frames follow the convention
     np.testing.assert_allclose(T[:, :3, 0], axis, atol=1e-9)
     np.testing.assert_allclose(T[:, :3, 3], p.mean(axis=1), atol=1e-12)
-    np.testing.assert_allclose(np.einsum("gji,gjk->gik", T[:, :3, :3], T[:, :3, :3]), np.broadcast_to(np.eye(3), (30, 3, 3)), atol=1e-9)
+    np.testing.assert_allclose(
+        np.einsum("gji,gjk->gik", T[:, :3, :3], T[:, :3, :3]),
+        np.broadcast_to(np.eye(3), (30, 3, 3)),
+        atol=1e-9,
+    )
     assert np.allclose(np.linalg.det(T[:, :3, :3]), 1.0)
 
 
@@ -131,7 +138,8 @@ def test_rays_leave_a_non_convex_mesh_where_its_wall_ends():
     np.testing.assert_allclose(thickness[caps], 0.02, atol=1e-6)
     np.testing.assert_allclose(thickness[~caps], 0.03, atol=5e-4)
     assert (~caps).sum() > 500  # the side walls were sampled
-    # on the caps the exit face's inward normal points back along the ray: the start face's outward normal
+    # on the caps the exit face's inward normal points back along the ray: the start face's
+    # outward normal
     np.testing.assert_allclose(n1[caps], mesh.face_normals[face][caps], atol=1e-9)
 
 
@@ -157,7 +165,9 @@ def test_sampling_is_deterministic(board, gripper):
 
 def test_sampling_errors(gripper):
     cube = Object.box((0.2, 0.2, 0.2), density=600)
-    with pytest.raises(ValueError, match=r"thinnest section .* is 0\.2 m, the gripper opens 0\.08 m"):
+    with pytest.raises(
+        ValueError, match=r"thinnest section .* is 0\.2 m, the gripper opens 0\.08 m"
+    ):
         G.sample_grasps(cube, gripper, 10)
     with pytest.raises(ValueError, match="n_grasps"):
         G.sample_grasps(Object.board(), gripper, 0)
@@ -173,11 +183,17 @@ def _all_reachable(poses, n_grasps):
     n_poses = len(poses)
     z = np.zeros((n_poses, n_grasps, 7))
     return K.Reachability(
-        object_poses=poses, reachable_left=np.ones((n_poses, n_grasps), bool),
-        reachable_right=np.ones((n_poses, n_grasps), bool), q_left=z, q_right=z,
-        jacobian_left=np.zeros((n_poses, n_grasps, 6, 7)), jacobian_right=np.zeros((n_poses, n_grasps, 6, 7)),
-        flipped_left=np.zeros((n_poses, n_grasps), bool), flipped_right=np.zeros((n_poses, n_grasps), bool),
-        tau_max_left=np.full(7, 87.0), tau_max_right=np.full(7, 87.0),
+        object_poses=poses,
+        reachable_left=np.ones((n_poses, n_grasps), bool),
+        reachable_right=np.ones((n_poses, n_grasps), bool),
+        q_left=z,
+        q_right=z,
+        jacobian_left=np.zeros((n_poses, n_grasps, 6, 7)),
+        jacobian_right=np.zeros((n_poses, n_grasps, 6, 7)),
+        flipped_left=np.zeros((n_poses, n_grasps), bool),
+        flipped_right=np.zeros((n_poses, n_grasps), bool),
+        tau_max_left=np.full(7, 87.0),
+        tau_max_right=np.full(7, 87.0),
     )
 
 
@@ -224,23 +240,32 @@ def test_joint_torque_limits_match_virtual_work(board, gripper, board_grasps, bo
     robot, reach = board_reach
     cfg = G.dual_arm_configurations(board, gripper, board_grasps, reach)
     pick = cfg.left.shape[0] // 2
-    one = G.Configurations(cfg.pose_index[pick : pick + 1], cfg.left[pick : pick + 1], cfg.right[pick : pick + 1])
+    one = G.Configurations(
+        cfg.pose_index[pick : pick + 1], cfg.left[pick : pick + 1], cfg.right[pick : pick + 1]
+    )
     edges = 4
     cs = one.contact_set(gripper, board_grasps, reach, edges=edges, soft=True)
     K_ = generators_per_contact(edges, True)
     H, h = cs.limits
     assert H.shape == (1, 28, 4 * K_) and h.shape == (1, 28)
-    np.testing.assert_array_equal(h[0], np.concatenate([robot.tau_max_left, robot.tau_max_right] * 2))
+    np.testing.assert_array_equal(
+        h[0], np.concatenate([robot.tau_max_left, robot.tau_max_right] * 2)
+    )
     np.testing.assert_array_equal(H[0, 14:], -H[0, :14])
     assert np.all(H[0, :7, 2 * K_ :] == 0) and np.all(H[0, 7:14, : 2 * K_] == 0)
-    np.testing.assert_array_equal(cs.points[0], np.concatenate([board_grasps.points[one.left[0]], board_grasps.points[one.right[0]]]))
+    np.testing.assert_array_equal(
+        cs.points[0],
+        np.concatenate([board_grasps.points[one.left[0]], board_grasps.points[one.right[0]]]),
+    )
     assert cs.torsion[0, 0] == pytest.approx(gripper.torsion())
 
     p = one.pose_index[0]
     T_obj = reach.object_poses[p]
     eps = 1e-3
-    for arm, g, rows, cols in (("left", one.left[0], slice(0, 7), slice(0, 2 * K_)),
-                               ("right", one.right[0], slice(7, 14), slice(2 * K_, 4 * K_))):
+    for arm, g, rows, cols in (
+        ("left", one.left[0], slice(0, 7), slice(0, 2 * K_)),
+        ("right", one.right[0], slice(7, 14), slice(2 * K_, 4 * K_)),
+    ):
         q = getattr(reach, f"q_{arm}")[p, g]
         T0 = robot.forward_kinematics(arm, q)
         A = H[0, rows, cols]
@@ -250,27 +275,34 @@ def test_joint_torque_limits_match_virtual_work(board, gripper, board_grasps, bo
         n_w = board_grasps.normals[g] @ R.T
         for c in range(2):
             from jaxforce.contacts import tangent_basis
+
             t1, t2 = (np.asarray(v) for v in tangent_basis(board_grasps.normals[g][c]))
             for k in range(K_):
                 if k < edges:
                     phi = 2 * np.pi * k / edges
-                    d = board_grasps.normals[g][c] + gripper.mu * (np.cos(phi) * t1 + np.sin(phi) * t2)
+                    d = board_grasps.normals[g][c] + gripper.mu * (
+                        np.cos(phi) * t1 + np.sin(phi) * t2
+                    )
                     force, moment = R @ d, np.zeros(3)
                 else:
                     sign = 1 if k == edges else -1
                     force, moment = n_w[c], sign * gripper.torsion() * n_w[c]
-                # virtual work: the motors must supply tau_j = dW/dq_j of the finger's wrench moving with the gripper
+                # virtual work: the motors must supply tau_j = dW/dq_j of the finger's wrench
+                # moving with the gripper
                 tau = np.zeros(7)
                 for j in range(7):
                     qp, qm = q.copy(), q.copy()
                     qp[j] += eps
                     qm[j] -= eps
                     Tp, Tm = robot.forward_kinematics(arm, qp), robot.forward_kinematics(arm, qm)
-                    move = lambda T: T @ np.linalg.inv(T0)  # rigid motion of the gripper
-                    xp = move(Tp)[:3, :3] @ pts_w[c] + move(Tp)[:3, 3]
-                    xm = move(Tm)[:3, :3] @ pts_w[c] + move(Tm)[:3, 3]
-                    W = (move(Tp)[:3, :3] - move(Tm)[:3, :3]) / (2 * eps)
-                    omega = 0.5 * np.array([W[2, 1] - W[1, 2], W[0, 2] - W[2, 0], W[1, 0] - W[0, 1]])
+                    # the rigid motion of the gripper, which carries the contact along
+                    Mp, Mm = Tp @ np.linalg.inv(T0), Tm @ np.linalg.inv(T0)
+                    xp = Mp[:3, :3] @ pts_w[c] + Mp[:3, 3]
+                    xm = Mm[:3, :3] @ pts_w[c] + Mm[:3, 3]
+                    W = (Mp[:3, :3] - Mm[:3, :3]) / (2 * eps)
+                    omega = 0.5 * np.array(
+                        [W[2, 1] - W[1, 2], W[0, 2] - W[2, 0], W[1, 0] - W[0, 1]]
+                    )
                     tau[j] = force @ (xp - xm) / (2 * eps) + moment @ omega
                 np.testing.assert_allclose(A[:, c * K_ + k], tau, atol=TORQUE_TOL)
 
@@ -278,16 +310,22 @@ def test_joint_torque_limits_match_virtual_work(board, gripper, board_grasps, bo
 def test_single_arm_contact_set(gripper, board, board_grasps, board_reach):
     robot, reach = board_reach
     p, g = np.nonzero(reach.reachable_right)
-    cs = G.single_arm_contact_set(gripper, board_grasps, reach, p[:3], g[:3], arm="right", edges=8, soft=False)
+    cs = G.single_arm_contact_set(
+        gripper, board_grasps, reach, p[:3], g[:3], arm="right", edges=8, soft=False
+    )
     assert cs.points.shape == (3, 2, 3)
     assert cs.torsion is None
     H, h = cs.limits
     assert H.shape == (3, 14, 16) and h.shape == (3, 14)
-    full = G.joint_torque_map(gripper, board_grasps, reach, p[:3], g[:3], "right", edges=8, soft=False)
+    full = G.joint_torque_map(
+        gripper, board_grasps, reach, p[:3], g[:3], "right", edges=8, soft=False
+    )
     np.testing.assert_array_equal(H[:, :7], full)
     unreachable = np.argwhere(~reach.reachable_left)
     if len(unreachable):
         with pytest.raises(ValueError, match="does not reach"):
-            G.single_arm_contact_set(gripper, board_grasps, reach, unreachable[:1, 0], unreachable[:1, 1], arm="left")
+            G.single_arm_contact_set(
+                gripper, board_grasps, reach, unreachable[:1, 0], unreachable[:1, 1], arm="left"
+            )
     with pytest.raises(ValueError, match="arm"):
         G.single_arm_contact_set(gripper, board_grasps, reach, p[:1], g[:1], arm="middle")
