@@ -170,6 +170,9 @@ def test_holding_fingers_may_touch_their_grasp(setup):
     q_right = reach.q_right[0, right[0]]
     tested = 0
     for g in left:
+        closing = np.diff(grasps.points[g], axis=0)[0]
+        if abs(closing[2]) < np.cos(np.radians(2.0)) * np.linalg.norm(closing):
+            continue  # a flat pad tilted on the face digs an edge in: such grasps are removed
         widths = np.array([grasps.widths[g], grasps.widths[right[0]]])
         state = (reach.q_left[0, g], q_right, pose[0], widths)
         held = scene.state_collisions(*state)
@@ -228,7 +231,7 @@ def test_scene_keys_of_task_files():
     task = task_from_dict({**d, "scene": {"table": True, "table_center": [0.5, 0, 0.8],
                                           "table_size": [1.0, 1.0]}})
     assert task.table == ((0.5, 0.0, 0.8), (1.0, 1.0))
-    with pytest.raises(ValueError, match="unknown keys"):
+    with pytest.raises(ValueError, match="unknown key"):
         task_from_dict({**d, "scene": {"tabel": True}})
     with pytest.raises(ValueError, match="without table = true"):
         task_from_dict({**d, "scene": {"table_size": [1.0, 1.0]}})

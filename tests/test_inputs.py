@@ -480,9 +480,10 @@ def _ik_entries(cache_dir):
 
 def _intact(cache_dir):
     entries = _ik_entries(cache_dir)
-    assert len(entries) == 1
-    with np.load(entries[0]) as data:
-        assert set(K.Reachability._fields) <= set(data.files)
+    assert entries  # the task poses' IK, and the intermediate poses' where a regrasp needs them
+    for entry in entries:
+        with np.load(entry) as data:
+            assert set(K.Reachability._fields) <= set(data.files), entry
     assert not list(cache_dir.glob(".*.tmp"))
     for entry in (cache_dir / "xla").glob("*-cache"):
         assert C._compile_entry_is_readable(entry.read_bytes()), entry
@@ -506,7 +507,7 @@ def test_concurrent_plans_then_an_intact_third_run(shared):
 
 @pytest.mark.slow
 def test_corrupted_ik_entry_is_rewritten(shared):
-    (entry,) = _ik_entries(shared["cache"])
+    entry = _ik_entries(shared["cache"])[0]
     entry.write_bytes(entry.read_bytes()[:100])
     _, err = _finish(_run_cli(shared["cache"], shared["root"] / "out4", task=shared["task"]))
     assert err.count("warning") == 1 and entry.name in err
@@ -527,7 +528,7 @@ def test_corrupted_xla_entries_are_rewritten(shared):
 
 @pytest.mark.slow
 def test_kill_mid_write_leaves_no_entry(shared):
-    (entry,) = _ik_entries(shared["cache"])
+    entry = _ik_entries(shared["cache"])[0]
     entry.unlink()
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     killed = subprocess.run([sys.executable, "-c", _KILL_MID_WRITE, str(entry)], env=env)

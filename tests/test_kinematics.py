@@ -121,7 +121,7 @@ def test_base_poses_move_the_arms():
         np.testing.assert_allclose(T, _dh_panda(qi, -0.3), atol=FK_TOL)
     with pytest.raises(ValueError, match="rpy"):
         K.default_robot(bases={"left": ((0, 0, 0), (0, 0))})
-    with pytest.raises(ValueError, match="unknown keys"):
+    with pytest.raises(ValueError, match="unknown key"):
         task_from_dict({**d, "robot": {"left_base": [0, 0, 0]}})
     with pytest.raises(ValueError, match="user URDF places its own"):
         task_from_dict({**d, "robot": {"urdf": "r.urdf", "left_link": "a", "right_link": "b",
