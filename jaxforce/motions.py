@@ -45,8 +45,12 @@ __all__ = [
     "MotionPlanner",
     "MotionSettings",
     "Path",
+    "Step",
+    "StepConfiguration",
+    "StepPath",
     "Trajectory",
     "geodesic",
+    "home_configuration",
     "joint_velocity_limits",
     "stationary",
     "time_parameterize",
@@ -158,6 +162,71 @@ class Trajectory(NamedTuple):
     q: np.ndarray
     object_pose: np.ndarray
     gripper_width: np.ndarray
+
+
+class StepConfiguration(NamedTuple):
+    """The configuration a step is in or goes to: object pose index, the grasp each arm holds
+    (or is about to hold, or has just let go), and the safety factor that governs the step (the
+    operation's margin for an operation and an approach, the holding gripper's gravity margin for
+    a release, a gripper move and a close, the smallest two-gripper gravity margin along an
+    object move)."""
+
+    pose: int
+    left: int
+    right: int
+    margin: float
+
+
+class StepPath(NamedTuple):
+    """One plan step with its untimed :class:`Path` (``kind`` as :class:`Step`'s)."""
+
+    kind: str
+    op: int | None
+    arm: str | None
+    configuration: StepConfiguration
+    path: Path
+
+
+class Step(NamedTuple):
+    """One plan step in execution order.
+
+    Attributes:
+      kind: ``"approach"``, ``"close"``, ``"operation"``, ``"move_object"``, ``"release"`` or
+        ``"move_gripper"``.
+      op: the operation held (``"operation"``) or the one the step prepares (transitions);
+        ``None`` for the approach and its closes.
+      arm: the arm that moves or grips, ``None`` where both hold.
+      configuration: :class:`StepConfiguration`.
+      trajectory: :class:`Trajectory` (times from the start of the plan).
+    """
+
+    kind: str
+    op: int | None
+    arm: str | None
+    configuration: StepConfiguration
+    trajectory: "Trajectory"
+
+
+def home_configuration(robot) -> np.ndarray:
+    """``(14,)`` the robot's home: each arm at the Panda SRDF's ``"default"`` group state when its
+    joints are Panda joints (named ``<prefix>panda_joint1..7``), else at the middle of its joint
+    limits."""
+    import xml.etree.ElementTree as ET
+
+    from .kinematics import PANDA_DESCRIPTION
+
+    tree = ET.parse(PANDA_DESCRIPTION / "srdf" / "panda.srdf")
+    state = next((g for g in tree.iterfind("group_state") if g.get("name") == "default"), None)
+    values = {} if state is None else {j.get("name"): float(j.get("value")) for j in state.iterfind("joint")}
+    out = []
+    for arm in ARMS:
+        names = robot.arm_joint_names(arm)
+        found = [next((v for k, v in values.items() if n.endswith(k)), None) for n in names]
+        if any(v is None for v in found):
+            low, high = robot.arm(arm)[1:3]
+            found = 0.5 * (np.asarray(low) + np.asarray(high))
+        out.append(np.asarray(found, dtype=float))
+    return np.concatenate(out)
 
 
 def stationary(q_left, q_right, object_pose, widths, duration: float = 0.0) -> Path:
@@ -339,10 +408,12 @@ class MotionPlanner:
 
     # ---- tracking (damped least squares)
 
-    def track(self, arm, q0, targets, bias=None, *, step="tracking"):
+    def track(self, arm, q0, targets, line=None, *, step="tracking"):
         """Joint waypoints ``(n, 7)`` of ``arm`` following gripper frames ``targets (n, 4, 4)``,
-        each solved from the previous waypoint (the first from ``q0``). ``bias (n, 7)``: joint
-        angles the null-space motion is pulled towards at each waypoint.
+        each solved from the previous waypoint (the first from ``q0``). ``line (n + 1, 7)``: a
+        joint-space line (starting at ``q0``) whose increments are added to each warm start, so
+        that the redundant arm drifts along it instead of wherever the least-squares steps take
+        it.
 
         Raises:
           MotionError: a waypoint is not reached within the IK tolerances, or is reached only
@@ -352,41 +423,36 @@ class MotionPlanner:
         out = np.empty((len(targets), self.dof))
         for k, target in enumerate(targets):
             previous = q.copy()
-            q = self._solve(arm, q, target, None if bias is None else bias[k])
+            guess = q if line is None else np.clip(q + line[k + 1] - line[k], self.low[arm], self.high[arm])
+            q = self._solve(arm, guess, target)
             if q is None:
-                raise MotionError(step, f"the {arm} arm cannot reach waypoint {k} of {len(targets)} "
+                raise MotionError(step, f"the {arm} arm cannot reach waypoint {k + 1} of {len(targets)} "
                                         f"(gripper at {np.round(target[:3, 3], 3).tolist()} m)")
             jump = float(np.max(np.abs(q - previous)))
             if jump > self.settings.max_joint_step:
-                raise MotionError(step, f"the {arm} arm jumps {jump:.3f} rad at waypoint {k} of {len(targets)} "
-                                        f"(more than max_joint_step {self.settings.max_joint_step})")
+                raise MotionError(step, f"the {arm} arm jumps {jump:.3f} rad at waypoint {k + 1} of "
+                                        f"{len(targets)} (more than max_joint_step {self.settings.max_joint_step})")
             out[k] = q
         return out
 
-    def _solve(self, arm, q, target, bias):
+    def _solve(self, arm, q, target):
+        """Damped least squares from ``q`` to gripper frame ``target``; ``None`` if it stalls."""
+        import torch
+
+        chain = self.robot.arm(arm)[0]
         low, high = self.low[arm], self.high[arm]
         for _ in range(_IK_ITERATIONS):
-            T = self.robot.forward_kinematics(arm, q)
+            with torch.no_grad():
+                J, T = chain.jacobian(torch.as_tensor(q[None], dtype=torch.float64), ret_eef_pose=True)
+            J, T = J[0].numpy(), T[0].numpy()
             err = np.concatenate([target[:3, 3] - T[:3, 3],
                                   Rotation.from_matrix(target[:3, :3] @ T[:3, :3].T).as_rotvec()])
-            done = np.linalg.norm(err[:3]) < _IK_POSITION_TOL and np.linalg.norm(err[3:]) < _IK_ROTATION_TOL
-            if done and bias is None:
+            if np.linalg.norm(err[:3]) < _IK_POSITION_TOL and np.linalg.norm(err[3:]) < _IK_ROTATION_TOL:
                 return q
-            J = self.robot.jacobian(arm, q)
-            JJt = J @ J.T + _DAMPING**2 * np.eye(6)
-            dq = J.T @ np.linalg.solve(JJt, err)
-            if bias is not None:
-                J_pinv = J.T @ np.linalg.inv(JJt)
-                null = (np.eye(self.dof) - J_pinv @ J) @ (0.5 * (bias - q))
-                if done and np.linalg.norm(null) < 1e-4:
-                    return q
-                dq = dq + null
-            scale = max(1.0, float(np.max(np.abs(dq))) / 0.1)  # at most 0.1 rad per iteration
+            dq = J.T @ np.linalg.solve(J @ J.T + _DAMPING**2 * np.eye(6), err)
+            scale = max(1.0, float(np.max(np.abs(dq))) / 0.2)  # at most 0.2 rad per iteration
             q = np.clip(q + dq / scale, low, high)
-        T = self.robot.forward_kinematics(arm, q)
-        ok = (np.linalg.norm(target[:3, 3] - T[:3, 3]) < _IK_POSITION_TOL
-              and np.linalg.norm(Rotation.from_matrix(target[:3, :3] @ T[:3, :3].T).as_rotvec()) < _IK_ROTATION_TOL)
-        return q if ok else None
+        return None
 
     def _line(self, arm, q_grasp, *, step):
         """Joint waypoints ``(n, 7)`` from ``q_grasp`` straight back along the gripper's approach
@@ -500,10 +566,11 @@ class MotionPlanner:
                 raise MotionError(step, f"waypoint {k} of {n} of the {arm} arm's path is in collision")
         return Path(q, poses, w)
 
-    def object_move(self, q_left, q_right, pose_from, pose_to, widths, q_left_goal, q_right_goal,
+    def object_move(self, q_left, q_right, pose_from, pose_to, widths, q_left_goal=None, q_right_goal=None,
                     *, step="move_object"):
         """Both arms carry the object along the SE(3) geodesic from ``pose_from`` to ``pose_to``,
-        arriving at ``q_left_goal``/``q_right_goal`` (the IK solutions at ``pose_to``).
+        arriving at ``q_left_goal``/``q_right_goal`` (IK solutions at ``pose_to``; ``None``:
+        wherever tracking the object takes that arm).
 
         Raises:
           MotionError: the start collides, an arm cannot follow the object (a waypoint out of
@@ -521,14 +588,31 @@ class MotionPlanner:
         paths = {}
         for arm, q0, q1 in (("left", q_left, q_left_goal), ("right", q_right, q_right_goal)):
             grip = np.linalg.solve(pose_from, self.robot.forward_kinematics(arm, q0))  # gripper in the object
-            bias = q0[None] + s[1:, None] * (np.asarray(q1, float) - q0)[None]
-            path = self.track(arm, q0, poses[1:] @ grip, bias, step=f"{step} ({arm} arm)")
+            if q1 is None:
+                paths[arm] = np.concatenate([q0[None], self.track(arm, q0, poses[1:] @ grip, step=f"{step} ({arm} arm)")])
+                continue
+            q1 = np.asarray(q1, float)
+            line = q0[None] + s[:, None] * (q1 - q0)[None]
+            path = self.track(arm, q0, poses[1:] @ grip, line, step=f"{step} ({arm} arm)")
             miss = float(np.max(np.abs(path[-1] - q1)))
+            if miss > 1e-3:
+                # The redundant arm drifted along its self-motion at the final pose: move along
+                # it, the gripper still, to the recorded solution.
+                m = int(math.ceil(2 * miss / self.settings.max_joint_step))
+                back = np.linspace(path[-1], q1, m + 1)
+                path = np.concatenate([path, self.track(arm, path[-1], np.repeat(poses[-1:] @ grip, m, 0), back,
+                                                        step=f"{step} ({arm} arm, self-motion)")])
+                miss = float(np.max(np.abs(path[-1] - q1)))
             if miss > self.settings.max_joint_step:
                 raise MotionError(step, f"the {arm} arm arrives {miss:.3f} rad from its IK solution at "
                                         "the target pose (another IK branch)")
             path[-1] = q1
             paths[arm] = np.concatenate([q0[None], path])
+        n = max(len(paths["left"]), len(paths["right"])) - 1
+        for arm in ARMS:  # the arm that finished first waits while the other moves in place
+            extra = n + 1 - len(paths[arm])
+            paths[arm] = np.concatenate([paths[arm], np.repeat(paths[arm][-1:], extra, 0)])
+        poses = np.concatenate([poses, np.repeat(poses[-1:], n + 1 - len(poses), 0)])
         q = np.concatenate([paths["left"], paths["right"]], axis=1)
         w = np.repeat(np.asarray(widths, float)[None], n + 1, 0)
         for k in range(1, n + 1):
@@ -546,3 +630,144 @@ class MotionPlanner:
         """:func:`time_parameterize` with this planner's limits and settings."""
         return time_parameterize(path, self.vmax, self.amax, t0=t0, sample_period=self.settings.sample_period,
                                  gripper_speed=self.settings.gripper_speed)
+
+    # ---- whole plan steps
+
+    def approach_paths(self, home, config, q_left, q_right, object_pose, widths, margin) -> list:
+        """From ``home (14,)`` to configuration ``config = (pose, left, right)`` with the grasps'
+        joint solutions ``q_left``, ``q_right (7,)`` and closing widths ``widths (2,)``: the left
+        arm approaches and closes, then the right one (the object waits at ``object_pose``, on
+        its support). Returns :class:`StepPath` s.
+
+        Raises:
+          MotionError: the home configuration collides, or an approach finds no path.
+        """
+        dof = self.dof
+        cfg = StepConfiguration(*(int(c) for c in config), float(margin))
+        home = np.asarray(home, float)
+        if home.shape != (2 * dof,):
+            raise ValueError(f"home must be ({2 * dof},) joint angles, got shape {home.shape}")
+        w_open = np.full(2, self.open_width)
+        out = []
+        a = self.approach("left", home[:dof], home[dof:], object_pose, w_open, q_left, (),
+                          step="approach (left arm)")
+        out.append(StepPath("approach", None, "left", cfg, a))
+        w_left = np.array([widths[0], self.open_width])
+        out.append(StepPath("close", None, "left", cfg, self.grip(q_left, home[dof:], object_pose, w_open, w_left)))
+        b = self.approach("right", q_left, home[dof:], object_pose, w_left, q_right, ("left",),
+                          step="approach (right arm)")
+        out.append(StepPath("approach", None, "right", cfg, b))
+        out.append(StepPath("close", None, "right", cfg,
+                            self.grip(q_left, q_right, object_pose, w_left, np.asarray(widths, float))))
+        return out
+
+    def transition_paths(self, transition, object_poses, n_task_poses, joints_at, widths, hold_check) -> list:
+        """The :class:`StepPath` s of a ``transitions.Transition``'s steps.
+
+        The arms start and end at the recorded IK solutions of the task poses. At an
+        intermediate pose an arm is wherever carrying the object took it, and a gripper comes to
+        its new grasp at the solution that carrying the object back reaches the recorded one
+        from (found by tracking from the recorded solution to the intermediate pose): recorded
+        solutions of different poses may lie on different IK branches, which no continuous
+        motion of a holding arm joins. The gravity margins are checked at the joints the arms
+        are really at.
+
+        Args:
+          transition: the transition.
+          object_poses: ``(n, 4, 4)`` the poses its pose indices refer to.
+          n_task_poses: the first ``n_task_poses`` of them are task poses.
+          joints_at: ``f(pose, arm, grasp) -> (7,)`` the recorded IK solution.
+          widths: ``(n_grasps,)`` closing widths of the grasps [m].
+          hold_check: ``f(left, right, object_poses (n, 4, 4), q_left (n, 7), q_right (n, 7))
+            -> (n,)`` gravity margins of the grippers holding grasps ``left``, ``right`` (``None``:
+            open), e.g. ``transitions.TransitionPlanner.path_hold_margins``.
+
+        Raises:
+          MotionError: a step's motion fails (which step and why).
+        """
+        from .transitions import replay_transition
+
+        dof = self.dof
+        pose, left, right = transition.source
+        q = {"left": np.asarray(joints_at(pose, "left", left), float),
+             "right": np.asarray(joints_at(pose, "right", right), float)}
+        w = np.array([widths[left], widths[right]], dtype=float)
+        steps = transition.steps
+        hold_margin = 0.0
+        out = []
+        for n, (step, pose, holding) in enumerate(replay_transition(transition)):
+            kind = step[0]
+            label = f"{' '.join(str(x) for x in step)} before op {transition.before_op}"
+            grasp = {arm: g[1] if isinstance(g, tuple) else g for arm, g in holding.items()}
+            if kind == "move_object":
+                target = step[1]
+                goal = {arm: (np.asarray(joints_at(target, arm, grasp[arm]), float) if target < n_task_poses
+                              else None) for arm in ARMS}
+                path = self.object_move(q["left"], q["right"], object_poses[pose], object_poses[target], w,
+                                        goal["left"], goal["right"], step=label)
+                margins = np.asarray(hold_check(grasp["left"], grasp["right"], path.object_pose,
+                                                path.q[:, :dof], path.q[:, dof:]))
+                k = int(np.argmin(margins))
+                if margins[k] < 1.0:
+                    raise MotionError(label, f"the two grippers' gravity margin drops to {margins[k]:.3f} "
+                                             f"at waypoint {k} of {len(margins)}")
+                q = {"left": path.q[-1, :dof], "right": path.q[-1, dof:]}
+                cfg = StepConfiguration(int(target), int(grasp["left"]), int(grasp["right"]),
+                                        float(margins.min()))
+                out.append(StepPath(kind, int(transition.before_op), None, cfg, path))
+                continue
+            arm = step[1]
+            i = ARMS.index(arm)
+            if kind == "release":
+                hold = {a: (None if a == arm else grasp[a]) for a in ARMS}
+                hold_margin = float(np.asarray(hold_check(hold["left"], hold["right"], object_poses[pose][None],
+                                                          q["left"][None], q["right"][None]))[0])
+                if hold_margin < 1.0:
+                    raise MotionError(label, f"the {ARMS[1 - i]} gripper alone holds with a gravity margin of "
+                                             f"{hold_margin:.3f} at the arms' joints")
+                w_new = w.copy()
+                w_new[i] = self.open_width
+                path = self.grip(q["left"], q["right"], object_poses[pose], w, w_new)
+            elif kind == "move_gripper":
+                grasp[arm] = int(step[2])
+                q_new = self._grasp_joints(arm, grasp[arm], pose, steps[n + 1:], object_poses, n_task_poses,
+                                           joints_at, label)
+                path = self.gripper_move(arm, q["left"], q["right"], object_poses[pose], w, q_new,
+                                         float(widths[grasp[arm]]), step=label)
+                w_new = w
+                q[arm] = q_new
+            else:  # close
+                w_new = w.copy()
+                w_new[i] = widths[grasp[arm]]
+                path = self.grip(q["left"], q["right"], object_poses[pose], w, w_new)
+            w = w_new
+            cfg = StepConfiguration(int(pose), int(grasp["left"]), int(grasp["right"]), hold_margin)
+            out.append(StepPath(kind, int(transition.before_op), arm, cfg, path))
+        return out
+
+    def _grasp_joints(self, arm, grasp, pose, later_steps, object_poses, n_task_poses, joints_at, label):
+        """The joints ``arm`` takes ``grasp`` with at ``pose``: the recorded solution at a task
+        pose; at an intermediate pose the one tracked back from the recorded solution at the
+        task pose the object moves to next."""
+        if pose < n_task_poses:
+            return np.asarray(joints_at(pose, arm, grasp), float)
+        target = next((s[1] for s in later_steps if s[0] == "move_object" and s[1] < n_task_poses), None)
+        if target is None:
+            return np.asarray(joints_at(pose, arm, grasp), float)
+        anchor = np.asarray(joints_at(target, arm, grasp), float)
+        T0, T1 = object_poses[target], object_poses[pose]
+        grip = np.linalg.solve(T0, self.robot.forward_kinematics(arm, anchor))
+        xi = _se3_log(np.linalg.solve(T0, T1))
+        m = max(int(math.ceil(np.linalg.norm(xi[3:]) / self.settings.angle_step)),
+                int(math.ceil(np.linalg.norm(T1[:3, 3] - T0[:3, 3]) / self.settings.cartesian_step)), 1)
+        poses = geodesic(T0, T1, np.linspace(0.0, 1.0, m + 1)[1:])
+        return self.track(arm, anchor, poses @ grip, step=f"{label} (the {arm} arm's grasp)")[-1]
+
+    def time_steps(self, step_paths, t0: float = 0.0) -> tuple:
+        """Time :class:`StepPath` s one after the other from ``t0``; returns :class:`Step` s."""
+        out, t = [], float(t0)
+        for sp in step_paths:
+            traj = self.time(sp.path, t)
+            t = float(traj.t[-1])
+            out.append(Step(sp.kind, sp.op, sp.arm, sp.configuration, traj))
+        return tuple(out)

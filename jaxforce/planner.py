@@ -23,6 +23,7 @@ import dataclasses
 import functools
 import json
 import time
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import jax
@@ -30,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = [
+    "PLAN_SCHEMA",
     "InfeasibleTaskError",
     "Plan",
     "RegraspSequence",
@@ -584,12 +586,35 @@ class Plan:
     margin: np.ndarray | None = None
     sequences: dict | None = None
     baselines_executable: dict | None = None
+    steps: tuple = ()
+    robot: Any = None
+    task: Any = None
+    record: dict | None = None
 
-    def to_dict(self) -> dict:
-        """A JSON-ready summary (plain lists, ints, floats, strings)."""
-        used = sorted({int(g) for c in self.configurations for g in c[1:]}
-                      | {int(s[2]) for t in self.transitions for s in t.steps if s[0] == "move_gripper"})
-        return {
+    def to_dict(self, *, urdf: str | None = None, mesh_file: str = "object.stl") -> dict:
+        """The plan file's content (schema :data:`PLAN_SCHEMA`; plain lists, ints, floats,
+        strings).
+
+        Args:
+          urdf: the ``"robot"`` entry's URDF path (relative to the plan file, or absolute);
+            ``None`` where no URDF was written.
+          mesh_file: the ``"object"`` entry's file, for an object that is not a box.
+        """
+        if self.record is not None:  # a plan read from a file describes itself as it was written
+            sections = dict(self.record)
+        else:
+            used = sorted({int(g) for c in self.configurations for g in c[1:]}
+                          | {int(s[2]) for t in self.transitions for s in t.steps if s[0] == "move_gripper"})
+            sections = {"n_grasps": len(self.grasps), "grasps": _grasps_record(self.grasps, used)}
+            if self.task is not None:
+                sections.update(object=_object_record(self.task.object, mesh_file),
+                                operations=_operations_record(self.task), scene=_scene_record(self.task))
+            if self.robot is not None:
+                sections["robot"] = _robot_record(self.robot, urdf)
+        poses = np.asarray(self.object_poses)
+        grasp_frames = {int(g): np.asarray(v["object_frame"]) for g, v in sections["grasps"].items()}
+        d = {
+            "schema": PLAN_SCHEMA,
             "task": self.task_name,
             "gripper_moves": int(self.gripper_moves),
             "pose_changes": int(self.pose_changes),
@@ -597,7 +622,9 @@ class Plan:
             "configurations": [
                 {"op": i, "kind": self.operation_kinds[i], "pose": int(c[0]), "left": int(c[1]),
                  "right": int(c[2]), "margin": float(m), "q_left": self.q_left[i].tolist(),
-                 "q_right": self.q_right[i].tolist()}
+                 "q_right": self.q_right[i].tolist(),
+                 "gripper_frames": {arm: (poses[int(c[0])] @ grasp_frames[int(g)]).tolist()
+                                    for arm, g in (("left", c[1]), ("right", c[2]))}}
                 for i, (c, m) in enumerate(zip(self.configurations, self.margins))
             ],
             "transitions": [
@@ -605,19 +632,159 @@ class Plan:
                  "steps": [list(s) for s in t.steps], "hold_margins": [float(m) for m in t.hold_margins]}
                 for t in self.transitions
             ],
-            "object_poses": np.asarray(self.object_poses).tolist(),
+            "object_poses": poses.tolist(),
             "n_task_poses": int(self.n_task_poses),
-            "grasps": {str(g): self.grasps.poses[g].tolist() for g in used},
             "baselines": {k: int(v) for k, v in self.baselines.items()},
             "baselines_executable": dict(self.baselines_executable or {}),
-            "n_grasps": len(self.grasps),
             "n_configurations": int(self.n_configurations),
             "replans": int(self.replans),
             "timings": {k: float(v) for k, v in self.timings.items()},
         }
+        d.update(sections)
+        d["steps"] = [_step_record(step) for step in self.steps]
+        return d
 
     def to_json(self, **kwargs) -> str:
         return json.dumps(self.to_dict(), **kwargs)
+
+    def write(self, path) -> Path:
+        """Write the plan file to ``path`` (e.g. ``out/plan.json``) with the robot's URDF beside
+        it (``robot.urdf``, by ``Robot.write_urdf``) and, for an object that is not a box, its
+        mesh (``object.stl``). Returns ``path``."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        urdf = None
+        if self.record is None and self.robot is not None:
+            self.robot.write_urdf(path.parent / "robot.urdf")
+            urdf = "robot.urdf"
+        d = self.to_dict(urdf=urdf)
+        if d.get("object", {}).get("shape") == "mesh" and self.task is not None:
+            self.task.object.mesh.export(path.parent / d["object"]["file"])
+        path.write_text(json.dumps(d, indent=1))
+        return path
+
+    @staticmethod
+    def load(path) -> "Plan":
+        """Read a plan file written by :meth:`write`.
+
+        The result has every field the file holds; ``grasps``, the feasibility tensor and the
+        sequences of the baselines are not in the file (``None``); ``record`` keeps the file's
+        robot, object, operations, scene and grasps entries.
+
+        Raises:
+          ValueError: the file is missing, is not JSON, is of another schema than
+            :data:`PLAN_SCHEMA`, or lacks a field.
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise ValueError(f"plan file {str(path)!r} does not exist")
+        try:
+            d = json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise ValueError(f"plan file {str(path)!r} is not valid JSON: {e}") from None
+        schema = d.get("schema") if isinstance(d, dict) else None
+        if schema != PLAN_SCHEMA:
+            raise ValueError(f"plan file {str(path)!r} has schema {schema!r}; expected {PLAN_SCHEMA!r}")
+        try:
+            return _plan_from_dict(d)
+        except (KeyError, TypeError, IndexError) as e:
+            raise ValueError(f"plan file {str(path)!r}: missing or malformed field {e}") from None
+
+
+# The plan file's schema; a file of any other version is refused by Plan.load.
+PLAN_SCHEMA = "jaxforce.plan/2"
+_RECORDED = ("n_grasps", "grasps", "robot", "object", "operations", "scene")
+
+
+def _grasps_record(grasps, used) -> dict:
+    return {str(g): {"object_frame": grasps.poses[g].tolist(), "width": float(grasps.widths[g]),
+                     "points": grasps.points[g].tolist()} for g in used}
+
+
+def _object_record(obj, mesh_file) -> dict:
+    """A box centred on the object frame's origin is named by its extents; any other shape by
+    its mesh file."""
+    mesh = obj.mesh
+    low, high = mesh.bounds
+    extents = high - low
+    box = (len(mesh.vertices) == 8 and np.allclose(low, -high, atol=1e-9)
+           and abs(mesh.volume - np.prod(extents)) <= 1e-9 * max(np.prod(extents), 1e-12))
+    shape = {"shape": "box", "extents": extents.tolist()} if box else {"shape": "mesh", "file": mesh_file}
+    return {"name": obj.name, **shape, "mass": float(obj.mass), "com": np.asarray(obj.com).tolist()}
+
+
+def _operations_record(task) -> list:
+    from .operations import primitive_forces
+
+    ops = task.operations
+    n = len(ops)
+    direction = ops.forces / np.linalg.norm(ops.forces, axis=1, keepdims=True)
+    primitives = (primitive_forces(ops.forces, ops.half_angles, task.n_primitives) if task.model == "conic"
+                  else np.zeros((n, 0, 3)))
+    return [{"index": i, "kind": ops.kinds[i], "point": ops.points[i].tolist(), "direction": direction[i].tolist(),
+             "force": ops.forces[i].tolist(), "primitives": primitives[i].tolist(),
+             "torque": (ops.torques[i] * direction[i]).tolist()} for i in range(n)]
+
+
+def _scene_record(task) -> dict:
+    table = None if task.table is None else {"center": list(map(float, task.table[0])),
+                                             "size": list(map(float, task.table[1]))}
+    return {"table": table, "tool_radius": float(task.tool_radius), "tool_length": float(task.tool_length)}
+
+
+def _robot_record(robot, urdf) -> dict:
+    return {"urdf": urdf, "joint_names": list(robot.joint_names),
+            "finger_joint_names": list(robot.finger_joint_names), "left_link": robot.left_link,
+            "right_link": robot.right_link,
+            "base_poses": {arm: robot.base_pose(arm).tolist() for arm in ("left", "right")}}
+
+
+def _step_record(step) -> dict:
+    c, tr = step.configuration, step.trajectory
+    return {"kind": step.kind, "op": None if step.op is None else int(step.op), "arm": step.arm,
+            "configuration": {"pose": int(c.pose), "left": int(c.left), "right": int(c.right),
+                              "margin": float(c.margin)},
+            "trajectory": {"t": np.asarray(tr.t).tolist(), "q": np.asarray(tr.q).tolist(),
+                           "object_pose": np.asarray(tr.object_pose).tolist(),
+                           "gripper_width": np.asarray(tr.gripper_width).tolist()}}
+
+
+def _plan_from_dict(d) -> Plan:
+    from .motions import Step, StepConfiguration, Trajectory
+    from .transitions import Transition
+
+    configs = d["configurations"]
+    steps = tuple(
+        Step(s["kind"], s["op"], s["arm"], StepConfiguration(**s["configuration"]),
+             Trajectory(*(np.asarray(s["trajectory"][k], dtype=float)
+                          for k in ("t", "q", "object_pose", "gripper_width"))))
+        for s in d["steps"])
+    transitions = tuple(
+        Transition(t["before_op"], tuple(t["from"]), tuple(t["to"]), tuple(tuple(x) for x in t["steps"]),
+                   tuple(t["hold_margins"])) for t in d["transitions"])
+    return Plan(
+        task_name=d["task"],
+        operation_kinds=tuple(c["kind"] for c in configs),
+        configurations=np.array([[c["pose"], c["left"], c["right"]] for c in configs], dtype=np.int64),
+        margins=np.array([c["margin"] for c in configs], dtype=float),
+        q_left=np.array([c["q_left"] for c in configs], dtype=float),
+        q_right=np.array([c["q_right"] for c in configs], dtype=float),
+        transitions=transitions,
+        gripper_moves=d["gripper_moves"],
+        pose_changes=d["pose_changes"],
+        min_margin=d["min_margin"],
+        object_poses=np.asarray(d["object_poses"], dtype=float),
+        n_task_poses=d["n_task_poses"],
+        grasps=None,
+        joints_intermediate={},
+        baselines=d["baselines"],
+        n_configurations=d["n_configurations"],
+        replans=d["replans"],
+        timings=d["timings"],
+        baselines_executable=d["baselines_executable"],
+        steps=steps,
+        record={k: d[k] for k in _RECORDED if k in d},
+    )
 
 
 def executable_sequence(stable, margin, transition_of, *, poses: bool = True, max_replans: int = 100):
@@ -693,18 +860,26 @@ def _verify_joint_limits(task, obj, grasps, reach, configs, verified, stable, ma
     return any(not stable[i, p, a, b] for i, (p, a, b) in enumerate(configs))
 
 
-def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=None) -> Plan:
+def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=None,
+              motions: bool = True, motion_settings=None, scene=None) -> Plan:
     """Plan a task end to end: grasp sampling -> IK -> dual-arm configurations -> stability ->
-    DP (+ baselines) -> regrasps in the air.
+    DP (+ baselines) -> regrasps in the air -> motions of every step.
 
     Args:
       task: a ``tasks.Task``.
       progress: show progress bars.
-      max_replans: bound on DP re-runs when a regrasp in the air is impossible.
+      max_replans: bound on DP re-runs when a regrasp in the air (or its motion) is impossible.
       cache_dir: IK cache folder (default ``kinematics.default_cache_dir()``).
+      motions: plan the joint trajectories of every step (``Plan.steps``); a transition whose
+        motion fails (no collision-free path within OMPL's time limit, an arm that cannot follow
+        the object, a gravity margin below 1 along the way) is infeasible, and the DP re-plans.
+      motion_settings: ``motions.MotionSettings`` (default: its defaults).
+      scene: the collision scene of the motions (default: ``collisions.collision_scene`` of the
+        task's robot, object, operations, table and tool zone).
 
     Raises:
-      InfeasibleTaskError: an operation has no stable configuration, or no executable plan.
+      InfeasibleTaskError: an operation has no stable configuration, no executable plan, or the
+        approach from the home configuration fails (the message names the step and why).
     """
     from . import grasps as G
     from . import kinematics as K
@@ -760,15 +935,45 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
     valid = np.zeros((n_poses, n_grasps, n_grasps), dtype=bool)
     valid[configs.pose_index, configs.left, configs.right] = True
     tp = TransitionPlanner(obj, task.gripper, grasps, robot, reach, valid, cache_dir=cache_dir)
+    mp, motion_paths, motion_seconds = None, {}, [0.0]
+    if motions:
+        from .motions import MotionError, MotionPlanner, MotionSettings
+
+        if scene is None:
+            from .collisions import collision_scene
+
+            scene = collision_scene(robot, obj, ops, table=task.table, tool_radius=task.tool_radius,
+                                    tool_length=task.tool_length)
+        mp = MotionPlanner(robot, scene, settings=motion_settings or MotionSettings(),
+                           open_width=task.gripper.max_opening)
+
+    def transition_of(before_op, source, target):
+        found = tp.transition(before_op, source, target)
+        if found is None or mp is None:
+            return found
+        key = (tuple(source), tuple(target))
+        if key not in motion_paths:
+            start = time.perf_counter()
+            try:
+                motion_paths[key] = mp.transition_paths(found, tp.poses, tp.n_task_poses, tp.joints_at,
+                                                        grasps.widths, tp.path_hold_margins)
+            except MotionError as e:
+                motion_paths[key] = e
+            motion_seconds[0] += time.perf_counter() - start
+        return None if isinstance(motion_paths[key], Exception) else found
+
     verified: dict = {}  # (pose, left, right) -> (n_ops,) margins with joint-torque limits
     for _ in range(max_replans + 1):
         sequences = {"dp": min_regrasp_sequence(stable, margin, poses=True),
                      "greedy": greedy_sequence(stable, margin, poses=True),
                      "naive": naive_sequence(stable, margin, poses=True)}
         lap("dp")
-        seq, transitions, replans = executable_sequence(stable, margin, tp.transition, poses=True,
+        seq, transitions, replans = executable_sequence(stable, margin, transition_of, poses=True,
                                                         max_replans=max_replans)
         lap("transitions")
+        timings["transitions"] -= motion_seconds[0]
+        timings["motions"] = timings.get("motions", 0.0) + motion_seconds[0]
+        motion_seconds[0] = 0.0
         failed = _verify_joint_limits(task, obj, grasps, reach, seq.configs, verified, stable, margin)
         lap("joint_limits")
         if not failed:
@@ -784,6 +989,10 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
     lap("baseline_check")
     cfg = seq.configs
     margins = margin[np.arange(n_ops), cfg[:, 0], cfg[:, 1], cfg[:, 2]]
+    steps = ()
+    if mp is not None:
+        steps = _plan_steps(task, mp, tp, cfg, margins, motion_paths)
+        lap("motions")
     return Plan(
         task_name=task.name,
         operation_kinds=tuple(ops.kinds),
@@ -807,4 +1016,31 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
         stable=stable,
         margin=margin,
         sequences=sequences,
+        steps=steps,
+        robot=robot,
+        task=task,
     )
+
+
+def _plan_steps(task, mp, tp, configs, margins, transition_paths) -> tuple:
+    """The timed steps of a plan: the approach from home to the first configuration, each
+    operation's hold, and the planned motions of each configuration change between them."""
+    from .motions import MotionError, StepConfiguration, StepPath, home_configuration, stationary
+
+    widths = tp.grasps.widths
+    p, a, b = (int(v) for v in configs[0])
+    q_left, q_right = tp.joints_at(p, "left", a), tp.joints_at(p, "right", b)
+    try:
+        paths = mp.approach_paths(home_configuration(mp.robot), (p, a, b), q_left, q_right, tp.poses[p],
+                                  (widths[a], widths[b]), margins[0])
+    except MotionError as e:
+        raise InfeasibleTaskError(f"task {task.name!r}: {e}") from e
+    for i, state in enumerate(configs):
+        state = tuple(int(v) for v in state)
+        if i and state != tuple(int(v) for v in configs[i - 1]):
+            paths += transition_paths[(tuple(int(v) for v in configs[i - 1]), state)]
+        p, a, b = state
+        hold = stationary(tp.joints_at(p, "left", a), tp.joints_at(p, "right", b), tp.poses[p],
+                          (widths[a], widths[b]), mp.settings.operation_duration)
+        paths.append(StepPath("operation", i, None, StepConfiguration(p, a, b, float(margins[i])), hold))
+    return mp.time_steps(paths)

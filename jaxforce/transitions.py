@@ -20,11 +20,11 @@ feasible pose wins, ties within a group by the larger holding margin. Gradient a
 more candidate per hold, ranked by its angle like the others; where it finds none, the sampled
 candidates are all there is.
 
-What is checked, and what is not: reachability (FK-verified IK) of every gripper at every pose
-it is at, gravity stability of every hold (one and two grippers), collision-freedom of the two
-grippers (relative to each other, so independent of the object pose). The motion *between* poses
-is not checked (no path planning): the object is assumed to turn without the arms passing
-through joint limits or each other.
+What is checked here: reachability (FK-verified IK) of every gripper at every pose it is at,
+gravity stability of every hold (one and two grippers), collision-freedom of the two grippers
+(relative to each other, so independent of the object pose). The motions between poses, with
+the arms' links collision-checked, are ``motions.py``'s; :meth:`TransitionPlanner.path_hold_margins`
+checks gravity stability along them.
 """
 
 from __future__ import annotations
@@ -200,6 +200,44 @@ class TransitionPlanner:
             self._collide_cache[key] = left != right and not grippers_collide(
                 self.gripper, g.poses[left], g.widths[left], g.poses[right], g.widths[right])
         return self._collide_cache[key]
+
+    def path_hold_margins(self, left, right, object_poses, q_left, q_right) -> np.ndarray:
+        """Gravity safety factors ``(n,)`` of the grippers holding grasps ``left`` and ``right``
+        (either ``None``: that gripper is open) along a path: the object at ``object_poses
+        (n, 4, 4)``, the arms at ``q_left``, ``q_right (n, n_dof)`` (their Jacobians there give the
+        joint-torque limits; an open arm's are ignored)."""
+        poses = np.asarray(object_poses, dtype=float).reshape(-1, 4, 4)
+        n = len(poses)
+        held = [(arm, g, q) for arm, g, q in (("left", left, q_left), ("right", right, q_right)) if g is not None]
+        if not held:
+            raise ValueError("path_hold_margins needs at least one holding gripper")
+        fields = {}
+        for arm, q in (("left", q_left), ("right", q_right)):
+            q = np.asarray(q, dtype=float).reshape(n, -1)
+            J = self.robot.jacobian(arm, q)
+            fields[f"reachable_{arm}"] = np.ones((n, 2), dtype=bool)
+            fields[f"q_{arm}"] = np.stack([q, q], axis=1)
+            fields[f"jacobian_{arm}"] = np.stack([J, J], axis=1)
+            fields[f"flipped_{arm}"] = np.zeros((n, 2), dtype=bool)
+        along = Reachability(object_poses=poses, tau_max_left=self.reach.tau_max_left,
+                             tau_max_right=self.reach.tau_max_right, **fields)
+        index = np.arange(n)
+        if len(held) == 2:
+            sub = self.grasps.subset(np.array([left, right]))
+            cs = Configurations(index, np.zeros(n, dtype=int), np.ones(n, dtype=int)).contact_set(
+                self.gripper, sub, along, **self.contact_kw)
+        else:
+            arm, g, _ = held[0]
+            cs = single_arm_contact_set(self.gripper, self.grasps.subset(np.array([g, g])), along, index,
+                                        np.zeros(n, dtype=int), arm=arm, **self.contact_kw)
+        return hold_margins(cs, self.obj, poses[:, :3, :3], edges=self.edges)
+
+    def joints_at(self, pose: int, arm: str, grasp: int) -> np.ndarray:
+        """``(n_dof,)`` the IK solution of ``arm`` at ``grasp`` with the object at ``pose`` (a
+        task pose or an intermediate pose this planner added)."""
+        if pose < self.n_task_poses:
+            return np.asarray(getattr(self.reach, f"q_{arm}")[pose, grasp])
+        return np.asarray(self.joints[(pose, arm, grasp)])
 
     # ---- transitions
 
