@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -101,10 +100,9 @@ def _plan(args) -> int:
         _enable_compile_cache()
     task = _load(args)
     plan = planner.plan_task(task, progress=not args.quiet)
-    summary = plan.to_dict()
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "plan.json").write_text(json.dumps(summary, indent=2))
+    plan.write(out / "plan.json")  # with the robot's URDF beside it
+    summary = plan.to_dict()
     if not args.no_figure:
         from . import plots
 

@@ -34,7 +34,6 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-from scipy.linalg import expm
 from scipy.spatial.transform import Rotation
 
 __all__ = [
@@ -64,8 +63,9 @@ PANDA_HOME = np.array([0.0, -math.pi / 4, 0.0, -3 * math.pi / 4, 0.0, math.pi / 
 
 _IK_POSITION_TOL = 1e-4  # m, a tracked waypoint counts as reached within this
 _IK_ROTATION_TOL = 1e-3  # rad
-_IK_ITERATIONS = 40
+_IK_ITERATIONS = 25
 _DAMPING = 1e-2
+_LIMIT_GAIN = 0.02  # null-space step away from the joint limits, per iteration [rad]
 
 
 class MotionError(ValueError):
@@ -259,11 +259,20 @@ def geodesic(T0, T1, s) -> np.ndarray:
     (``T0 exp(s log(T0^-1 T1))``: a constant-velocity screw motion in the body frame)."""
     T0 = np.asarray(T0, float)
     xi = _se3_log(np.linalg.solve(T0, np.asarray(T1, float)))
-    X = np.zeros((4, 4))
-    X[:3, :3], X[:3, 3] = _hat(xi[3:]), xi[:3]
-    out = np.stack([T0 @ expm(float(f) * X) for f in np.atleast_1d(s)])
-    out[:, 3] = (0.0, 0.0, 0.0, 1.0)
-    return out
+    s = np.atleast_1d(np.asarray(s, float))
+    phi = s[:, None] * xi[None, 3:]
+    theta = np.linalg.norm(phi, axis=1)
+    W = np.stack([_hat(p) for p in phi])
+    small = theta < 1e-9
+    th = np.where(small, 1.0, theta)
+    a = np.where(small, 0.5, (1 - np.cos(th)) / th**2)
+    b = np.where(small, 1.0 / 6.0, (th - np.sin(th)) / th**3)
+    V = np.eye(3) + a[:, None, None] * W + b[:, None, None] * W @ W
+    out = np.zeros((len(s), 4, 4))
+    out[:, :3, :3] = Rotation.from_rotvec(phi).as_matrix()
+    out[:, :3, 3] = np.einsum("nij,nj->ni", V, s[:, None] * xi[None, :3])
+    out[:, 3, 3] = 1.0
+    return T0 @ out
 
 
 def joint_velocity_limits(robot) -> np.ndarray:
@@ -408,39 +417,65 @@ class MotionPlanner:
 
     # ---- tracking (damped least squares)
 
-    def track(self, arm, q0, targets, line=None, *, step="tracking"):
-        """Joint waypoints ``(n, 7)`` of ``arm`` following gripper frames ``targets (n, 4, 4)``,
-        each solved from the previous waypoint (the first from ``q0``). ``line (n + 1, 7)``: a
-        joint-space line (starting at ``q0``) whose increments are added to each warm start, so
-        that the redundant arm drifts along it instead of wherever the least-squares steps take
-        it.
+    def track(self, q0: dict, target_at, s_grid, line_at=None, *, step="tracking"):
+        """Joint waypoints of the arms in ``q0`` (``{arm: (7,)}``) following gripper frames
+        ``target_at(arm, s) -> (4, 4)`` for path parameters ``s_grid`` (from 0, where the arms are
+        at ``q0``, increasing), each waypoint solved from the previous one. Where a waypoint is
+        out of reach or needs a joint step above ``max_joint_step``, the interval before it is
+        halved (down to 1/8 of the grid's spacing): a fast stretch near a singularity passes, a
+        jump between IK branches does not. ``line_at(arm, s) -> (7,)``: a joint-space line whose
+        increments are added to each warm start, so that the redundant arm moves along it
+        rather than wherever the least-squares steps take it.
+
+        Returns:
+          ``(s (m,), {arm: (m, 7)})``, ``s[0] = 0`` and the arms at ``q0`` there.
 
         Raises:
-          MotionError: a waypoint is not reached within the IK tolerances, or is reached only
-            by a joint step above ``max_joint_step``.
+          MotionError: a waypoint cannot be reached continuously.
         """
-        q = np.asarray(q0, float).copy()
-        out = np.empty((len(targets), self.dof))
-        for k, target in enumerate(targets):
-            previous = q.copy()
-            guess = q if line is None else np.clip(q + line[k + 1] - line[k], self.low[arm], self.high[arm])
-            q = self._solve(arm, guess, target)
-            if q is None:
-                raise MotionError(step, f"the {arm} arm cannot reach waypoint {k + 1} of {len(targets)} "
-                                        f"(gripper at {np.round(target[:3, 3], 3).tolist()} m)")
-            jump = float(np.max(np.abs(q - previous)))
-            if jump > self.settings.max_joint_step:
-                raise MotionError(step, f"the {arm} arm jumps {jump:.3f} rad at waypoint {k + 1} of "
-                                        f"{len(targets)} (more than max_joint_step {self.settings.max_joint_step})")
-            out[k] = q
-        return out
+        arms = tuple(q0)
+        out_s = [0.0]
+        out_q = {arm: [np.asarray(q0[arm], float)] for arm in arms}
+        min_ds = float(np.min(np.diff(s_grid))) / 8 if len(s_grid) > 1 else 1.0
+        todo = [float(v) for v in s_grid[1:][::-1]]
+        while todo:
+            s_next, s_prev = todo[-1], out_s[-1]
+            solved, why = {}, None
+            for arm in arms:
+                q_prev = out_q[arm][-1]
+                guess = q_prev
+                if line_at is not None:
+                    guess = np.clip(q_prev + line_at(arm, s_next) - line_at(arm, s_prev), self.low[arm], self.high[arm])
+                q = self._solve(arm, guess, target_at(arm, s_next))
+                if q is None:
+                    why = f"the {arm} arm cannot reach the gripper frame at s = {s_next:.3f}"
+                    break
+                jump = float(np.max(np.abs(q - q_prev)))
+                if jump > self.settings.max_joint_step:
+                    why = (f"the {arm} arm jumps {jump:.3f} rad at s = {s_next:.3f} (more than "
+                           f"max_joint_step {self.settings.max_joint_step}: another IK branch)")
+                    break
+                solved[arm] = q
+            if why is None:
+                todo.pop()
+                out_s.append(s_next)
+                for arm in arms:
+                    out_q[arm].append(solved[arm])
+            elif s_next - s_prev < min_ds:
+                raise MotionError(step, why)
+            else:
+                todo.append(0.5 * (s_prev + s_next))
+        return np.array(out_s), {arm: np.array(v) for arm, v in out_q.items()}
 
     def _solve(self, arm, q, target):
-        """Damped least squares from ``q`` to gripper frame ``target``; ``None`` if it stalls."""
+        """Damped least squares from ``q`` to gripper frame ``target``, its null-space motion
+        pushing the joints away from their limits, joints at a limit clamped; ``None`` if it
+        stalls."""
         import torch
 
         chain = self.robot.arm(arm)[0]
         low, high = self.low[arm], self.high[arm]
+        mid, half = 0.5 * (low + high), 0.5 * (high - low)
         for _ in range(_IK_ITERATIONS):
             with torch.no_grad():
                 J, T = chain.jacobian(torch.as_tensor(q[None], dtype=torch.float64), ret_eef_pose=True)
@@ -449,7 +484,17 @@ class MotionPlanner:
                                   Rotation.from_matrix(target[:3, :3] @ T[:3, :3].T).as_rotvec()])
             if np.linalg.norm(err[:3]) < _IK_POSITION_TOL and np.linalg.norm(err[3:]) < _IK_ROTATION_TOL:
                 return q
-            dq = J.T @ np.linalg.solve(J @ J.T + _DAMPING**2 * np.eye(6), err)
+            # A joint at a limit that the step would push further is taken out of the step, so
+            # that the other joints do its share instead of the clipped step stalling.
+            free = np.ones(self.dof, dtype=bool)
+            for _ in range(self.dof):
+                Jf = J * free
+                J_pinv = Jf.T @ np.linalg.inv(Jf @ Jf.T + _DAMPING**2 * np.eye(6))
+                dq = J_pinv @ err + (np.eye(self.dof) - J_pinv @ Jf) @ (-_LIMIT_GAIN * (q - mid) / half * free)
+                blocked = free & (((q <= low + 1e-9) & (dq < 0)) | ((q >= high - 1e-9) & (dq > 0)))
+                if not blocked.any():
+                    break
+                free &= ~blocked
             scale = max(1.0, float(np.max(np.abs(dq))) / 0.2)  # at most 0.2 rad per iteration
             q = np.clip(q + dq / scale, low, high)
         return None
@@ -457,12 +502,16 @@ class MotionPlanner:
     def _line(self, arm, q_grasp, *, step):
         """Joint waypoints ``(n, 7)`` from ``q_grasp`` straight back along the gripper's approach
         axis by ``retreat`` metres (waypoint 0 is ``q_grasp``)."""
-        T = self.robot.forward_kinematics(arm, np.asarray(q_grasp, float))
+        q_grasp = np.asarray(q_grasp, float)
+        T = self.robot.forward_kinematics(arm, q_grasp)
+
+        def target_at(_, s):
+            out = T.copy()
+            out[:3, 3] = T[:3, 3] - s * self.settings.retreat * T[:3, 2]
+            return out
+
         n = max(int(math.ceil(self.settings.retreat / self.settings.cartesian_step)), 1)
-        offsets = np.linspace(0.0, self.settings.retreat, n + 1)[1:]
-        targets = np.repeat(T[None], n, 0)
-        targets[:, :3, 3] = T[:3, 3] - offsets[:, None] * T[:3, 2]
-        return np.concatenate([np.asarray(q_grasp, float)[None], self.track(arm, q_grasp, targets, step=step)])
+        return self.track({arm: q_grasp}, target_at, np.linspace(0.0, 1.0, n + 1), step=step)[1][arm]
 
     # ---- free-space motion (OMPL)
 
@@ -583,36 +632,42 @@ class MotionPlanner:
         centre_move = np.linalg.norm(pose_to[:3, 3] - pose_from[:3, 3])
         n = max(int(math.ceil(np.linalg.norm(xi[3:]) / self.settings.angle_step)),
                 int(math.ceil(centre_move / self.settings.cartesian_step)), 1)
-        s = np.linspace(0.0, 1.0, n + 1)
+        start = {"left": q_left, "right": q_right}
+        goal = {"left": q_left_goal, "right": q_right_goal}
+        grip = {arm: np.linalg.solve(pose_from, self.robot.forward_kinematics(arm, start[arm])) for arm in ARMS}
+        lines = {arm: None if goal[arm] is None else np.asarray(goal[arm], float) - start[arm] for arm in ARMS}
+
+        def target_at(arm, s):
+            return geodesic(pose_from, pose_to, s)[0] @ grip[arm]
+
+        def line_at(arm, s):
+            return start[arm] + s * lines[arm] if lines[arm] is not None else start[arm]
+
+        s, tracked = self.track(start, target_at, np.linspace(0.0, 1.0, n + 1), line_at, step=step)
         poses = geodesic(pose_from, pose_to, s)
-        paths = {}
-        for arm, q0, q1 in (("left", q_left, q_left_goal), ("right", q_right, q_right_goal)):
-            grip = np.linalg.solve(pose_from, self.robot.forward_kinematics(arm, q0))  # gripper in the object
-            if q1 is None:
-                paths[arm] = np.concatenate([q0[None], self.track(arm, q0, poses[1:] @ grip, step=f"{step} ({arm} arm)")])
+        for arm in ARMS:
+            if goal[arm] is None:
                 continue
-            q1 = np.asarray(q1, float)
-            line = q0[None] + s[:, None] * (q1 - q0)[None]
-            path = self.track(arm, q0, poses[1:] @ grip, line, step=f"{step} ({arm} arm)")
-            miss = float(np.max(np.abs(path[-1] - q1)))
+            q1 = np.asarray(goal[arm], float)
+            miss = float(np.max(np.abs(tracked[arm][-1] - q1)))
             if miss > 1e-3:
                 # The redundant arm drifted along its self-motion at the final pose: move along
-                # it, the gripper still, to the recorded solution.
+                # it, the gripper still, to the recorded solution (the other arm waits).
+                q_end = tracked[arm][-1]
                 m = int(math.ceil(2 * miss / self.settings.max_joint_step))
-                back = np.linspace(path[-1], q1, m + 1)
-                path = np.concatenate([path, self.track(arm, path[-1], np.repeat(poses[-1:] @ grip, m, 0), back,
-                                                        step=f"{step} ({arm} arm, self-motion)")])
-                miss = float(np.max(np.abs(path[-1] - q1)))
+                _, back = self.track({arm: q_end}, lambda a, _: poses[-1] @ grip[a], np.linspace(0.0, 1.0, m + 1),
+                                     lambda a, u: q_end + u * (q1 - q_end), step=f"{step} ({arm} arm, self-motion)")
+                other = ARMS[1 - ARMS.index(arm)]
+                tracked[arm] = np.concatenate([tracked[arm], back[arm][1:]])
+                tracked[other] = np.concatenate([tracked[other], np.repeat(tracked[other][-1:], m, 0)])
+                poses = np.concatenate([poses, np.repeat(poses[-1:], m, 0)])
+                miss = float(np.max(np.abs(tracked[arm][-1] - q1)))
             if miss > self.settings.max_joint_step:
                 raise MotionError(step, f"the {arm} arm arrives {miss:.3f} rad from its IK solution at "
                                         "the target pose (another IK branch)")
-            path[-1] = q1
-            paths[arm] = np.concatenate([q0[None], path])
-        n = max(len(paths["left"]), len(paths["right"])) - 1
-        for arm in ARMS:  # the arm that finished first waits while the other moves in place
-            extra = n + 1 - len(paths[arm])
-            paths[arm] = np.concatenate([paths[arm], np.repeat(paths[arm][-1:], extra, 0)])
-        poses = np.concatenate([poses, np.repeat(poses[-1:], n + 1 - len(poses), 0)])
+            tracked[arm][-1] = q1
+        paths = tracked
+        n = len(poses) - 1
         q = np.concatenate([paths["left"], paths["right"]], axis=1)
         w = np.repeat(np.asarray(widths, float)[None], n + 1, 0)
         for k in range(1, n + 1):
@@ -754,14 +809,25 @@ class MotionPlanner:
         target = next((s[1] for s in later_steps if s[0] == "move_object" and s[1] < n_task_poses), None)
         if target is None:
             return np.asarray(joints_at(pose, arm, grasp), float)
-        anchor = np.asarray(joints_at(target, arm, grasp), float)
-        T0, T1 = object_poses[target], object_poses[pose]
-        grip = np.linalg.solve(T0, self.robot.forward_kinematics(arm, anchor))
+        return self.carry(arm, joints_at(target, arm, grasp), object_poses[target], object_poses[pose],
+                          step=f"{label} (the {arm} arm's grasp)")
+
+    def carry(self, arm, q, pose_from, pose_to, *, step="carry") -> np.ndarray:
+        """``(7,)`` where ``arm``, at ``q`` with the object at ``pose_from``, ends when its gripper
+        follows the object along the geodesic to ``pose_to`` (warm-started tracking).
+
+        Raises:
+          MotionError: it cannot follow continuously.
+        """
+        q = np.asarray(q, float)
+        T0, T1 = np.asarray(pose_from, float), np.asarray(pose_to, float)
+        grip = np.linalg.solve(T0, self.robot.forward_kinematics(arm, q))
         xi = _se3_log(np.linalg.solve(T0, T1))
         m = max(int(math.ceil(np.linalg.norm(xi[3:]) / self.settings.angle_step)),
                 int(math.ceil(np.linalg.norm(T1[:3, 3] - T0[:3, 3]) / self.settings.cartesian_step)), 1)
-        poses = geodesic(T0, T1, np.linspace(0.0, 1.0, m + 1)[1:])
-        return self.track(arm, anchor, poses @ grip, step=f"{label} (the {arm} arm's grasp)")[-1]
+        _, tracked = self.track({arm: q}, lambda a, s: geodesic(T0, T1, s)[0] @ grip,
+                                np.linspace(0.0, 1.0, m + 1), step=step)
+        return tracked[arm][-1]
 
     def time_steps(self, step_paths, t0: float = 0.0) -> tuple:
         """Time :class:`StepPath` s one after the other from ``t0``; returns :class:`Step` s."""

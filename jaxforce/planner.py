@@ -884,7 +884,7 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
     from . import grasps as G
     from . import kinematics as K
     from .stability import configuration_margins
-    from .transitions import TransitionPlanner
+    from .transitions import Transition, TransitionPlanner
 
     timings = {}
     clock = time.perf_counter()
@@ -934,7 +934,6 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
     check_feasible(stable, margin)
     valid = np.zeros((n_poses, n_grasps, n_grasps), dtype=bool)
     valid[configs.pose_index, configs.left, configs.right] = True
-    tp = TransitionPlanner(obj, task.gripper, grasps, robot, reach, valid, cache_dir=cache_dir)
     mp, motion_paths, motion_seconds = None, {}, [0.0]
     if motions:
         from .motions import MotionError, MotionPlanner, MotionSettings
@@ -943,9 +942,29 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
             from .collisions import collision_scene
 
             scene = collision_scene(robot, obj, ops, table=task.table, tool_radius=task.tool_radius,
-                                    tool_length=task.tool_length)
+                                    tool_length=task.tool_length, gripper=task.gripper)
         mp = MotionPlanner(robot, scene, settings=motion_settings or MotionSettings(),
                            open_width=task.gripper.max_opening)
+
+    single_paths = {}  # (source, target, steps) -> the motions of a single gripper move
+
+    def motion_filter(source, target, steps, hold_margins, new_pose):
+        # A candidate regrasp in the air is kept only where its motions exist: the transition
+        # planner then tries its next candidate instead of the DP re-planning around the edge.
+        start = time.perf_counter()
+        poses = list(tp.poses) + ([np.asarray(new_pose)] if new_pose is not None else [])
+        candidate = Transition(0, tuple(source), tuple(target), tuple(steps), tuple(hold_margins))
+        try:
+            single_paths[(candidate.source, candidate.target, candidate.steps)] = mp.transition_paths(
+                candidate, poses, tp.n_task_poses, tp.joints_at, grasps.widths, tp.path_hold_margins)
+            ok = True
+        except MotionError:
+            ok = False
+        motion_seconds[0] += time.perf_counter() - start
+        return ok
+
+    tp = TransitionPlanner(obj, task.gripper, grasps, robot, reach, valid, cache_dir=cache_dir,
+                           motion_filter=motion_filter if motions else None)
 
     def transition_of(before_op, source, target):
         found = tp.transition(before_op, source, target)
@@ -955,8 +974,10 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
         if key not in motion_paths:
             start = time.perf_counter()
             try:
-                motion_paths[key] = mp.transition_paths(found, tp.poses, tp.n_task_poses, tp.joints_at,
-                                                        grasps.widths, tp.path_hold_margins)
+                cached = single_paths.get((found.source, found.target, found.steps))
+                motion_paths[key] = [p._replace(op=int(before_op)) for p in cached] if cached else \
+                    mp.transition_paths(found, tp.poses, tp.n_task_poses, tp.joints_at, grasps.widths,
+                                        tp.path_hold_margins)
             except MotionError as e:
                 motion_paths[key] = e
             motion_seconds[0] += time.perf_counter() - start

@@ -57,6 +57,8 @@ DEFAULT_N_AXES = 14
 # of compiled shapes serves a whole plan. (CPU calls are not: the solver cuts them into padded
 # pieces of its own.)
 _MIN_BATCH = 16
+# Intermediate poses per candidate group whose motions are checked (``motion_filter``).
+_MOTION_CHECKS = 4
 _PER_GRASP_FIELDS = ("reachable_left", "reachable_right", "q_left", "q_right", "jacobian_left",
                      "jacobian_right", "flipped_left", "flipped_right")
 
@@ -138,12 +140,17 @@ class TransitionPlanner:
       edges, soft, joint_limits: contact model of the gravity checks (as for the plan).
       n_axes, angles_deg: the intermediate pose search (rings of ``n_axes`` rotations per angle).
       ik_settings, cache_dir, use_cache: passed to ``kinematics.reachability``.
+      motion_filter: ``f(source, target, steps, hold_margins, new_pose) -> bool``: whether the
+        robot can move through a candidate single gripper move (its configurations, steps and
+        margins as a :class:`Transition`'s; ``new_pose (4, 4)``: the intermediate pose its steps
+        name by the next free pose index, or ``None`` where they name known poses only).
+        Candidates it rejects are skipped (``None``: every candidate is accepted).
     """
 
     def __init__(self, obj, gripper, grasps: Grasps, robot, reach, valid, *, edges: int = 8,
                  soft: bool = True, joint_limits: bool = True, n_axes: int = DEFAULT_N_AXES,
                  angles_deg=DEFAULT_ANGLES_DEG, ik_settings: IKSettings = IKSettings(),
-                 cache_dir=None, use_cache: bool = True, optimize_poses: bool = True):
+                 cache_dir=None, use_cache: bool = True, optimize_poses: bool = True, motion_filter=None):
         valid = np.asarray(valid, dtype=bool)
         n_poses, n_grasps = reach.reachable_left.shape
         if valid.shape != (n_poses, n_grasps, n_grasps):
@@ -168,6 +175,7 @@ class TransitionPlanner:
         self._rings = {}
         self._ring_ik = {}
         self.optimize_poses = optimize_poses
+        self.motion_filter = motion_filter
         self._optax_poses = {}
 
     # ---- gravity checks at task poses (cached)
@@ -303,8 +311,9 @@ class TransitionPlanner:
             if x != q and self.task_dual_margin(x, *_config(arm, new, hold)) < 1.0:
                 continue
             m = self.task_hold_margin(x, hold_arm, hold)
-            if m >= 1.0:
-                return self._steps(p, x, q, arm, new), (m,)
+            steps = self._steps(p, x, q, arm, new)
+            if m >= 1.0 and (self.motion_filter is None or self.motion_filter(source, target, steps, (m,), None)):
+                return steps, (m,)
 
         # 2. intermediate poses about the COM, ring by ring (nearest first)
         if not self.grippers_free(*_config(arm, new, hold)):
@@ -337,14 +346,23 @@ class TransitionPlanner:
             good = (checks[0] >= 1.0) & (checks[1] >= 1.0) & (single >= 1.0)
             if not good.any():
                 continue
-            best = int(np.argmax(np.where(good, single, -np.inf)))
+            best = None
+            # the best holds first; a few per group, each costing a closed-chain motion check
             x = len(self.poses)
+            steps = self._steps(p, x, q, arm, new)
+            for j in np.argsort(-np.where(good, single, -np.inf))[: min(int(good.sum()), _MOTION_CHECKS)]:
+                if self.motion_filter is None or self.motion_filter(source, target, steps, (float(single[j]),),
+                                                                    ring[k[j]]):
+                    best = int(j)
+                    break
+            if best is None:
+                continue
             self.poses.append(ring[k[best]])
             q_arm = getattr(rc, f"q_{arm}")[k[best]]
             self.joints[(x, arm, old)] = q_arm[0]
             self.joints[(x, arm, new)] = q_arm[1]
             self.joints[(x, hold_arm, hold)] = getattr(rc, f"q_{hold_arm}")[k[best], 2]
-            return self._steps(p, x, q, arm, new), (float(single[best]),)
+            return steps, (float(single[best]),)
         return None
 
     def _candidate_groups(self, p, hold):
