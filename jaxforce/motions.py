@@ -59,7 +59,7 @@ ARMS = ("left", "right")
 # rad/s^2, joints 1-7, from Franka Emika's Panda datasheet ("Robot and interface specifications").
 PANDA_ACCELERATION_LIMITS = np.array([15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0])
 # rad, joints 1-7: the Panda SRDF's "default" group state (``panda_description/srdf/panda.srdf``).
-PANDA_HOME = np.array([0.0, -math.pi / 4, 0.0, -3 * math.pi / 4, 0.0, math.pi / 2, math.pi / 4])
+PANDA_HOME = np.array([0.0, -0.785398, 0.0, -2.35619, 0.0, 1.5707, 0.785398])
 
 _IK_POSITION_TOL = 1e-4  # m, a tracked waypoint counts as reached within this
 _IK_ROTATION_TOL = 1e-3  # rad
@@ -316,8 +316,8 @@ def time_parameterize(path: Path, vmax, amax, *, t0: float = 0.0, sample_period:
                       gripper_speed: float = 0.1) -> Trajectory:
     """Time a path: each segment a synchronized trapezoidal profile at rest at its ends, lasting
     at least as long as its gripper opening change needs at ``gripper_speed``; the whole path at
-    least ``path.min_duration``. Sampled every ``sample_period`` seconds from ``t0``, plus each
-    path's last waypoint.
+    least ``path.min_duration``. Sampled every ``sample_period`` seconds from ``t0`` and at every
+    waypoint (where the profile is at rest).
 
     Args:
       path: the :class:`Path`.
@@ -343,10 +343,16 @@ def time_parameterize(path: Path, vmax, amax, *, t0: float = 0.0, sample_period:
         durations.append(T)
     total = float(np.sum(durations))
     extra = max(0.0, path.min_duration - total)
+    if total == 0.0:  # a hold: its two ends say all
+        t_rel = np.array([0.0, extra])
+        return Trajectory(t0 + t_rel, q[[0, -1]], poses[[0, -1]], widths[[0, -1]])
     n = max(int(math.ceil((total + extra) / sample_period - 1e-9)), 1)
-    t_rel = np.minimum(np.arange(n + 1) * sample_period, total + extra)
-    t_rel[-1] = total + extra
     ends = np.cumsum([0.0] + durations)
+    # every waypoint is a sample (where the arm stops), so that interpolating the samples
+    # linearly never cuts a corner of the checked path
+    grid = np.minimum(np.arange(n + 1) * sample_period, total + extra)
+    t_rel = np.unique(np.concatenate([grid, ends, [total + extra]]))
+    t_rel = t_rel[np.r_[True, np.diff(t_rel) > 1e-9 * sample_period]]
     out_q = np.empty((len(t_rel), q.shape[1]))
     out_pose = np.empty((len(t_rel), 4, 4))
     out_w = np.empty((len(t_rel), widths.shape[1]))
@@ -361,6 +367,20 @@ def time_parameterize(path: Path, vmax, amax, *, t0: float = 0.0, sample_period:
         out_w[i] = widths[k] + s * (widths[k + 1] - widths[k])
         out_pose[i] = poses[k] if np.allclose(poses[k], poses[k + 1]) else geodesic(poses[k], poses[k + 1], s)[0]
     return Trajectory(t0 + t_rel, out_q, out_pose, out_w)
+
+
+_OMPL_SEEDED = []
+
+
+def _seed_ompl(seed):
+    """OMPL's one random seed, set before its first sampler exists (it refuses a later one):
+    the motions of a process are reproducible from its first planner's seed on."""
+    from ompl import util as ou
+
+    ou.setLogLevel(ou.LogLevel.LOG_ERROR)
+    if not _OMPL_SEEDED:
+        ou.RNG.setSeed(int(seed) + 1)  # OMPL takes 0 as "no seed given"
+        _OMPL_SEEDED.append(int(seed))
 
 
 class MotionPlanner:
@@ -392,18 +412,18 @@ class MotionPlanner:
         self.amax = np.tile(acc, 2) * settings.acceleration_scale
         self.low = {arm: np.asarray(robot.arm(arm)[1], float) for arm in ARMS}
         self.high = {arm: np.asarray(robot.arm(arm)[2], float) for arm in ARMS}
-        from ompl import util as ou
-
-        ou.setLogLevel(ou.LogLevel.LOG_ERROR)
-        ou.RNG.setSeed(int(settings.seed) + 1)  # OMPL takes 0 as "no seed given"
+        _seed_ompl(settings.seed)
 
     # ---- checks
 
     def in_collision(self, q_left, q_right, object_pose, widths, holding) -> bool:
-        """Whether one state collides (``holding``: the arms whose fingers may touch the object)."""
+        """Whether one state of a motion collides (``holding``: the arms whose fingers may touch
+        the object). No operation's tool zone counts: the person withdraws the tool while the
+        robot regrasps or moves the object (an operation's own zone is its hold's, checked with
+        the configuration)."""
         return bool(self.scene.state_in_collision(np.asarray(q_left, float), np.asarray(q_right, float),
                                                   np.asarray(object_pose, float), np.asarray(widths, float),
-                                                  holding=tuple(holding)))
+                                                  holding=tuple(holding), operations=()))
 
     def within_limits(self, arm, q) -> bool:
         return bool(np.all(q >= self.low[arm] - 1e-9) and np.all(q <= self.high[arm] + 1e-9))

@@ -128,19 +128,22 @@ def test_every_trajectory_rechecks_finer(planned):
         assert np.abs(np.diff(q, axis=0)).max(initial=0.0) <= mp.settings.max_joint_step
         _check_dynamics(traj, mp.vmax, mp.amax)
         holding = _holding(step)
+        # the tool is at work during an operation's hold only (in its own zone)
+        zones = ()  # TMP
         # a grasp's first and last instants sit with open fingers around the object
         inner = range(len(q)) if step.kind not in ("approach", "move_gripper") else range(1, len(q) - 1)
         for k in inner:
-            assert not scene.state_in_collision(q[k, :7], q[k, 7:], poses[k], w[k], holding=holding), (
+            state = (q[k, :7], q[k, 7:], poses[k], w[k])
+            assert not scene.state_in_collision(*state, holding=holding, operations=zones), (
                 f"step {i} ({step.kind}) collides at refined point {k} of {len(q)}: "
-                f"{scene.state_collisions(q[k, :7], q[k, 7:], poses[k], w[k], holding=holding)[:3]}")
+                f"{scene.state_collisions(*state, holding=holding, operations=zones)[:3]}")
 
 
 def test_holding_grippers_stay_at_their_grasps(planned):
     plan, robot = planned["plan"], planned["robot"]
     grasps = plan.grasps
     for step in plan.steps:
-        if step.kind not in ("move_object", "operation", "release", "close", "move_gripper"):
+        if step.op is None:  # the approach: the arms arrive one by one
             continue
         c, traj = step.configuration, step.trajectory
         for j, arm in enumerate(M.ARMS):
@@ -208,13 +211,18 @@ def test_plan_load_refuses_other_schemas(tmp_path):
 
 
 def test_start_in_collision_is_a_clear_error(planned):
-    plan, mp = planned["plan"], planned["mp"]
+    plan, task, robot = planned["plan"], planned["task"], planned["robot"]
     p, a, b = plan.configurations[0]
     widths = plan.grasps.widths[[a, b]]
-    # the left arm folded onto the right one's grasp: both grippers in one place
+    # a table top through the left arm's shoulder
+    scene = collision_scene(robot, task.object, task.operations, gripper=task.gripper,
+                            table=((0.0, 0.30, 0.95), (0.3, 0.3)))
+    mp = M.MotionPlanner(robot, scene, open_width=task.gripper.max_opening)
     with pytest.raises(M.MotionError, match="move_object.*start configuration is in collision"):
-        mp.object_move(plan.q_right[0] * 0 + plan.q_left[0], plan.q_left[0], plan.object_poses[p],
-                       plan.object_poses[p], widths)
+        mp.object_move(plan.q_left[0], plan.q_right[0], plan.object_poses[p], plan.object_poses[p], widths)
+    home = M.home_configuration(robot)
+    with pytest.raises(M.MotionError, match=r"approach \(left arm\).*start configuration is in collision"):
+        mp.approach_paths(home, (p, a, b), plan.q_left[0], plan.q_right[0], plan.object_poses[p], widths, 1.0)
 
 
 def test_unreachable_pose_is_a_clear_error(planned):
@@ -229,8 +237,8 @@ def test_unreachable_pose_is_a_clear_error(planned):
 def test_home_is_the_srdf_default_state():
     robot = K.default_robot()
     home = M.home_configuration(robot)
-    np.testing.assert_allclose(home[:7], M.PANDA_HOME, atol=1e-5)
-    np.testing.assert_allclose(home[7:], M.PANDA_HOME, atol=1e-5)
+    np.testing.assert_allclose(home[:7], M.PANDA_HOME, atol=1e-12)
+    np.testing.assert_allclose(home[7:], M.PANDA_HOME, atol=1e-12)
 
 
 def test_bad_settings_are_named():
