@@ -43,6 +43,7 @@ __all__ = [
     "CollisionScene",
     "Table",
     "collision_scene",
+    "configuration_report",
 ]
 
 CATEGORIES = ("arm_object", "arm_arm", "self_collision", "table", "tool",
@@ -93,8 +94,19 @@ class _Joint(NamedTuple):
     kind: str
     parent: str
     child: str
-    origin: np.ndarray  # (4, 4)
-    axis: np.ndarray  # (3,)
+    origin: np.ndarray  # (4, 4) child frame in the parent frame at q = 0
+    axis: np.ndarray  # (3,) unit axis in the child frame
+    axis_cross: tuple  # (3, 3) cross-product matrix K of ``axis``, and K @ K
+
+
+_I3 = np.eye(3)
+
+
+def _joint(name, kind, parent, child, origin, axis):
+    k = np.asarray(axis, dtype=float)
+    k = k / np.linalg.norm(k)
+    cross = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return _Joint(name, kind, parent, child, origin, k, (cross, cross @ cross))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -105,21 +117,27 @@ class _TreeKinematics:
     root: str
 
     @staticmethod
-    def from_urdf(text: str, root: str, source: str) -> "_TreeKinematics":
-        from pytorch_kinematics.urdf_parser_py.urdf import URDF
-
-        from .kinematics import rpy_matrix
-
-        model = _quiet(URDF.from_xml_string, text, source)
+    def from_spec(spec, root: str) -> "_TreeKinematics":
+        """The joints below link ``root`` of a URDF parsed by MuJoCo (links = bodies; a body
+        without a joint hangs from its parent by a fixed joint)."""
+        kinds = {"mjJNT_HINGE": "revolute", "mjJNT_SLIDE": "prismatic"}
         by_parent = {}
-        for joint in model.joints:
-            origin = np.eye(4)
-            if joint.origin is not None:
-                origin[:3, :3] = rpy_matrix(joint.origin.rpy or (0, 0, 0))
-                origin[:3, 3] = joint.origin.xyz or (0, 0, 0)
-            axis = np.asarray(joint.axis if joint.axis is not None else (1, 0, 0), dtype=float)
-            by_parent.setdefault(joint.parent, []).append(
-                _Joint(joint.name, joint.type, joint.parent, joint.child, origin, axis))
+        for body in spec.bodies:
+            if body.parent is None or body.name == body.parent.name:
+                continue
+            origin = _pose(body.pos, body.quat)
+            joints = list(body.joints)
+            if len(joints) > 1 or (joints and joints[0].type.name not in kinds):
+                raise ValueError(f"link {body.name!r}: only revolute, prismatic and fixed joints "
+                                 "are supported")
+            if joints:
+                j = joints[0]
+                joint = _joint(j.name, kinds[j.type.name], body.parent.name, body.name, origin,
+                               j.axis)
+            else:
+                joint = _joint(f"fixed:{body.name}", "fixed", body.parent.name, body.name, origin,
+                               (1.0, 0.0, 0.0))
+            by_parent.setdefault(joint.parent, []).append(joint)
         ordered, todo = [], [root]
         while todo:
             link = todo.pop()
@@ -135,36 +153,46 @@ class _TreeKinematics:
         for joint in self.joints if joints is None else joints:
             T = out[joint.parent] @ joint.origin
             q = values.get(joint.name)
-            if q is not None and joint.kind in ("revolute", "continuous", "prismatic"):
-                motion = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
+            if q is not None and joint.kind != "fixed":
                 q = np.asarray(q, dtype=float)
                 if joint.kind == "prismatic":
-                    motion[:, :3, 3] = q[:, None] * joint.axis
-                else:
-                    motion[:, :3, :3] = _axis_angle(joint.axis, q)
-                T = T @ motion
+                    T[:, :3, 3] += q[:, None] * (T[:, :3, :3] @ joint.axis)
+                else:  # Rodrigues: R = I + sin(q) K + (1 - cos(q)) K^2, K = [axis]x
+                    K, K2 = joint.axis_cross
+                    R = (np.sin(q)[:, None, None] * K + (1 - np.cos(q))[:, None, None] * K2) + _I3
+                    T[:, :3, :3] = T[:, :3, :3] @ R
             out[joint.child] = T
         return out
 
 
-def _axis_angle(axis, angle):
-    """``(n, 3, 3)`` rotations about a unit ``axis (3,)`` by ``angle (n,)`` (Rodrigues)."""
-    k = axis / np.linalg.norm(axis)
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
-    return np.eye(3) + s * K + (1 - c) * (K @ K)
+def _pose(pos, quat) -> np.ndarray:
+    """``(4, 4)`` transform of a position and a unit quaternion ``(w, x, y, z)``."""
+    w, x, y, z = np.asarray(quat, dtype=float) / np.linalg.norm(quat)
+    T = np.eye(4)
+    T[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                 [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                 [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
+    T[:3, 3] = pos
+    return T
 
 
-def _quiet(parse, text, source):
-    """Run the URDF parser without its warnings about attributes URDF does not define."""
-    import contextlib
-    import io
+def _parse_urdf(robot):
+    """The robot's URDF parsed by MuJoCo (``mujoco.MjSpec``; links kept as bodies, mesh files
+    resolved), without compiling it."""
+    import xml.etree.ElementTree as ET
 
-    with contextlib.redirect_stderr(io.StringIO()):
-        try:
-            return parse(text)
-        except Exception as exc:
-            raise ValueError(f"URDF {source!r} could not be parsed: {exc}") from exc
+    import mujoco
+
+    tree = ET.fromstring(robot.resolved_urdf())
+    for extension in tree.findall("mujoco"):
+        tree.remove(extension)
+    extension = ET.SubElement(tree, "mujoco")
+    ET.SubElement(extension, "compiler", fusestatic="false", discardvisual="true",
+                  strippath="false")
+    try:
+        return mujoco.MjSpec.from_string(ET.tostring(tree, encoding="unicode"))
+    except Exception as exc:  # MuJoCo reports malformed URDF as a generic error
+        raise ValueError(f"URDF {robot.source!r} could not be parsed: {exc}") from exc
 
 
 def _convex(vertices, faces):
@@ -195,39 +223,36 @@ def _sphere_of(points):
     return centre, float(np.max(np.linalg.norm(points - centre, axis=1)))
 
 
-def _robot_geoms(robot, model, source):
-    """Every collision element of the URDF as a :class:`_Geom`."""
+def _robot_geoms(spec, source):
+    """Every collision element of the URDF (parsed by MuJoCo) as a :class:`_Geom`."""
     import fcl
 
-    from .kinematics import rpy_matrix
-
+    meshes = {m.name: m for m in spec.meshes}
     geoms = []
-    for link in model.links:
-        for element in link.collisions:
-            local = np.eye(4)
-            if element.origin is not None:
-                local[:3, :3] = rpy_matrix(element.origin.rpy or (0, 0, 0))
-                local[:3, 3] = element.origin.xyz or (0, 0, 0)
-            g = element.geometry
-            kind = type(g).__name__
-            if kind == "Mesh":
-                mesh = _load_mesh(robot.mesh_path(g.filename))
-                if g.scale is not None:
-                    mesh.apply_scale(np.asarray(g.scale, dtype=float))
+    for body in spec.bodies:
+        for g in body.geoms:
+            local = _pose(g.pos, g.quat)
+            kind = g.type.name
+            if kind == "mjGEOM_MESH":
+                spec_mesh = meshes[g.meshname]
+                mesh = _load_mesh(spec_mesh.file)
+                mesh.apply_scale(np.asarray(spec_mesh.scale, dtype=float))
                 shape, vertices = _mesh_geometry(mesh)
                 centre, radius = _sphere_of(vertices)
-            elif kind == "Box":
-                size = np.asarray(g.size, dtype=float)
+            elif kind == "mjGEOM_BOX":
+                size = 2 * np.asarray(g.size, dtype=float)
                 shape, centre, radius = fcl.Box(*size), np.zeros(3), float(np.linalg.norm(size) / 2)
-            elif kind == "Cylinder":
-                shape = fcl.Cylinder(float(g.radius), float(g.length))
-                centre, radius = np.zeros(3), float(np.hypot(g.radius, g.length / 2))
-            elif kind == "Sphere":
-                shape, centre, radius = fcl.Sphere(float(g.radius)), np.zeros(3), float(g.radius)
+            elif kind == "mjGEOM_CYLINDER":
+                r, half = float(g.size[0]), float(g.size[1])
+                shape, centre = fcl.Cylinder(r, 2 * half), np.zeros(3)
+                radius = float(np.hypot(r, half))
+            elif kind == "mjGEOM_SPHERE":
+                r = float(g.size[0])
+                shape, centre, radius = fcl.Sphere(r), np.zeros(3), r
             else:
-                raise ValueError(f"URDF {source!r}: link {link.name!r} has an unsupported "
+                raise ValueError(f"URDF {source!r}: link {body.name!r} has an unsupported "
                                  f"collision geometry {kind}")
-            geoms.append(_Geom(link.name, shape, local, centre, radius))
+            geoms.append(_Geom(body.name, shape, local, centre, radius))
     return geoms
 
 
@@ -303,7 +328,6 @@ class CollisionScene:
     def __init__(self, robot, obj, operations, *, table=None, tool_radius=0.03, tool_length=0.30,
                  gripper=None):
         import fcl
-        from pytorch_kinematics.urdf_parser_py.urdf import URDF
 
         from .grasps import Gripper
 
@@ -313,14 +337,15 @@ class CollisionScene:
             raise ValueError(f"tool_length must be > 0, got {tool_length!r}")
         self.robot = robot
         self.gripper = gripper if gripper is not None else Gripper()
-        model = _quiet(URDF.from_xml_string, robot.urdf_text, robot.source)
-        self._kin = _TreeKinematics.from_urdf(robot.urdf_text, robot.root_link, robot.source)
-        geoms = _robot_geoms(robot, model, robot.source)
+        spec = _parse_urdf(robot)
+        self._kin = _TreeKinematics.from_spec(spec, robot.root_link)
+        geoms = _robot_geoms(spec, robot.source)
         self._geoms = geoms
         self.link_names = tuple(dict.fromkeys(g.link for g in geoms))
         self._objects = [fcl.CollisionObject(g.shape, fcl.Transform()) for g in geoms]
         self._request = fcl.CollisionRequest()
-        limits = {j.name: j.limit for j in model.joints}
+        self._last_arm = {}  # arm -> (state key, placement, own collision) of the last state
+        limits = {j.name: tuple(j.range) for j in spec.joints if j.range[0] < j.range[1]}
         joint_by_name = {j.name: j for j in self._kin.joints}
 
         # each arm owns the subtree below the link its chain's first movable joint moves; links
@@ -350,10 +375,8 @@ class CollisionScene:
             for name in robot.finger_joint_names:
                 joint = joint_by_name[name]
                 if owner.get(joint.parent) == arm and joint.kind == "prismatic":
-                    limit = limits.get(name)
-                    lo = -np.inf if limit is None or limit.lower is None else float(limit.lower)
-                    hi = np.inf if limit is None or limit.upper is None else float(limit.upper)
-                    fingers.append((name, lo, hi))
+                    lo, hi = limits.get(name, (-np.inf, np.inf))
+                    fingers.append((name, float(lo), float(hi)))
             self._arms[arm] = _Arm(
                 geoms=idx,
                 centres=np.array([geoms[i].centre for i in idx]).reshape(-1, 3),
@@ -594,28 +617,35 @@ class CollisionScene:
     # ------------------------------------------------------------------------------------------
     # public checks
 
-    def configuration_collisions(self, q_left, q_right, object_poses, widths) -> CollisionReport:
-        """Collisions of ``n`` dual-arm configurations, both grippers holding the object.
+    def configuration_collisions(self, q_left, q_right, object_poses, widths, *,
+                                 holding=("left", "right"), operations=None) -> CollisionReport:
+        """Collisions of ``n`` dual-arm states, by default configurations where both grippers hold
+        the object.
 
         Args:
           q_left, q_right: ``(n, n_dof)`` joint angles [rad].
           object_poses: ``(n, 4, 4)`` object poses in the world.
-          widths: ``(n, 2)`` grasp widths of the left and right gripper [m].
+          widths: ``(n, 2)`` finger openings of the left and right gripper [m]: the grasp widths
+            of holding grippers (see :meth:`state_in_collision`).
+          holding: the arms that hold the object in every state.
+          operations: indices of the operations whose keep-out cylinders count (default all;
+            the others' columns of ``blocked_operations`` are False).
 
         Returns:
           :class:`CollisionReport`. Each arm's own categories are computed once per distinct
-          (joint angles, object pose, width), the arm-arm test once per configuration.
+          (joint angles, object pose, width), the arm-arm test once per state.
         """
         q_left, q_right, object_poses, widths = self._check_states(q_left, q_right, object_poses,
                                                                    widths)
+        ops = self._check_holding_and_operations(holding, operations)
         n = len(q_left)
         per_arm, placed = {}, {}
         for a, (arm, q) in enumerate((("left", q_left), ("right", q_right))):
             key = np.concatenate([q, object_poses.reshape(n, 16), widths[:, a:a + 1]], axis=1)
             _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
             inverse = inverse.reshape(-1)
-            unique = self._place(arm, q[first], widths[first, a], True)
-            checks = self._arm_checks(arm, unique, object_poses[first])
+            unique = self._place(arm, q[first], widths[first, a], arm in holding)
+            checks = self._arm_checks(arm, unique, object_poses[first], operations=ops)
             per_arm[arm] = {k: v[inverse] for k, v in checks.items()}
             placed[arm] = tuple(v[inverse] for v in unique)
         _, first, inverse = np.unique(object_poses.reshape(n, 16), axis=0, return_index=True,
@@ -661,6 +691,81 @@ class CollisionScene:
         self._state(q_left, q_right, object_pose, widths, holding, operations, found)
         return found
 
+    def state_clearance(self, q_left, q_right, object_pose, widths, *, holding=("left", "right"),
+                        operations=None, cutoff: float = 0.05) -> float:
+        """The smallest distance [m] between two checked bodies of one state (every pair of
+        :meth:`state_in_collision`), 0 when it collides, ``cutoff`` when none is nearer."""
+        if self.state_in_collision(q_left, q_right, object_pose, widths, holding=holding,
+                                   operations=operations):
+            return 0.0
+        import fcl
+
+        q_left, q_right, pose, widths = self._check_states(q_left, q_right, object_pose, widths)
+        ops = self._check_holding_and_operations(holding, operations)
+        placed = {arm: self._place(arm, q, widths[:, a], arm in holding)
+                  for a, (arm, q) in enumerate((("left", q_left), ("right", q_right)))}
+        best = float(cutoff)
+        request = fcl.DistanceRequest()
+
+        def distance(i, Ti, other, To, bound):
+            nonlocal best
+            if bound >= best:
+                return
+            a = self._objects[i]
+            a.setTransform(fcl.Transform(Ti[:3, :3], Ti[:3, 3]))
+            if To is not None:
+                other.setTransform(fcl.Transform(To[:3, :3], To[:3, 3]))
+            best = min(best, float(fcl.distance(a, other, request, fcl.DistanceResult())))
+
+        pairs = [(self._self_pairs["left"], placed["left"], placed["left"]),
+                 (self._self_pairs["right"], placed["right"], placed["right"]),
+                 (self._arm_arm_pairs, placed["left"], placed["right"]),
+                 (self._static_pairs["left"], None, placed["left"]),
+                 (self._static_pairs["right"], None, placed["right"])]
+        for pair_set, placed_a, (poses_b, centres_b) in pairs:
+            if placed_a is None:
+                poses_a, centres_a = pair_set.static
+                ka = np.arange(len(pair_set.a))
+            else:
+                poses_a, centres_a = placed_a[0][0], placed_a[1][0]
+                ka = pair_set.ka
+            gap = (np.linalg.norm(centres_a[ka] - centres_b[0, pair_set.kb], axis=1)
+                   - pair_set.reach)
+            for p in np.argsort(gap):
+                distance(pair_set.a[p], poses_a[ka[p]], self._objects[pair_set.b[p]],
+                         poses_b[0, pair_set.kb[p]], gap[p])
+        T = pose[0]
+        start, end = self.tool_segments
+        for arm, (poses, centres) in placed.items():
+            spec = self._arms[arm]
+            local = (centres[0] - T[:3, 3]) @ T[:3, :3]
+            lo, hi = self._object_box
+            gap = np.linalg.norm(np.maximum(0, np.maximum(lo - local, local - hi)), axis=1)
+            for k in np.argsort(gap - spec.radii):
+                distance(spec.geoms[k], poses[0, k], self._object, T, gap[k] - spec.radii[k])
+            if self._table is not None:
+                table, middle, half = self._table
+                gap = np.linalg.norm(np.maximum(np.abs(centres[0] - middle) - half, 0), axis=1)
+                for k in range(len(spec.geoms)):
+                    distance(spec.geoms[k], poses[0, k], table, None, gap[k] - spec.radii[k])
+            a_w = start[ops] @ T[:3, :3].T + T[:3, 3]
+            b_w = end[ops] @ T[:3, :3].T + T[:3, 3]
+            d = _segment_distance(centres[0][:, None], a_w[None], b_w[None])  # (G, ops)
+            for k, o in zip(*np.nonzero(d - spec.radii[:, None] - self.tool_radius < best)):
+                tool, local_T = self._tools[ops[o]]
+                distance(spec.geoms[k], poses[0, k], tool, T @ local_T,
+                         d[k, o] - spec.radii[k] - self.tool_radius)
+        self._object.setTransform(fcl.Transform(T[:3, :3], T[:3, 3]))
+        others = [(self._objects[i], Ts) for i, Ts in self._static]
+        if self._table is not None:
+            others.append((self._table[0], None))
+        for other, Ts in others:
+            if Ts is not None:
+                other.setTransform(fcl.Transform(Ts[:3, :3], Ts[:3, 3]))
+            best = min(best, float(fcl.distance(self._object, other, request,
+                                                fcl.DistanceResult())))
+        return best
+
     def require_free(self, q_left, q_right, object_pose, widths, *, holding=("left", "right"),
                      operations=None, what: str = "state") -> None:
         """Raise ``ValueError`` naming every colliding pair of one state (``what`` names it in the
@@ -674,6 +779,30 @@ class CollisionScene:
 
     def _state(self, q_left, q_right, object_pose, widths, holding, operations, found):
         q_left, q_right, pose, widths = self._check_states(q_left, q_right, object_pose, widths)
+        ops = self._check_holding_and_operations(holding, operations)
+        placed = {}
+        for a, (arm, q) in enumerate((("left", q_left), ("right", q_right))):
+            # a motion planner moves one arm while the other keeps its state: reuse that arm's
+            # placement and own checks from the previous call
+            key = (q.tobytes(), widths[:, a].tobytes(), pose.tobytes(), arm in holding,
+                   ops.tobytes())
+            last = self._last_arm.get(arm)
+            if found is None and last is not None and last[0] == key:
+                placed[arm], collides = last[1], last[2]
+            else:
+                placed[arm] = self._place(arm, q, widths[:, a], arm in holding)
+                checks = self._arm_checks(arm, placed[arm], pose, found, ops)
+                collides = any(v.any() for v in checks.values())
+                if found is None:
+                    self._last_arm[arm] = (key, placed[arm], collides)
+            if found is None and collides:
+                return True
+        hit = self._pair_hits(self._arm_arm_pairs, placed["left"], placed["right"], found,
+                              "arm_arm")[0]
+        hit |= self._object_static_hits(pose, found)[0]
+        return bool(found) if found is not None else bool(hit)
+
+    def _check_holding_and_operations(self, holding, operations):
         if isinstance(holding, str) or set(holding) - {"left", "right"}:
             raise ValueError(f"holding must be a tuple of 'left' and/or 'right'; got {holding!r}")
         ops = np.arange(self.n_ops) if operations is None else np.asarray(operations, dtype=int)
@@ -682,16 +811,7 @@ class CollisionScene:
         if len(bad):
             raise ValueError(f"operation index {int(bad[0])} out of range for {self.n_ops} "
                              "operations")
-        placed = {arm: self._place(arm, q, widths[:, a], arm in holding)
-                  for a, (arm, q) in enumerate((("left", q_left), ("right", q_right)))}
-        for arm in ("left", "right"):
-            checks = self._arm_checks(arm, placed[arm], pose, found, ops)
-            if found is None and any(v.any() for v in checks.values()):
-                return True
-        hit = self._pair_hits(self._arm_arm_pairs, placed["left"], placed["right"], found,
-                              "arm_arm")[0]
-        hit |= self._object_static_hits(pose, found)[0]
-        return bool(found) if found is not None else bool(hit)
+        return ops
 
     def _check_states(self, q_left, q_right, object_poses, widths):
         dof = len(self._arms["left"].joint_names)
@@ -745,3 +865,20 @@ def collision_scene(robot, obj, operations, *, table=None, tool_radius: float = 
     """
     return CollisionScene(robot, obj, operations, table=table, tool_radius=tool_radius,
                           tool_length=tool_length, gripper=gripper)
+
+
+def configuration_report(scene: CollisionScene, configs, grasps, reach) -> CollisionReport:
+    """:meth:`CollisionScene.configuration_collisions` of dual-arm configurations.
+
+    Args:
+      configs: ``grasps.Configurations`` (pose, left grasp, right grasp) triples.
+      grasps: the ``grasps.Grasps`` they index (their widths open the fingers).
+      reach: the ``kinematics.Reachability`` whose IK solutions place the arms.
+    """
+    p, left, right = configs.pose_index, configs.left, configs.right
+    if len(p) == 0:
+        empty = np.zeros(0, dtype=bool)
+        return CollisionReport(*([empty] * 6), np.zeros((0, scene.n_ops), dtype=bool), empty)
+    widths = np.stack([grasps.widths[left], grasps.widths[right]], axis=1)
+    return scene.configuration_collisions(reach.q_left[p, left], reach.q_right[p, right],
+                                          reach.object_poses[p], widths)

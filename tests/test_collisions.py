@@ -118,6 +118,35 @@ def test_batched_equals_single_states(setup):
             assert scene.state_in_collision(*state, operations=free_ops) == others[i]
 
 
+def test_holding_and_operations_in_batches(setup):
+    _, robot, scene, _ = setup
+    states = _random_states(robot, 30, seed=4)
+    for holding, ops in ((("left",), None), ((), [0, 5, 9]), (("right",), [])):
+        report = scene.configuration_collisions(*states, holding=holding, operations=ops)
+        for i in range(len(states[0])):
+            single = scene.state_in_collision(*(s[i] for s in states), holding=holding,
+                                              operations=ops)
+            assert single == report.in_collision[i], (holding, ops, i)
+        if ops is not None:
+            others = np.setdiff1d(np.arange(scene.n_ops), ops)
+            assert not report.blocked_operations[:, others].any()
+
+
+def test_clearance_matches_mujoco_distances(setup):
+    _, robot, scene, reference = setup
+    states = _random_states(robot, 60, seed=5)
+    report = scene.configuration_collisions(*states)
+    free = np.flatnonzero(~report.in_collision)[:12]
+    assert len(free) >= 8
+    for i in free:
+        state = [s[i] for s in states]
+        theirs = min(reference.distances(*state, distmax=0.1).values())
+        mine = scene.state_clearance(*state, cutoff=0.1)
+        assert abs(mine - theirs) < BORDERLINE, (i, mine, theirs)
+    hit = int(np.flatnonzero(report.in_collision)[0])
+    assert scene.state_clearance(*(s[hit] for s in states)) == 0.0
+
+
 def test_keep_out_cylinders_of_the_board(setup):
     task, _, scene, _ = setup
     start, end = scene.tool_segments
@@ -185,3 +214,23 @@ def test_bad_input(setup):
         C.collision_scene(robot, task.object, task.operations, tool_radius=0.0)
     with pytest.raises(ValueError, match="table"):
         C.collision_scene(robot, task.object, task.operations, table=((0, 0), (1, 1)))
+
+
+def test_scene_keys_of_task_files():
+    from jaxforce.tasks import task_from_dict
+
+    d = {"object": {"extents": [0.4, 0.3, 0.02]},
+         "operations": [{"type": "drill", "points": [[0, 0, 0.01]]}]}
+    plain = task_from_dict(d)
+    assert plain.table is None and (plain.tool_radius, plain.tool_length) == (0.03, 0.30)
+    task = task_from_dict({**d, "scene": {"table": True, "tool_radius": 0.05}})
+    assert task.table == ((0.55, 0.0, 0.70), (0.6, 0.8)) and task.tool_radius == 0.05
+    task = task_from_dict({**d, "scene": {"table": True, "table_center": [0.5, 0, 0.8],
+                                          "table_size": [1.0, 1.0]}})
+    assert task.table == ((0.5, 0.0, 0.8), (1.0, 1.0))
+    with pytest.raises(ValueError, match="unknown keys"):
+        task_from_dict({**d, "scene": {"tabel": True}})
+    with pytest.raises(ValueError, match="without table = true"):
+        task_from_dict({**d, "scene": {"table_size": [1.0, 1.0]}})
+    with pytest.raises(ValueError, match="tool_length"):
+        task_from_dict({**d, "scene": {"tool_length": -1.0}})
