@@ -24,6 +24,8 @@ def _parser():
     plan.add_argument("--model", choices=("conic", "ideal"), help="force model (overrides the task)")
     plan.add_argument("--seed", type=int, help="sampling seed (overrides the task)")
     plan.add_argument("--no-figure", action="store_true", help="skip the plan figure")
+    plan.add_argument("--no-motions", action="store_true",
+                      help="skip the joint trajectories of the steps (plan.json's steps stay empty)")
     plan.add_argument("--quiet", action="store_true", help="no progress bars")
     plan.add_argument("--no-compile-cache", action="store_true",
                       help="do not keep XLA compilations on disk (default: $JAXFORCE_CACHE/xla, "
@@ -99,7 +101,7 @@ def _plan(args) -> int:
     if not args.no_compile_cache:
         _enable_compile_cache()
     task = _load(args)
-    plan = planner.plan_task(task, progress=not args.quiet)
+    plan = planner.plan_task(task, progress=not args.quiet, motions=not args.no_motions)
     out = Path(args.out)
     plan.write(out / "plan.json")  # with the robot's URDF beside it
     summary = plan.to_dict()
