@@ -25,11 +25,26 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from experiments.common import add_common_arguments, device_string, format_table, outputs, write_json  # noqa: E402,E501
+from experiments.common import (  # noqa: E402
+    add_common_arguments,
+    device_string,
+    format_table,
+    outputs,
+    write_json,
+)  # noqa: E402,E501
 
 
 def _run(args, out, cache, motions):
-    cmd = [sys.executable, "-m", "jaxforce.cli", "plan", "--quiet", "--no-figure", "--out", str(out)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "jaxforce.cli",
+        "plan",
+        "--quiet",
+        "--no-figure",
+        "--out",
+        str(out),
+    ]
     if args.grasps:
         cmd += ["--grasps", str(args.grasps)]
     if not motions:
@@ -61,7 +76,9 @@ def _run(args, out, cache, motions):
 def main(argv=None):
     parser = add_common_arguments(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     parser.add_argument("--repeat", type=int, default=None, help="rounds (default 2, quick 1)")
-    parser.add_argument("--grasps", type=int, default=None, help="grasps per arm (default: the task's)")
+    parser.add_argument(
+        "--grasps", type=int, default=None, help="grasps per arm (default: the task's)"
+    )
     args = parser.parse_args(argv)
     out = outputs("bench_motions", args)
     repeat = args.repeat or (1 if args.quick else 2)
@@ -74,21 +91,62 @@ def main(argv=None):
         _run(args, tmp / "warm", cache, True)  # fills the IK and compile caches of both runs
         for r in range(repeat):
             for motions in (False, True):  # interleaved: the machine's load hits both alike
-                runs.append(_run(args, tmp / f"run{r}_{int(motions)}", cache, motions) | {"round": r})
-    best = {m: min((x for x in runs if x["motions"] == m), key=lambda x: x["stages_s"]) for m in (False, True)}
+                runs.append(
+                    _run(args, tmp / f"run{r}_{int(motions)}", cache, motions) | {"round": r}
+                )
+    best = {
+        m: min((x for x in runs if x["motions"] == m), key=lambda x: x["stages_s"])
+        for m in (False, True)
+    }
     ratio_stages = best[True]["stages_s"] / best[False]["stages_s"]
     ratio_wall = best[True]["wall_s"] / best[False]["wall_s"]
     device = device_string()
-    rows = [[x["round"], "yes" if x["motions"] else "no", x["wall_s"], x["stages_s"], x["motions_s"],
-             x["replans"], x["n_steps"], x["timeline_s"]] for x in runs]
+    rows = [
+        [
+            x["round"],
+            "yes" if x["motions"] else "no",
+            x["wall_s"],
+            x["stages_s"],
+            x["motions_s"],
+            x["replans"],
+            x["n_steps"],
+            x["timeline_s"],
+        ]
+        for x in runs
+    ]
     print(f"device: {device}; default task, {args.grasps or 'task default'} grasps per arm")
-    print(format_table(["round", "motions", "wall [s]", "stages [s]", "motions [s]", "replans", "steps",
-                        "timeline [s]"], rows))
-    print(f"best with / without motions: stages {ratio_stages:.2f}x, wall {ratio_wall:.2f}x (target <= 1.5x); "
-          f"motions {best[True]['motions_s']:.2f} s (target <= 15 s)")
-    write_json(out.json, {"device": device, "grasps": args.grasps, "repeat": repeat, "runs": runs,
-                          "ratio_stages": ratio_stages, "ratio_wall": ratio_wall,
-                          "motions_s": best[True]["motions_s"], "targets": {"ratio": 1.5, "motions_s": 15.0}})
+    print(
+        format_table(
+            [
+                "round",
+                "motions",
+                "wall [s]",
+                "stages [s]",
+                "motions [s]",
+                "replans",
+                "steps",
+                "timeline [s]",
+            ],
+            rows,
+        )
+    )
+    print(
+        f"best with / without motions: stages {ratio_stages:.2f}x, wall {ratio_wall:.2f}x "
+        f"(target <= 1.5x); motions {best[True]['motions_s']:.2f} s (target <= 15 s)"
+    )
+    write_json(
+        out.json,
+        {
+            "device": device,
+            "grasps": args.grasps,
+            "repeat": repeat,
+            "runs": runs,
+            "ratio_stages": ratio_stages,
+            "ratio_wall": ratio_wall,
+            "motions_s": best[True]["motions_s"],
+            "targets": {"ratio": 1.5, "motions_s": 15.0},
+        },
+    )
     print(f"wrote {out.json}")
 
 

@@ -25,7 +25,7 @@ def _parser():
     plan.add_argument("--seed", type=int, help="sampling seed (overrides the task)")
     plan.add_argument("--no-figure", action="store_true", help="skip the plan figure")
     plan.add_argument("--no-motions", action="store_true",
-                      help="skip the joint trajectories of the steps (plan.json's steps stay empty)")
+                      help="skip the steps' joint trajectories (plan.json's steps stay empty)")
     plan.add_argument("--quiet", action="store_true", help="no progress bars")
     plan.add_argument("--no-compile-cache", action="store_true",
                       help="do not keep XLA compilations on disk (default: $JAXFORCE_CACHE/xla, "

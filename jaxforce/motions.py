@@ -104,8 +104,8 @@ class MotionSettings:
     angle_step: float = math.radians(3.0)
     max_joint_step: float = 0.15
     collision_resolution: float = 0.02
-    planning_time: float = 2.0
-    simplify_time: float = 0.5
+    planning_time: float = 1.0
+    simplify_time: float = 0.3
     seed: int = 0
     velocity_scale: float = 1.0
     acceleration_scale: float = 1.0
@@ -122,7 +122,9 @@ class MotionSettings:
                 raise ValueError(f"MotionSettings.{f.name} must be finite and > 0, got {value!r}")
         for name in ("velocity_scale", "acceleration_scale"):
             if getattr(self, name) > 1.0:
-                raise ValueError(f"MotionSettings.{name} must be at most 1, got {getattr(self, name)!r}")
+                raise ValueError(
+                    f"MotionSettings.{name} must be at most 1, got {getattr(self, name)!r}"
+                )
 
 
 class Path(NamedTuple):
@@ -142,10 +144,12 @@ class Path(NamedTuple):
 
     def then(self, other: "Path") -> "Path":
         """This path followed by ``other`` (whose first waypoint repeats this one's last)."""
-        return Path(np.concatenate([self.q, other.q[1:]]),
-                    np.concatenate([self.object_pose, other.object_pose[1:]]),
-                    np.concatenate([self.gripper_width, other.gripper_width[1:]]),
-                    self.min_duration + other.min_duration)
+        return Path(
+            np.concatenate([self.q, other.q[1:]]),
+            np.concatenate([self.object_pose, other.object_pose[1:]]),
+            np.concatenate([self.gripper_width, other.gripper_width[1:]]),
+            self.min_duration + other.min_duration,
+        )
 
 
 class Trajectory(NamedTuple):
@@ -217,7 +221,11 @@ def home_configuration(robot) -> np.ndarray:
 
     tree = ET.parse(PANDA_DESCRIPTION / "srdf" / "panda.srdf")
     state = next((g for g in tree.iterfind("group_state") if g.get("name") == "default"), None)
-    values = {} if state is None else {j.get("name"): float(j.get("value")) for j in state.iterfind("joint")}
+    values = (
+        {}
+        if state is None
+        else {j.get("name"): float(j.get("value")) for j in state.iterfind("joint")}
+    )
     out = []
     for arm in ARMS:
         names = robot.arm_joint_names(arm)
@@ -245,8 +253,11 @@ def _se3_log(T):
     if theta < 1e-9:
         V_inv = np.eye(3) - 0.5 * W
     else:
-        V_inv = (np.eye(3) - 0.5 * W
-                 + (1 - theta * np.sin(theta) / (2 * (1 - np.cos(theta)))) / theta**2 * W @ W)
+        V_inv = (
+            np.eye(3)
+            - 0.5 * W
+            + (1 - theta * np.sin(theta) / (2 * (1 - np.cos(theta)))) / theta**2 * W @ W
+        )
     return np.concatenate([V_inv @ T[:3, 3], w])
 
 
@@ -307,13 +318,23 @@ def _profile_s(t, T, V, A):
     if T <= 0:
         return np.ones_like(t)
     ta = V / A
-    s = np.where(t < ta, 0.5 * A * t**2,
-                 np.where(t > T - ta, 1.0 - 0.5 * A * (T - t) ** 2, 0.5 * A * ta**2 + V * (t - ta)))
+    s = np.where(
+        t < ta,
+        0.5 * A * t**2,
+        np.where(t > T - ta, 1.0 - 0.5 * A * (T - t) ** 2, 0.5 * A * ta**2 + V * (t - ta)),
+    )
     return np.clip(s, 0.0, 1.0)
 
 
-def time_parameterize(path: Path, vmax, amax, *, t0: float = 0.0, sample_period: float = 0.02,
-                      gripper_speed: float = 0.1) -> Trajectory:
+def time_parameterize(
+    path: Path,
+    vmax,
+    amax,
+    *,
+    t0: float = 0.0,
+    sample_period: float = 0.02,
+    gripper_speed: float = 0.1,
+) -> Trajectory:
     """Time a path: each segment a synchronized trapezoidal profile at rest at its ends, lasting
     at least as long as its gripper opening change needs at ``gripper_speed``; the whole path at
     least ``path.min_duration``. Sampled every ``sample_period`` seconds from ``t0`` and at every
@@ -365,7 +386,11 @@ def time_parameterize(path: Path, vmax, amax, *, t0: float = 0.0, sample_period:
         s = float(_profile_s(np.array(t - ends[k]), T, V, A))
         out_q[i] = q[k] + s * (q[k + 1] - q[k])
         out_w[i] = widths[k] + s * (widths[k + 1] - widths[k])
-        out_pose[i] = poses[k] if np.allclose(poses[k], poses[k + 1]) else geodesic(poses[k], poses[k + 1], s)[0]
+        out_pose[i] = (
+            poses[k]
+            if np.allclose(poses[k], poses[k + 1])
+            else geodesic(poses[k], poses[k + 1], s)[0]
+        )
     return Trajectory(t0 + t_rel, out_q, out_pose, out_w)
 
 
@@ -396,8 +421,15 @@ class MotionPlanner:
         :data:`PANDA_ACCELERATION_LIMITS`).
     """
 
-    def __init__(self, robot, scene, *, settings: MotionSettings = MotionSettings(),
-                 open_width: float = 0.08, acceleration_limits=None):
+    def __init__(
+        self,
+        robot,
+        scene,
+        *,
+        settings: MotionSettings = MotionSettings(),
+        open_width: float = 0.08,
+        acceleration_limits=None,
+    ):
         if not isinstance(settings, MotionSettings):
             raise ValueError(f"settings must be a MotionSettings, got {type(settings).__name__}")
         if not (np.isfinite(open_width) and open_width > 0):
@@ -405,7 +437,11 @@ class MotionPlanner:
         self.robot, self.scene, self.settings = robot, scene, settings
         self.open_width = float(open_width)
         self.dof = robot.n_dof
-        acc = PANDA_ACCELERATION_LIMITS if acceleration_limits is None else np.asarray(acceleration_limits, float)
+        acc = (
+            PANDA_ACCELERATION_LIMITS
+            if acceleration_limits is None
+            else np.asarray(acceleration_limits, float)
+        )
         if acc.shape != (self.dof,) or not np.all(np.isfinite(acc)) or np.any(acc <= 0):
             raise ValueError(f"acceleration_limits must be {self.dof} positive values, got {acc!r}")
         self.vmax = joint_velocity_limits(robot) * settings.velocity_scale
@@ -421,9 +457,16 @@ class MotionPlanner:
         the object). No operation's tool zone counts: the person withdraws the tool while the
         robot regrasps or moves the object (an operation's own zone is its hold's, checked with
         the configuration)."""
-        return bool(self.scene.state_in_collision(np.asarray(q_left, float), np.asarray(q_right, float),
-                                                  np.asarray(object_pose, float), np.asarray(widths, float),
-                                                  holding=tuple(holding), operations=()))
+        return bool(
+            self.scene.state_in_collision(
+                np.asarray(q_left, float),
+                np.asarray(q_right, float),
+                np.asarray(object_pose, float),
+                np.asarray(widths, float),
+                holding=tuple(holding),
+                operations=(),
+            )
+        )
 
     def within_limits(self, arm, q) -> bool:
         return bool(np.all(q >= self.low[arm] - 1e-9) and np.all(q <= self.high[arm] + 1e-9))
@@ -431,7 +474,9 @@ class MotionPlanner:
     def _check_start(self, step, q_left, q_right, pose, widths, holding):
         for arm, q in zip(ARMS, (q_left, q_right)):
             if not self.within_limits(arm, q):
-                raise MotionError(step, f"the start configuration is outside the {arm} arm's joint limits")
+                raise MotionError(
+                    step, f"the start configuration is outside the {arm} arm's joint limits"
+                )
         if self.in_collision(q_left, q_right, pose, widths, holding):
             raise MotionError(step, "the start configuration is in collision")
 
@@ -465,15 +510,21 @@ class MotionPlanner:
                 q_prev = out_q[arm][-1]
                 guess = q_prev
                 if line_at is not None:
-                    guess = np.clip(q_prev + line_at(arm, s_next) - line_at(arm, s_prev), self.low[arm], self.high[arm])
+                    guess = np.clip(
+                        q_prev + line_at(arm, s_next) - line_at(arm, s_prev),
+                        self.low[arm],
+                        self.high[arm],
+                    )
                 q = self._solve(arm, guess, target_at(arm, s_next))
                 if q is None:
                     why = f"the {arm} arm cannot reach the gripper frame at s = {s_next:.3f}"
                     break
                 jump = float(np.max(np.abs(q - q_prev)))
                 if jump > self.settings.max_joint_step:
-                    why = (f"the {arm} arm jumps {jump:.3f} rad at s = {s_next:.3f} (more than "
-                           f"max_joint_step {self.settings.max_joint_step}: another IK branch)")
+                    why = (
+                        f"the {arm} arm jumps {jump:.3f} rad at s = {s_next:.3f} (more than "
+                        f"max_joint_step {self.settings.max_joint_step}: another IK branch)"
+                    )
                     break
                 solved[arm] = q
             if why is None:
@@ -498,11 +549,20 @@ class MotionPlanner:
         mid, half = 0.5 * (low + high), 0.5 * (high - low)
         for _ in range(_IK_ITERATIONS):
             with torch.no_grad():
-                J, T = chain.jacobian(torch.as_tensor(q[None], dtype=torch.float64), ret_eef_pose=True)
+                J, T = chain.jacobian(
+                    torch.as_tensor(q[None], dtype=torch.float64), ret_eef_pose=True
+                )
             J, T = J[0].numpy(), T[0].numpy()
-            err = np.concatenate([target[:3, 3] - T[:3, 3],
-                                  Rotation.from_matrix(target[:3, :3] @ T[:3, :3].T).as_rotvec()])
-            if np.linalg.norm(err[:3]) < _IK_POSITION_TOL and np.linalg.norm(err[3:]) < _IK_ROTATION_TOL:
+            err = np.concatenate(
+                [
+                    target[:3, 3] - T[:3, 3],
+                    Rotation.from_matrix(target[:3, :3] @ T[:3, :3].T).as_rotvec(),
+                ]
+            )
+            if (
+                np.linalg.norm(err[:3]) < _IK_POSITION_TOL
+                and np.linalg.norm(err[3:]) < _IK_ROTATION_TOL
+            ):
                 return q
             # A joint at a limit that the step would push further is taken out of the step, so
             # that the other joints do its share instead of the clipped step stalling.
@@ -510,7 +570,9 @@ class MotionPlanner:
             for _ in range(self.dof):
                 Jf = J * free
                 J_pinv = Jf.T @ np.linalg.inv(Jf @ Jf.T + _DAMPING**2 * np.eye(6))
-                dq = J_pinv @ err + (np.eye(self.dof) - J_pinv @ Jf) @ (-_LIMIT_GAIN * (q - mid) / half * free)
+                dq = J_pinv @ err + (np.eye(self.dof) - J_pinv @ Jf) @ (
+                    -_LIMIT_GAIN * (q - mid) / half * free
+                )
                 blocked = free & (((q <= low + 1e-9) & (dq < 0)) | ((q >= high - 1e-9) & (dq > 0)))
                 if not blocked.any():
                     break
@@ -521,21 +583,31 @@ class MotionPlanner:
 
     def _line(self, arm, q_grasp, *, step):
         """Joint waypoints ``(n, 7)`` from ``q_grasp`` straight back along the gripper's approach
-        axis by ``retreat`` metres (waypoint 0 is ``q_grasp``)."""
+        axis by ``retreat`` metres, or half that where the arm cannot back out so far (waypoint
+        0 is ``q_grasp``)."""
         q_grasp = np.asarray(q_grasp, float)
         T = self.robot.forward_kinematics(arm, q_grasp)
+        for distance in (self.settings.retreat, 0.5 * self.settings.retreat):
 
-        def target_at(_, s):
-            out = T.copy()
-            out[:3, 3] = T[:3, 3] - s * self.settings.retreat * T[:3, 2]
-            return out
+            def target_at(_, s):
+                out = T.copy()
+                out[:3, 3] = T[:3, 3] - s * distance * T[:3, 2]
+                return out
 
-        n = max(int(math.ceil(self.settings.retreat / self.settings.cartesian_step)), 1)
-        return self.track({arm: q_grasp}, target_at, np.linspace(0.0, 1.0, n + 1), step=step)[1][arm]
+            n = max(int(math.ceil(distance / self.settings.cartesian_step)), 1)
+            try:
+                return self.track(
+                    {arm: q_grasp}, target_at, np.linspace(0.0, 1.0, n + 1), step=step
+                )[1][arm]
+            except MotionError as e:
+                error = e
+        raise error
 
     # ---- free-space motion (OMPL)
 
-    def transit(self, arm, q_start, q_goal, q_other, object_pose, widths, holding, *, step="transit"):
+    def transit(
+        self, arm, q_start, q_goal, q_other, object_pose, widths, holding, *, step="transit"
+    ):
         """Joint waypoints ``(n, 7)`` of ``arm`` from ``q_start`` to ``q_goal`` with the other arm
         at ``q_other``, collision-free: OMPL RRTConnect plus path simplification (or the straight
         line where it is free).
@@ -557,9 +629,13 @@ class MotionPlanner:
 
         for name, q in (("start", q_start), ("goal", q_goal)):
             if not self.within_limits(arm, q):
-                raise MotionError(step, f"the {name} of the {arm} arm's free motion is outside its joint limits")
+                raise MotionError(
+                    step, f"the {name} of the {arm} arm's free motion is outside its joint limits"
+                )
             if collides(q):
-                raise MotionError(step, f"the {name} of the {arm} arm's free motion is in collision")
+                raise MotionError(
+                    step, f"the {name} of the {arm} arm's free motion is in collision"
+                )
         space = ob.RealVectorStateSpace(dof)
         bounds = ob.RealVectorBounds(dof)
         for i in range(dof):
@@ -569,7 +645,9 @@ class MotionPlanner:
         setup = og.SimpleSetup(space)
         setup.setStateValidityChecker(lambda s: not collides(np.array([s[i] for i in range(dof)])))
         info = setup.getSpaceInformation()
-        info.setStateValidityCheckingResolution(self.settings.collision_resolution / space.getMaximumExtent())
+        info.setStateValidityCheckingResolution(
+            self.settings.collision_resolution / space.getMaximumExtent()
+        )
         start, goal = space.allocState(), space.allocState()
         for i in range(dof):
             start[i], goal[i] = float(q_start[i]), float(q_goal[i])
@@ -581,15 +659,20 @@ class MotionPlanner:
         setup.setPlanner(planner)
         solved = setup.solve(self.settings.planning_time)
         if not (solved and setup.haveExactSolutionPath()):
-            raise MotionError(step, f"OMPL found no collision-free path for the {arm} arm within "
-                                    f"{self.settings.planning_time} s")
+            raise MotionError(
+                step,
+                f"OMPL found no collision-free path for the {arm} arm within "
+                f"{self.settings.planning_time} s",
+            )
         setup.simplifySolution(self.settings.simplify_time)
         states = setup.getSolutionPath().getStates()
         return np.array([[s[i] for i in range(dof)] for s in states])
 
     # ---- the three kinds of path
 
-    def gripper_move(self, arm, q_left, q_right, object_pose, widths, q_new, new_width, *, step="move_gripper"):
+    def gripper_move(
+        self, arm, q_left, q_right, object_pose, widths, q_new, new_width, *, step="move_gripper"
+    ):
         """The free ``arm`` goes from its grasp (``q_left``/``q_right``, fingers already open) to
         the grasp reached by ``q_new (7,)``, fingers open; the other arm holds.
 
@@ -597,7 +680,9 @@ class MotionPlanner:
         ``new_width`` is the closing width the arm will take at the new grasp (unused here,
         but checked to fit the open fingers)."""
         if new_width > self.open_width + 1e-9:
-            raise MotionError(step, f"the new grasp is {new_width:.3f} m wide, wider than the open gripper")
+            raise MotionError(
+                step, f"the new grasp is {new_width:.3f} m wide, wider than the open gripper"
+            )
         q_left, q_right = np.asarray(q_left, float), np.asarray(q_right, float)
         i = ARMS.index(arm)
         hold_arm = ARMS[1 - i]
@@ -605,18 +690,24 @@ class MotionPlanner:
         self._check_start(step, q_left, q_right, object_pose, widths, ARMS)
         out = self._line(arm, q_arm, step=f"{step} (retreat)")
         into = self._line(arm, q_new, step=f"{step} (approach)")[::-1]
-        mid = self.transit(arm, out[-1], into[0], q_other, object_pose, widths, (hold_arm,), step=step)
+        mid = self.transit(
+            arm, out[-1], into[0], q_other, object_pose, widths, (hold_arm,), step=step
+        )
         arm_path = np.concatenate([out, mid[1:], into[1:]])
         return self._arm_path(arm, arm_path, q_other, object_pose, widths, step, hold_arm)
 
-    def approach(self, arm, q_left, q_right, object_pose, widths, q_goal, holding=(), *, step="approach"):
+    def approach(
+        self, arm, q_left, q_right, object_pose, widths, q_goal, holding=(), *, step="approach"
+    ):
         """``arm`` goes from its configuration in ``q_left``/``q_right`` (home) to the grasp reached
         by ``q_goal (7,)``, fingers open; ``holding``: the arms already holding the object."""
         q_left, q_right = np.asarray(q_left, float), np.asarray(q_right, float)
         q_arm, q_other = (q_left, q_right) if arm == "left" else (q_right, q_left)
         self._check_start(step, q_left, q_right, object_pose, widths, tuple(holding))
         into = self._line(arm, q_goal, step=f"{step} (approach)")[::-1]
-        mid = self.transit(arm, q_arm, into[0], q_other, object_pose, widths, tuple(holding), step=step)
+        mid = self.transit(
+            arm, q_arm, into[0], q_other, object_pose, widths, tuple(holding), step=step
+        )
         arm_path = np.concatenate([mid, into[1:]])
         return self._arm_path(arm, arm_path, q_other, object_pose, widths, step, tuple(holding))
 
@@ -632,11 +723,23 @@ class MotionPlanner:
         for k in range(1, n - 1):
             a, b = (q[k, : self.dof], q[k, self.dof :])
             if self.in_collision(a, b, poses[k], w[k], holding):
-                raise MotionError(step, f"waypoint {k} of {n} of the {arm} arm's path is in collision")
+                raise MotionError(
+                    step, f"waypoint {k} of {n} of the {arm} arm's path is in collision"
+                )
         return Path(q, poses, w)
 
-    def object_move(self, q_left, q_right, pose_from, pose_to, widths, q_left_goal=None, q_right_goal=None,
-                    *, step="move_object"):
+    def object_move(
+        self,
+        q_left,
+        q_right,
+        pose_from,
+        pose_to,
+        widths,
+        q_left_goal=None,
+        q_right_goal=None,
+        *,
+        step="move_object",
+    ):
         """Both arms carry the object along the SE(3) geodesic from ``pose_from`` to ``pose_to``,
         arriving at ``q_left_goal``/``q_right_goal`` (IK solutions at ``pose_to``; ``None``:
         wherever tracking the object takes that arm).
@@ -650,12 +753,21 @@ class MotionPlanner:
         self._check_start(step, q_left, q_right, pose_from, widths, ARMS)
         xi = _se3_log(np.linalg.solve(pose_from, pose_to))
         centre_move = np.linalg.norm(pose_to[:3, 3] - pose_from[:3, 3])
-        n = max(int(math.ceil(np.linalg.norm(xi[3:]) / self.settings.angle_step)),
-                int(math.ceil(centre_move / self.settings.cartesian_step)), 1)
+        n = max(
+            int(math.ceil(np.linalg.norm(xi[3:]) / self.settings.angle_step)),
+            int(math.ceil(centre_move / self.settings.cartesian_step)),
+            1,
+        )
         start = {"left": q_left, "right": q_right}
         goal = {"left": q_left_goal, "right": q_right_goal}
-        grip = {arm: np.linalg.solve(pose_from, self.robot.forward_kinematics(arm, start[arm])) for arm in ARMS}
-        lines = {arm: None if goal[arm] is None else np.asarray(goal[arm], float) - start[arm] for arm in ARMS}
+        grip = {
+            arm: np.linalg.solve(pose_from, self.robot.forward_kinematics(arm, start[arm]))
+            for arm in ARMS
+        }
+        lines = {
+            arm: None if goal[arm] is None else np.asarray(goal[arm], float) - start[arm]
+            for arm in ARMS
+        }
 
         def target_at(arm, s):
             return geodesic(pose_from, pose_to, s)[0] @ grip[arm]
@@ -675,16 +787,26 @@ class MotionPlanner:
                 # it, the gripper still, to the recorded solution (the other arm waits).
                 q_end = tracked[arm][-1]
                 m = int(math.ceil(2 * miss / self.settings.max_joint_step))
-                _, back = self.track({arm: q_end}, lambda a, _: poses[-1] @ grip[a], np.linspace(0.0, 1.0, m + 1),
-                                     lambda a, u: q_end + u * (q1 - q_end), step=f"{step} ({arm} arm, self-motion)")
+                _, back = self.track(
+                    {arm: q_end},
+                    lambda a, _: poses[-1] @ grip[a],
+                    np.linspace(0.0, 1.0, m + 1),
+                    lambda a, u: q_end + u * (q1 - q_end),
+                    step=f"{step} ({arm} arm, self-motion)",
+                )
                 other = ARMS[1 - ARMS.index(arm)]
                 tracked[arm] = np.concatenate([tracked[arm], back[arm][1:]])
-                tracked[other] = np.concatenate([tracked[other], np.repeat(tracked[other][-1:], m, 0)])
+                tracked[other] = np.concatenate(
+                    [tracked[other], np.repeat(tracked[other][-1:], m, 0)]
+                )
                 poses = np.concatenate([poses, np.repeat(poses[-1:], m, 0)])
                 miss = float(np.max(np.abs(tracked[arm][-1] - q1)))
             if miss > self.settings.max_joint_step:
-                raise MotionError(step, f"the {arm} arm arrives {miss:.3f} rad from its IK solution at "
-                                        "the target pose (another IK branch)")
+                raise MotionError(
+                    step,
+                    f"the {arm} arm arrives {miss:.3f} rad from its IK solution at "
+                    "the target pose (another IK branch)",
+                )
             tracked[arm][-1] = q1
         paths = tracked
         n = len(poses) - 1
@@ -692,19 +814,30 @@ class MotionPlanner:
         w = np.repeat(np.asarray(widths, float)[None], n + 1, 0)
         for k in range(1, n + 1):
             if self.in_collision(q[k, : self.dof], q[k, self.dof :], poses[k], w[k], ARMS):
-                raise MotionError(step, f"waypoint {k} of {n + 1} of the object's path is in collision")
+                raise MotionError(
+                    step, f"waypoint {k} of {n + 1} of the object's path is in collision"
+                )
         return Path(q, poses, w)
 
     def grip(self, q_left, q_right, object_pose, widths_from, widths_to) -> Path:
         """A gripper opening or closing in place (``widths (2,)`` from, to)."""
         q = np.concatenate([np.asarray(q_left, float), np.asarray(q_right, float)])
-        return Path(np.stack([q, q]), np.stack([object_pose, object_pose]).astype(float),
-                    np.stack([widths_from, widths_to]).astype(float))
+        return Path(
+            np.stack([q, q]),
+            np.stack([object_pose, object_pose]).astype(float),
+            np.stack([widths_from, widths_to]).astype(float),
+        )
 
     def time(self, path: Path, t0: float) -> Trajectory:
         """:func:`time_parameterize` with this planner's limits and settings."""
-        return time_parameterize(path, self.vmax, self.amax, t0=t0, sample_period=self.settings.sample_period,
-                                 gripper_speed=self.settings.gripper_speed)
+        return time_parameterize(
+            path,
+            self.vmax,
+            self.amax,
+            t0=t0,
+            sample_period=self.settings.sample_period,
+            gripper_speed=self.settings.gripper_speed,
+        )
 
     # ---- whole plan steps
 
@@ -724,19 +857,52 @@ class MotionPlanner:
             raise ValueError(f"home must be ({2 * dof},) joint angles, got shape {home.shape}")
         w_open = np.full(2, self.open_width)
         out = []
-        a = self.approach("left", home[:dof], home[dof:], object_pose, w_open, q_left, (),
-                          step="approach (left arm)")
+        a = self.approach(
+            "left",
+            home[:dof],
+            home[dof:],
+            object_pose,
+            w_open,
+            q_left,
+            (),
+            step="approach (left arm)",
+        )
         out.append(StepPath("approach", None, "left", cfg, a))
         w_left = np.array([widths[0], self.open_width])
-        out.append(StepPath("close", None, "left", cfg, self.grip(q_left, home[dof:], object_pose, w_open, w_left)))
-        b = self.approach("right", q_left, home[dof:], object_pose, w_left, q_right, ("left",),
-                          step="approach (right arm)")
+        out.append(
+            StepPath(
+                "close",
+                None,
+                "left",
+                cfg,
+                self.grip(q_left, home[dof:], object_pose, w_open, w_left),
+            )
+        )
+        b = self.approach(
+            "right",
+            q_left,
+            home[dof:],
+            object_pose,
+            w_left,
+            q_right,
+            ("left",),
+            step="approach (right arm)",
+        )
         out.append(StepPath("approach", None, "right", cfg, b))
-        out.append(StepPath("close", None, "right", cfg,
-                            self.grip(q_left, q_right, object_pose, w_left, np.asarray(widths, float))))
+        out.append(
+            StepPath(
+                "close",
+                None,
+                "right",
+                cfg,
+                self.grip(q_left, q_right, object_pose, w_left, np.asarray(widths, float)),
+            )
+        )
         return out
 
-    def transition_paths(self, transition, object_poses, n_task_poses, joints_at, widths, hold_check) -> list:
+    def transition_paths(
+        self, transition, object_poses, n_task_poses, joints_at, widths, hold_check
+    ) -> list:
         """The :class:`StepPath` s of a ``transitions.Transition``'s steps.
 
         The arms start and end at the recorded IK solutions of the task poses. At an
@@ -764,8 +930,10 @@ class MotionPlanner:
 
         dof = self.dof
         pose, left, right = transition.source
-        q = {"left": np.asarray(joints_at(pose, "left", left), float),
-             "right": np.asarray(joints_at(pose, "right", right), float)}
+        q = {
+            "left": np.asarray(joints_at(pose, "left", left), float),
+            "right": np.asarray(joints_at(pose, "right", right), float),
+        }
         w = np.array([widths[left], widths[right]], dtype=float)
         steps = transition.steps
         hold_margin = 0.0
@@ -776,39 +944,92 @@ class MotionPlanner:
             grasp = {arm: g[1] if isinstance(g, tuple) else g for arm, g in holding.items()}
             if kind == "move_object":
                 target = step[1]
-                goal = {arm: (np.asarray(joints_at(target, arm, grasp[arm]), float) if target < n_task_poses
-                              else None) for arm in ARMS}
-                path = self.object_move(q["left"], q["right"], object_poses[pose], object_poses[target], w,
-                                        goal["left"], goal["right"], step=label)
-                margins = np.asarray(hold_check(grasp["left"], grasp["right"], path.object_pose,
-                                                path.q[:, :dof], path.q[:, dof:]))
+                goal = {
+                    arm: (
+                        np.asarray(joints_at(target, arm, grasp[arm]), float)
+                        if target < n_task_poses
+                        else None
+                    )
+                    for arm in ARMS
+                }
+                path = self.object_move(
+                    q["left"],
+                    q["right"],
+                    object_poses[pose],
+                    object_poses[target],
+                    w,
+                    goal["left"],
+                    goal["right"],
+                    step=label,
+                )
+                margins = np.asarray(
+                    hold_check(
+                        grasp["left"],
+                        grasp["right"],
+                        path.object_pose,
+                        path.q[:, :dof],
+                        path.q[:, dof:],
+                    )
+                )
                 k = int(np.argmin(margins))
                 if margins[k] < 1.0:
-                    raise MotionError(label, f"the two grippers' gravity margin drops to {margins[k]:.3f} "
-                                             f"at waypoint {k} of {len(margins)}")
+                    raise MotionError(
+                        label,
+                        f"the two grippers' gravity margin drops to {margins[k]:.3f} "
+                        f"at waypoint {k} of {len(margins)}",
+                    )
                 q = {"left": path.q[-1, :dof], "right": path.q[-1, dof:]}
-                cfg = StepConfiguration(int(target), int(grasp["left"]), int(grasp["right"]),
-                                        float(margins.min()))
+                cfg = StepConfiguration(
+                    int(target), int(grasp["left"]), int(grasp["right"]), float(margins.min())
+                )
                 out.append(StepPath(kind, int(transition.before_op), None, cfg, path))
                 continue
             arm = step[1]
             i = ARMS.index(arm)
             if kind == "release":
                 hold = {a: (None if a == arm else grasp[a]) for a in ARMS}
-                hold_margin = float(np.asarray(hold_check(hold["left"], hold["right"], object_poses[pose][None],
-                                                          q["left"][None], q["right"][None]))[0])
+                hold_margin = float(
+                    np.asarray(
+                        hold_check(
+                            hold["left"],
+                            hold["right"],
+                            object_poses[pose][None],
+                            q["left"][None],
+                            q["right"][None],
+                        )
+                    )[0]
+                )
                 if hold_margin < 1.0:
-                    raise MotionError(label, f"the {ARMS[1 - i]} gripper alone holds with a gravity margin of "
-                                             f"{hold_margin:.3f} at the arms' joints")
+                    raise MotionError(
+                        label,
+                        f"the {ARMS[1 - i]} gripper alone holds with a gravity margin of "
+                        f"{hold_margin:.3f} at the arms' joints",
+                    )
                 w_new = w.copy()
                 w_new[i] = self.open_width
                 path = self.grip(q["left"], q["right"], object_poses[pose], w, w_new)
             elif kind == "move_gripper":
                 grasp[arm] = int(step[2])
-                q_new = self._grasp_joints(arm, grasp[arm], pose, steps[n + 1:], object_poses, n_task_poses,
-                                           joints_at, label)
-                path = self.gripper_move(arm, q["left"], q["right"], object_poses[pose], w, q_new,
-                                         float(widths[grasp[arm]]), step=label)
+                q_new = self._grasp_joints(
+                    arm,
+                    grasp[arm],
+                    pose,
+                    steps[n + 1 :],
+                    object_poses,
+                    n_task_poses,
+                    joints_at,
+                    label,
+                )
+                path = self.gripper_move(
+                    arm,
+                    q["left"],
+                    q["right"],
+                    object_poses[pose],
+                    w,
+                    q_new,
+                    float(widths[grasp[arm]]),
+                    step=label,
+                )
                 w_new = w
                 q[arm] = q_new
             else:  # close
@@ -820,17 +1041,26 @@ class MotionPlanner:
             out.append(StepPath(kind, int(transition.before_op), arm, cfg, path))
         return out
 
-    def _grasp_joints(self, arm, grasp, pose, later_steps, object_poses, n_task_poses, joints_at, label):
+    def _grasp_joints(
+        self, arm, grasp, pose, later_steps, object_poses, n_task_poses, joints_at, label
+    ):
         """The joints ``arm`` takes ``grasp`` with at ``pose``: the recorded solution at a task
         pose; at an intermediate pose the one tracked back from the recorded solution at the
         task pose the object moves to next."""
         if pose < n_task_poses:
             return np.asarray(joints_at(pose, arm, grasp), float)
-        target = next((s[1] for s in later_steps if s[0] == "move_object" and s[1] < n_task_poses), None)
+        target = next(
+            (s[1] for s in later_steps if s[0] == "move_object" and s[1] < n_task_poses), None
+        )
         if target is None:
             return np.asarray(joints_at(pose, arm, grasp), float)
-        return self.carry(arm, joints_at(target, arm, grasp), object_poses[target], object_poses[pose],
-                          step=f"{label} (the {arm} arm's grasp)")
+        return self.carry(
+            arm,
+            joints_at(target, arm, grasp),
+            object_poses[target],
+            object_poses[pose],
+            step=f"{label} (the {arm} arm's grasp)",
+        )
 
     def carry(self, arm, q, pose_from, pose_to, *, step="carry") -> np.ndarray:
         """``(7,)`` where ``arm``, at ``q`` with the object at ``pose_from``, ends when its gripper
@@ -843,10 +1073,17 @@ class MotionPlanner:
         T0, T1 = np.asarray(pose_from, float), np.asarray(pose_to, float)
         grip = np.linalg.solve(T0, self.robot.forward_kinematics(arm, q))
         xi = _se3_log(np.linalg.solve(T0, T1))
-        m = max(int(math.ceil(np.linalg.norm(xi[3:]) / self.settings.angle_step)),
-                int(math.ceil(np.linalg.norm(T1[:3, 3] - T0[:3, 3]) / self.settings.cartesian_step)), 1)
-        _, tracked = self.track({arm: q}, lambda a, s: geodesic(T0, T1, s)[0] @ grip,
-                                np.linspace(0.0, 1.0, m + 1), step=step)
+        m = max(
+            int(math.ceil(np.linalg.norm(xi[3:]) / self.settings.angle_step)),
+            int(math.ceil(np.linalg.norm(T1[:3, 3] - T0[:3, 3]) / self.settings.cartesian_step)),
+            1,
+        )
+        _, tracked = self.track(
+            {arm: q},
+            lambda a, s: geodesic(T0, T1, s)[0] @ grip,
+            np.linspace(0.0, 1.0, m + 1),
+            step=step,
+        )
         return tracked[arm][-1]
 
     def time_steps(self, step_paths, t0: float = 0.0) -> tuple:

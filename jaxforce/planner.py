@@ -604,15 +604,18 @@ class Plan:
             sections = dict(self.record)
         else:
             used = sorted({int(g) for c in self.configurations for g in c[1:]}
-                          | {int(s[2]) for t in self.transitions for s in t.steps if s[0] == "move_gripper"})
+                          | {int(s[2]) for t in self.transitions for s in t.steps
+                             if s[0] == "move_gripper"})
             sections = {"n_grasps": len(self.grasps), "grasps": _grasps_record(self.grasps, used)}
             if self.task is not None:
                 sections.update(object=_object_record(self.task.object, mesh_file),
-                                operations=_operations_record(self.task), scene=_scene_record(self.task))
+                                operations=_operations_record(self.task),
+                                scene=_scene_record(self.task))
             if self.robot is not None:
                 sections["robot"] = _robot_record(self.robot, urdf)
         poses = np.asarray(self.object_poses)
-        grasp_frames = {int(g): np.asarray(v["object_frame"]) for g, v in sections["grasps"].items()}
+        grasp_frames = {int(g): np.asarray(v["object_frame"])
+                        for g, v in sections["grasps"].items()}
         d = {
             "schema": PLAN_SCHEMA,
             "task": self.task_name,
@@ -684,7 +687,8 @@ class Plan:
             raise ValueError(f"plan file {str(path)!r} is not valid JSON: {e}") from None
         schema = d.get("schema") if isinstance(d, dict) else None
         if schema != PLAN_SCHEMA:
-            raise ValueError(f"plan file {str(path)!r} has schema {schema!r}; expected {PLAN_SCHEMA!r}")
+            raise ValueError(f"plan file {str(path)!r} has schema {schema!r}; "
+                             f"expected {PLAN_SCHEMA!r}")
         try:
             return _plan_from_dict(d)
         except (KeyError, TypeError, IndexError) as e:
@@ -709,7 +713,8 @@ def _object_record(obj, mesh_file) -> dict:
     extents = high - low
     box = (len(mesh.vertices) == 8 and np.allclose(low, -high, atol=1e-9)
            and abs(mesh.volume - np.prod(extents)) <= 1e-9 * max(np.prod(extents), 1e-12))
-    shape = {"shape": "box", "extents": extents.tolist()} if box else {"shape": "mesh", "file": mesh_file}
+    shape = ({"shape": "box", "extents": extents.tolist()} if box
+             else {"shape": "mesh", "file": mesh_file})
     return {"name": obj.name, **shape, "mass": float(obj.mass), "com": np.asarray(obj.com).tolist()}
 
 
@@ -719,17 +724,19 @@ def _operations_record(task) -> list:
     ops = task.operations
     n = len(ops)
     direction = ops.forces / np.linalg.norm(ops.forces, axis=1, keepdims=True)
-    primitives = (primitive_forces(ops.forces, ops.half_angles, task.n_primitives) if task.model == "conic"
-                  else np.zeros((n, 0, 3)))
-    return [{"index": i, "kind": ops.kinds[i], "point": ops.points[i].tolist(), "direction": direction[i].tolist(),
-             "force": ops.forces[i].tolist(), "primitives": primitives[i].tolist(),
+    primitives = (primitive_forces(ops.forces, ops.half_angles, task.n_primitives)
+                  if task.model == "conic" else np.zeros((n, 0, 3)))
+    return [{"index": i, "kind": ops.kinds[i], "point": ops.points[i].tolist(),
+             "direction": direction[i].tolist(), "force": ops.forces[i].tolist(),
+             "primitives": primitives[i].tolist(),
              "torque": (ops.torques[i] * direction[i]).tolist()} for i in range(n)]
 
 
 def _scene_record(task) -> dict:
     table = None if task.table is None else {"center": list(map(float, task.table[0])),
                                              "size": list(map(float, task.table[1]))}
-    return {"table": table, "tool_radius": float(task.tool_radius), "tool_length": float(task.tool_length)}
+    return {"table": table, "tool_radius": float(task.tool_radius),
+            "tool_length": float(task.tool_length)}
 
 
 def _robot_record(robot, urdf) -> dict:
@@ -760,12 +767,14 @@ def _plan_from_dict(d) -> Plan:
                           for k in ("t", "q", "object_pose", "gripper_width"))))
         for s in d["steps"])
     transitions = tuple(
-        Transition(t["before_op"], tuple(t["from"]), tuple(t["to"]), tuple(tuple(x) for x in t["steps"]),
-                   tuple(t["hold_margins"])) for t in d["transitions"])
+        Transition(t["before_op"], tuple(t["from"]), tuple(t["to"]),
+                   tuple(tuple(x) for x in t["steps"]), tuple(t["hold_margins"]))
+        for t in d["transitions"])
     return Plan(
         task_name=d["task"],
         operation_kinds=tuple(c["kind"] for c in configs),
-        configurations=np.array([[c["pose"], c["left"], c["right"]] for c in configs], dtype=np.int64),
+        configurations=np.array([[c["pose"], c["left"], c["right"]] for c in configs],
+                                dtype=np.int64),
         margins=np.array([c["margin"] for c in configs], dtype=float),
         q_left=np.array([c["q_left"] for c in configs], dtype=float),
         q_right=np.array([c["q_right"] for c in configs], dtype=float),
@@ -861,7 +870,7 @@ def _verify_joint_limits(task, obj, grasps, reach, configs, verified, stable, ma
 
 
 def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=None,
-              motions: bool = True, motion_settings=None, scene=None) -> Plan:
+              motions: bool = True, motion_settings=None) -> Plan:
     """Plan a task end to end: grasp sampling -> IK -> dual-arm configurations -> stability ->
     DP (+ baselines) -> regrasps in the air -> motions of every step.
 
@@ -874,8 +883,6 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
         motion fails (no collision-free path within OMPL's time limit, an arm that cannot follow
         the object, a gravity margin below 1 along the way) is infeasible, and the DP re-plans.
       motion_settings: ``motions.MotionSettings`` (default: its defaults).
-      scene: the collision scene of the motions (default: ``collisions.collision_scene`` of the
-        task's robot, object, operations, table and tool zone).
 
     Raises:
       InfeasibleTaskError: an operation has no stable configuration, no executable plan, or the
@@ -951,11 +958,6 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
     if motions:
         from .motions import MotionError, MotionPlanner, MotionSettings
 
-        if scene is None:
-            from .collisions import collision_scene
-
-            scene = collision_scene(robot, obj, ops, table=task.table, tool_radius=task.tool_radius,
-                                    tool_length=task.tool_length, gripper=task.gripper)
         mp = MotionPlanner(robot, scene, settings=motion_settings or MotionSettings(),
                            open_width=task.gripper.max_opening)
 
@@ -968,8 +970,9 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
         poses = list(tp.poses) + ([np.asarray(new_pose)] if new_pose is not None else [])
         candidate = Transition(0, tuple(source), tuple(target), tuple(steps), tuple(hold_margins))
         try:
-            single_paths[(candidate.source, candidate.target, candidate.steps)] = mp.transition_paths(
-                candidate, poses, tp.n_task_poses, tp.joints_at, grasps.widths, tp.path_hold_margins)
+            single_paths[(candidate.source, candidate.target, candidate.steps)] = \
+                mp.transition_paths(candidate, poses, tp.n_task_poses, tp.joints_at, grasps.widths,
+                                    tp.path_hold_margins)
             ok = True
         except MotionError:
             ok = False
@@ -989,14 +992,15 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
             try:
                 cached = single_paths.get((found.source, found.target, found.steps))
                 motion_paths[key] = [p._replace(op=int(before_op)) for p in cached] if cached else \
-                    mp.transition_paths(found, tp.poses, tp.n_task_poses, tp.joints_at, grasps.widths,
-                                        tp.path_hold_margins)
+                    mp.transition_paths(found, tp.poses, tp.n_task_poses, tp.joints_at,
+                                        grasps.widths, tp.path_hold_margins)
             except MotionError as e:
                 motion_paths[key] = e
             motion_seconds[0] += time.perf_counter() - start
         return None if isinstance(motion_paths[key], Exception) else found
 
     verified: dict = {}  # (pose, left, right) -> (n_ops,) margins with joint-torque limits
+    approaches: dict = {}  # (pose, left, right) -> the approach's step paths, or its MotionError
     for _ in range(max_replans + 1):
         sequences = {"dp": min_regrasp_sequence(stable, margin, poses=True),
                      "greedy": greedy_sequence(stable, margin, poses=True),
@@ -1010,11 +1014,28 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
         motion_seconds[0] = 0.0
         failed = _verify_joint_limits(task, obj, grasps, reach, seq.configs, verified, stable, margin)
         lap("joint_limits")
+        if not failed and mp is not None:
+            # The arms come from home to the first configuration; where they cannot, that
+            # configuration is ruled out for the first operation and the DP plans again.
+            first = tuple(int(v) for v in seq.configs[0])
+            if first not in approaches:
+                try:
+                    approaches[first] = _approach(mp, tp, first, float(margin[(0,) + first]))
+                except MotionError as e:
+                    approaches[first] = e
+            lap("motions")
+            if isinstance(approaches[first], MotionError):
+                stable[(0,) + first] = False
+                if not stable[0].any():
+                    raise InfeasibleTaskError(
+                        f"task {task.name!r}: no stable configuration of operation 0 can be "
+                        f"approached from home (the last: {approaches[first]})", [0], [0.0])
+                failed = True
         if not failed:
             break
     else:
-        raise InfeasibleTaskError(f"task {task.name!r}: joint-torque limits rejected every plan "
-                                  f"within {max_replans} re-plans")
+        raise InfeasibleTaskError(f"task {task.name!r}: joint-torque limits or the approach from "
+                                  f"home rejected every plan within {max_replans} re-plans")
     object_poses, joints = np.stack(tp.poses), dict(tp.joints)  # before the baseline check adds any
     # The baselines are planned on the tensor alone. Check the greedy one's regrasps in the air as
     # well (it makes few), so that the DP's executable plan is compared with what greedy could
@@ -1025,7 +1046,8 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
     margins = margin[np.arange(n_ops), cfg[:, 0], cfg[:, 1], cfg[:, 2]]
     steps = ()
     if mp is not None:
-        steps = _plan_steps(task, mp, tp, cfg, margins, motion_paths)
+        steps = _plan_steps(mp, tp, cfg, margins, approaches[tuple(int(v) for v in cfg[0])],
+                            motion_paths)
         lap("motions")
     return Plan(
         task_name=task.name,
@@ -1056,19 +1078,25 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
     )
 
 
-def _plan_steps(task, mp, tp, configs, margins, transition_paths) -> tuple:
-    """The timed steps of a plan: the approach from home to the first configuration, each
-    operation's hold, and the planned motions of each configuration change between them."""
-    from .motions import MotionError, StepConfiguration, StepPath, home_configuration, stationary
+def _approach(mp, tp, config, margin) -> list:
+    """The step paths from home to ``config`` (``motions.MotionPlanner.approach_paths``)."""
+    from .motions import home_configuration
+
+    p, a, b = config
+    widths = tp.grasps.widths
+    return mp.approach_paths(home_configuration(mp.robot), config, tp.joints_at(p, "left", a),
+                             tp.joints_at(p, "right", b), tp.poses[p], (widths[a], widths[b]),
+                             margin)
+
+
+def _plan_steps(mp, tp, configs, margins, approach, transition_paths) -> tuple:
+    """The timed steps of a plan: the ``approach`` step paths from home to the first
+    configuration, each operation's hold, and the planned motions of each configuration change
+    between them."""
+    from .motions import StepConfiguration, StepPath, stationary
 
     widths = tp.grasps.widths
-    p, a, b = (int(v) for v in configs[0])
-    q_left, q_right = tp.joints_at(p, "left", a), tp.joints_at(p, "right", b)
-    try:
-        paths = mp.approach_paths(home_configuration(mp.robot), (p, a, b), q_left, q_right, tp.poses[p],
-                                  (widths[a], widths[b]), margins[0])
-    except MotionError as e:
-        raise InfeasibleTaskError(f"task {task.name!r}: {e}") from e
+    paths = list(approach)
     for i, state in enumerate(configs):
         state = tuple(int(v) for v in state)
         if i and state != tuple(int(v) for v in configs[i - 1]):
@@ -1076,5 +1104,6 @@ def _plan_steps(task, mp, tp, configs, margins, transition_paths) -> tuple:
         p, a, b = state
         hold = stationary(tp.joints_at(p, "left", a), tp.joints_at(p, "right", b), tp.poses[p],
                           (widths[a], widths[b]), mp.settings.operation_duration)
-        paths.append(StepPath("operation", i, None, StepConfiguration(p, a, b, float(margins[i])), hold))
+        paths.append(StepPath("operation", i, None, StepConfiguration(p, a, b, float(margins[i])),
+                              hold))
     return mp.time_steps(paths)

@@ -150,7 +150,8 @@ class TransitionPlanner:
     def __init__(self, obj, gripper, grasps: Grasps, robot, reach, valid, *, edges: int = 8,
                  soft: bool = True, joint_limits: bool = True, n_axes: int = DEFAULT_N_AXES,
                  angles_deg=DEFAULT_ANGLES_DEG, ik_settings: IKSettings = IKSettings(),
-                 cache_dir=None, use_cache: bool = True, optimize_poses: bool = True, motion_filter=None):
+                 cache_dir=None, use_cache: bool = True, optimize_poses: bool = True,
+                 motion_filter=None):
         valid = np.asarray(valid, dtype=bool)
         n_poses, n_grasps = reach.reachable_left.shape
         if valid.shape != (n_poses, n_grasps, n_grasps):
@@ -216,7 +217,8 @@ class TransitionPlanner:
         joint-torque limits; an open arm's are ignored)."""
         poses = np.asarray(object_poses, dtype=float).reshape(-1, 4, 4)
         n = len(poses)
-        held = [(arm, g, q) for arm, g, q in (("left", left, q_left), ("right", right, q_right)) if g is not None]
+        held = [(arm, g, q) for arm, g, q in (("left", left, q_left), ("right", right, q_right))
+                if g is not None]
         if not held:
             raise ValueError("path_hold_margins needs at least one holding gripper")
         fields = {}
@@ -236,8 +238,8 @@ class TransitionPlanner:
                 self.gripper, sub, along, **self.contact_kw)
         else:
             arm, g, _ = held[0]
-            cs = single_arm_contact_set(self.gripper, self.grasps.subset(np.array([g, g])), along, index,
-                                        np.zeros(n, dtype=int), arm=arm, **self.contact_kw)
+            cs = single_arm_contact_set(self.gripper, self.grasps.subset(np.array([g, g])), along,
+                                        index, np.zeros(n, dtype=int), arm=arm, **self.contact_kw)
         return hold_margins(cs, self.obj, poses[:, :3, :3], edges=self.edges)
 
     def joints_at(self, pose: int, arm: str, grasp: int) -> np.ndarray:
@@ -312,7 +314,8 @@ class TransitionPlanner:
                 continue
             m = self.task_hold_margin(x, hold_arm, hold)
             steps = self._steps(p, x, q, arm, new)
-            if m >= 1.0 and (self.motion_filter is None or self.motion_filter(source, target, steps, (m,), None)):
+            if m >= 1.0 and (self.motion_filter is None
+                             or self.motion_filter(source, target, steps, (m,), None)):
                 return steps, (m,)
 
         # 2. intermediate poses about the COM, ring by ring (nearest first)
@@ -350,9 +353,10 @@ class TransitionPlanner:
             # the best holds first; a few per group, each costing a closed-chain motion check
             x = len(self.poses)
             steps = self._steps(p, x, q, arm, new)
-            for j in np.argsort(-np.where(good, single, -np.inf))[: min(int(good.sum()), _MOTION_CHECKS)]:
-                if self.motion_filter is None or self.motion_filter(source, target, steps, (float(single[j]),),
-                                                                    ring[k[j]]):
+            order = np.argsort(-np.where(good, single, -np.inf))[: min(int(good.sum()), _MOTION_CHECKS)]
+            for j in order:
+                if self.motion_filter is None or self.motion_filter(
+                        source, target, steps, (float(single[j]),), ring[k[j]]):
                     best = int(j)
                     break
             if best is None:

@@ -24,22 +24,33 @@ LIMIT_TOL = 1e-6  # relative slack of the velocity / acceleration checks (float 
 
 def _task():
     obj = Object.box((0.30, 0.20, 0.02), mass=0.6, name="board")
-    ops = Operations.concatenate([
-        drilling([[-0.12, -0.08, 0.01]], [[0.0, 0.0, -1.0]]),
-        puncturing([[0.12, 0.08, 0.01]], [[0.0, 0.0, -1.0]]),
-        drilling([[0.12, -0.08, 0.01]], [[0.0, 0.0, -1.0]]),
-    ])
-    return Task(name="tiny", object=obj, operations=ops, n_grasps=10, n_poses=1, seed=1)
+    ops = Operations.concatenate(
+        [
+            drilling([[0.0, 0.0, 0.01]], [[0.0, 0.0, -1.0]]),
+            puncturing([[0.05, 0.0, 0.01]], [[0.0, 0.0, -1.0]]),
+        ]
+    )
+    return Task(name="tiny", object=obj, operations=ops, n_grasps=20, n_poses=1, seed=1)
 
 
 @pytest.fixture(scope="module")
 def planned(tmp_path_factory):
     task = _task()
-    plan = plan_task(task, progress=False, cache_dir=tmp_path_factory.mktemp("ik"))
+    cache = tmp_path_factory.mktemp("ik")
+    plan = plan_task(task, progress=False, cache_dir=cache)
     robot = plan.robot
     scene = collision_scene(robot, task.object, task.operations, gripper=task.gripper)
-    return dict(task=task, plan=plan, robot=robot, scene=scene,
-                mp=M.MotionPlanner(robot, scene, open_width=task.gripper.max_opening))
+    reach = K.reachability(
+        robot, plan.object_poses[:1], plan.grasps, cache_dir=cache, progress=False
+    )  # the plan's own IK, from the cache
+    return dict(
+        task=task,
+        plan=plan,
+        robot=robot,
+        scene=scene,
+        reach=reach,
+        mp=M.MotionPlanner(robot, scene, open_width=task.gripper.max_opening),
+    )
 
 
 def _holding(step):
@@ -58,7 +69,9 @@ def _refined(traj):
     for k in range(len(traj.t) - 1):
         s = np.linspace(0.0, 1.0, REFINE + 1)[1:]
         q.append(traj.q[k] + s[:, None] * (traj.q[k + 1] - traj.q[k]))
-        w.append(traj.gripper_width[k] + s[:, None] * (traj.gripper_width[k + 1] - traj.gripper_width[k]))
+        w.append(
+            traj.gripper_width[k] + s[:, None] * (traj.gripper_width[k + 1] - traj.gripper_width[k])
+        )
         poses.append(M.geodesic(traj.object_pose[k], traj.object_pose[k + 1], s))
     return np.concatenate(q), np.concatenate(poses), np.concatenate(w)
 
@@ -105,6 +118,31 @@ def _check_dynamics(traj, vmax, amax):
     assert np.all(np.abs(a) <= amax * (1 + 1e-3)), "a joint acceleration exceeds its limit"
 
 
+def _recheck(step, robot, scene, mp, label):
+    """A step's trajectory at REFINE points per sample interval: joint limits, joint steps,
+    velocities and accelerations, and collisions (``step.kind`` says which arms hold)."""
+    traj = step.trajectory
+    low = np.concatenate([robot.q_low_left, robot.q_low_right])
+    high = np.concatenate([robot.q_high_left, robot.q_high_right])
+    q, poses, w = _refined(traj)
+    assert np.all(q >= low - 1e-9) and np.all(q <= high + 1e-9), f"{label} leaves a joint limit"
+    assert np.abs(np.diff(q, axis=0)).max(initial=0.0) <= mp.settings.max_joint_step
+    _check_dynamics(traj, mp.vmax, mp.amax)
+    holding = _holding(step)
+    # the tool is at work during an operation's hold only (in its own zone)
+    zones = (step.op,) if step.kind == "operation" else ()
+    # a grasp's first and last instants sit with open fingers around the object
+    moving = step.kind in ("approach", "move_gripper")
+    inner = range(1, len(q) - 1) if moving else range(len(q))
+    for k in inner:
+        state = (q[k, :7], q[k, 7:], poses[k], w[k])
+        assert not scene.state_in_collision(*state, holding=holding, operations=zones), (
+            f"{label} collides at refined point {k} of {len(q)}: "
+            f"{scene.state_collisions(*state, holding=holding, operations=zones)[:3]}"
+        )
+    return len(q)
+
+
 def test_every_trajectory_rechecks_finer(planned):
     plan, robot, scene, mp = planned["plan"], planned["robot"], planned["scene"], planned["mp"]
     steps = plan.steps
@@ -112,31 +150,47 @@ def test_every_trajectory_rechecks_finer(planned):
     assert kinds[:4] == ["approach", "close", "approach", "close"]
     assert kinds.count("operation") == len(plan.configurations)
     t_end = -np.inf
-    low = np.concatenate([robot.q_low_left, robot.q_low_right])
-    high = np.concatenate([robot.q_high_left, robot.q_high_right])
     for i, step in enumerate(steps):
         traj = step.trajectory
-        assert traj.t[0] >= t_end - 1e-12 and np.all(np.diff(traj.t) >= 0), f"step {i}: time runs back"
+        assert traj.t[0] >= t_end - 1e-12, f"step {i}: time runs back"
+        assert np.all(np.diff(traj.t) >= 0), f"step {i}: time runs back"
         if i:  # continuous with the step before
             prev = steps[i - 1].trajectory
             np.testing.assert_allclose(traj.q[0], prev.q[-1], atol=1e-12)
             np.testing.assert_allclose(traj.object_pose[0], prev.object_pose[-1], atol=1e-12)
             np.testing.assert_allclose(traj.gripper_width[0], prev.gripper_width[-1], atol=1e-12)
         t_end = traj.t[-1]
-        q, poses, w = _refined(traj)
-        assert np.all(q >= low - 1e-9) and np.all(q <= high + 1e-9), f"step {i} ({step.kind}) leaves a joint limit"
-        assert np.abs(np.diff(q, axis=0)).max(initial=0.0) <= mp.settings.max_joint_step
-        _check_dynamics(traj, mp.vmax, mp.amax)
-        holding = _holding(step)
-        # the tool is at work during an operation's hold only (in its own zone)
-        zones = ()  # TMP
-        # a grasp's first and last instants sit with open fingers around the object
-        inner = range(len(q)) if step.kind not in ("approach", "move_gripper") else range(1, len(q) - 1)
-        for k in inner:
-            state = (q[k, :7], q[k, 7:], poses[k], w[k])
-            assert not scene.state_in_collision(*state, holding=holding, operations=zones), (
-                f"step {i} ({step.kind}) collides at refined point {k} of {len(q)}: "
-                f"{scene.state_collisions(*state, holding=holding, operations=zones)[:3]}")
+        _recheck(step, robot, scene, mp, f"step {i} ({step.kind})")
+
+
+def test_gripper_move_rechecks_finer(planned):
+    """The left gripper moves to another grasp while the right one holds: OMPL's path, timed,
+    re-checked as the plan's steps are."""
+    plan, robot, scene, mp, reach = (planned[k] for k in ("plan", "robot", "scene", "mp", "reach"))
+    p, a, b = plan.configurations[0]
+    pose, grasps = plan.object_poses[p], plan.grasps
+    ql, qr = plan.q_left[0], plan.q_right[0]
+    open_left = np.array([mp.open_width, grasps.widths[b]])
+    moved = 0
+    for g in np.flatnonzero(reach.reachable_left[0]):
+        state = (reach.q_left[0, g], qr, pose, [grasps.widths[g], grasps.widths[b]])
+        if g == a or scene.state_in_collision(*state, operations=()):
+            continue
+        try:
+            path = mp.gripper_move(
+                "left", ql, qr, pose, open_left, reach.q_left[0, g], grasps.widths[g]
+            )
+        except M.MotionError:
+            continue
+        np.testing.assert_allclose(path.q[[0, -1], :7], [ql, reach.q_left[0, g]])
+        assert np.all(path.q[:, 7:] == qr), "the holding arm moved"
+        config = M.StepConfiguration(int(p), int(g), int(b), 1.0)
+        step = M.Step("move_gripper", 0, "left", config, mp.time(path, 0.0))
+        assert _recheck(step, robot, scene, mp, f"move_gripper to grasp {g}") > REFINE
+        moved += 1
+        if moved == 2:
+            break
+    assert moved, "no other left grasp could be reached"
 
 
 def test_holding_grippers_stay_at_their_grasps(planned):
@@ -151,9 +205,11 @@ def test_holding_grippers_stay_at_their_grasps(planned):
                 continue
             grasp = (c.left, c.right)[j]
             want = traj.object_pose @ grasps.poses[grasp]
-            got = robot.forward_kinematics(arm, traj.q[:, 7 * j:7 * j + 7])
+            got = robot.forward_kinematics(arm, traj.q[:, 7 * j : 7 * j + 7])
             err = np.linalg.norm(got[:, :3, 3] - want[:, :3, 3], axis=1)
-            assert err.max() < FK_TOL, f"{step.kind}: the {arm} gripper leaves its grasp by {err.max():.4f} m"
+            assert err.max() < FK_TOL, (
+                f"{step.kind}: the {arm} gripper leaves its grasp by {err.max():.4f} m"
+            )
 
 
 def test_object_move_is_closed_chain(planned):
@@ -168,10 +224,12 @@ def test_object_move_is_closed_chain(planned):
     path = mp.object_move(plan.q_left[0], plan.q_right[0], T0, T1, widths)
     assert len(path.q) >= 20 / np.degrees(mp.settings.angle_step)
     for j, (arm, g) in enumerate((("left", a), ("right", b))):
-        got = robot.forward_kinematics(arm, path.q[:, 7 * j:7 * j + 7])
+        got = robot.forward_kinematics(arm, path.q[:, 7 * j : 7 * j + 7])
         want = path.object_pose @ plan.grasps.poses[g]
         assert np.linalg.norm(got[:, :3, 3] - want[:, :3, 3], axis=1).max() < FK_TOL
-    back = mp.object_move(path.q[-1, :7], path.q[-1, 7:], T1, T0, widths, plan.q_left[0], plan.q_right[0])
+    back = mp.object_move(
+        path.q[-1, :7], path.q[-1, 7:], T1, T0, widths, plan.q_left[0], plan.q_right[0]
+    )
     np.testing.assert_allclose(back.q[-1], np.concatenate([plan.q_left[0], plan.q_right[0]]))
     assert np.abs(np.diff(back.q, axis=0)).max() <= mp.settings.max_joint_step
 
@@ -184,7 +242,7 @@ def test_plan_file_round_trip(planned, tmp_path):
     assert (tmp_path / d["robot"]["urdf"]).is_file()
     assert len(d["robot"]["joint_names"]) == 14 and d["object"]["shape"] == "box"
     np.testing.assert_allclose(d["object"]["extents"], (0.30, 0.20, 0.02))
-    assert [o["index"] for o in d["operations"]] == [0, 1, 2]
+    assert [o["index"] for o in d["operations"]] == [0, 1]
     assert len(d["steps"]) == len(plan.steps)
     for s in d["steps"]:
         n = len(s["trajectory"]["t"])
@@ -215,14 +273,25 @@ def test_start_in_collision_is_a_clear_error(planned):
     p, a, b = plan.configurations[0]
     widths = plan.grasps.widths[[a, b]]
     # a table top through the left arm's shoulder
-    scene = collision_scene(robot, task.object, task.operations, gripper=task.gripper,
-                            table=((0.0, 0.30, 0.95), (0.3, 0.3)))
+    scene = collision_scene(
+        robot,
+        task.object,
+        task.operations,
+        gripper=task.gripper,
+        table=((0.0, 0.30, 0.95), (0.3, 0.3)),
+    )
     mp = M.MotionPlanner(robot, scene, open_width=task.gripper.max_opening)
     with pytest.raises(M.MotionError, match="move_object.*start configuration is in collision"):
-        mp.object_move(plan.q_left[0], plan.q_right[0], plan.object_poses[p], plan.object_poses[p], widths)
+        mp.object_move(
+            plan.q_left[0], plan.q_right[0], plan.object_poses[p], plan.object_poses[p], widths
+        )
     home = M.home_configuration(robot)
-    with pytest.raises(M.MotionError, match=r"approach \(left arm\).*start configuration is in collision"):
-        mp.approach_paths(home, (p, a, b), plan.q_left[0], plan.q_right[0], plan.object_poses[p], widths, 1.0)
+    with pytest.raises(
+        M.MotionError, match=r"approach \(left arm\).*start configuration is in collision"
+    ):
+        mp.approach_paths(
+            home, (p, a, b), plan.q_left[0], plan.q_right[0], plan.object_poses[p], widths, 1.0
+        )
 
 
 def test_unreachable_pose_is_a_clear_error(planned):
@@ -231,7 +300,9 @@ def test_unreachable_pose_is_a_clear_error(planned):
     far = plan.object_poses[p].copy()
     far[0, 3] += 1.5  # 1.5 m further out than the arms reach
     with pytest.raises(M.MotionError, match=r"move_object.*cannot reach"):
-        mp.object_move(plan.q_left[0], plan.q_right[0], plan.object_poses[p], far, plan.grasps.widths[[a, b]])
+        mp.object_move(
+            plan.q_left[0], plan.q_right[0], plan.object_poses[p], far, plan.grasps.widths[[a, b]]
+        )
 
 
 def test_home_is_the_srdf_default_state():
@@ -246,3 +317,26 @@ def test_bad_settings_are_named():
         M.MotionSettings(planning_time=0.0)
     with pytest.raises(ValueError, match="velocity_scale"):
         M.MotionSettings(velocity_scale=1.5)
+
+
+class _Walls:
+    """A stand-in scene: every state collides except the two given ones."""
+
+    def __init__(self, *free):
+        self.free = [np.asarray(q) for q in free]
+
+    def state_in_collision(
+        self, q_left, q_right, object_pose, widths, *, holding=(), operations=None
+    ):
+        return not any(np.allclose(q_left, q) for q in self.free)
+
+
+def test_no_path_in_time_is_a_motion_error(planned):
+    robot = planned["robot"]
+    home = M.home_configuration(robot)
+    goal = home[:7] + 0.5
+    mp = M.MotionPlanner(
+        robot, _Walls(home[:7], goal), settings=M.MotionSettings(planning_time=0.05)
+    )
+    with pytest.raises(M.MotionError, match="OMPL found no collision-free path for the left arm"):
+        mp.transit("left", home[:7], goal, home[7:], np.eye(4), (0.08, 0.08), ())
