@@ -139,8 +139,9 @@ def test_plan_task_end_to_end(scene):
         puncturing([[0.12, 0.08, 0.01]], [[0.0, 0.0, -1.0]]),
         drilling([[0.12, -0.08, 0.01]], [[0.0, 0.0, -1.0]]),
     ])
-    task = Task(name="tiny", object=obj, operations=ops, n_grasps=10, n_poses=1, seed=1)
-    plan = plan_task(task, progress=False, cache_dir=scene["cache"])  # the scene's IK, cached
+    # 30 grasps: with the arms' collision checks 10 leave some operation without a configuration
+    task = Task(name="tiny", object=obj, operations=ops, n_grasps=30, n_poses=1, seed=1)
+    plan = plan_task(task, progress=False, cache_dir=scene["cache"], motions=False)
     cfg = plan.configurations
     assert cfg.shape == (3, 3)
     assert plan.gripper_moves == count_moves(cfg[:, 1:])[0]
