@@ -18,6 +18,7 @@ from .kinematics import (
     load_robot,
     reachability,
 )
+from .motions import MotionError, MotionPlanner, MotionSettings
 from .objects import Object, gravity_wrench, make_pose, rotation_matrix
 from .operations import (
     Operations,
@@ -30,6 +31,7 @@ from .operations import (
     puncturing,
 )
 from .planner import (
+    PLAN_SCHEMA,
     InfeasibleTaskError,
     Plan,
     RegraspSequence,
@@ -64,8 +66,12 @@ __all__ = [
     "HoldPoses",
     "Gripper",
     "InfeasibleTaskError",
+    "MotionError",
+    "MotionPlanner",
+    "MotionSettings",
     "Object",
     "Operations",
+    "PLAN_SCHEMA",
     "Plan",
     "Reachability",
     "RefinedGrasps",

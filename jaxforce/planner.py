@@ -562,6 +562,12 @@ class Plan:
         DP ran on (figures, studies); not part of the JSON summary.
       sequences: ``{"dp", "greedy", "naive": RegraspSequence}`` on that tensor before regrasps
         in the air were checked (the executed plan is ``configurations``).
+      steps: ``motions.Step`` s of the whole plan in execution order, each with its timed
+        trajectory (empty when planned without motions).
+      robot: the ``kinematics.Robot`` (its URDF is written beside the plan file).
+      task: the ``tasks.Task`` (the object, operations and scene of the plan file).
+      record: for a plan read by :meth:`load`, the file's ``n_grasps``, ``grasps``, ``robot``,
+        ``object``, ``operations`` and ``scene`` entries (``None`` otherwise).
     """
 
     task_name: str
