@@ -353,7 +353,8 @@ class TransitionPlanner:
             # the best holds first; a few per group, each costing a closed-chain motion check
             x = len(self.poses)
             steps = self._steps(p, x, q, arm, new)
-            order = np.argsort(-np.where(good, single, -np.inf))[: min(int(good.sum()), _MOTION_CHECKS)]
+            order = np.argsort(-np.where(good, single, -np.inf))
+            order = order[: min(int(good.sum()), _MOTION_CHECKS)]
             for j in order:
                 if self.motion_filter is None or self.motion_filter(
                         source, target, steps, (float(single[j]),), ring[k[j]]):
