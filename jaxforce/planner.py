@@ -966,6 +966,7 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
 
         mp = MotionPlanner(robot, scene, settings=motion_settings or MotionSettings(),
                            open_width=task.gripper.max_opening)
+        lap("motions")  # reading the arms' chains (torch): only motions need them once IK is cached
 
     single_paths = {}  # (source, target, steps) -> the motions of a single gripper move
 
