@@ -65,6 +65,7 @@ _IK_POSITION_TOL = 1e-4  # m, a tracked waypoint counts as reached within this
 _IK_ROTATION_TOL = 1e-3  # rad
 _IK_ITERATIONS = 25
 _DAMPING = 1e-2
+_CHORD_TOL = 3e-4  # m, a gripper's distance from its path halfway between waypoints
 _LIMIT_GAIN = 0.02  # null-space step away from the joint limits, per iteration [rad]
 
 
@@ -486,8 +487,9 @@ class MotionPlanner:
         """Joint waypoints of the arms in ``q0`` (``{arm: (7,)}``) following gripper frames
         ``target_at(arm, s) -> (4, 4)`` for path parameters ``s_grid`` (from 0, where the arms are
         at ``q0``, increasing), each waypoint solved from the previous one. Where a waypoint is
-        out of reach or needs a joint step above ``max_joint_step``, the interval before it is
-        halved (down to 1/8 of the grid's spacing): a fast stretch near a singularity passes, a
+        out of reach, needs a joint step above ``max_joint_step``, or the joints' straight line
+        to it takes a gripper more than 0.3 mm off its path halfway, the interval before it is
+        halved (down to 1/32 of the grid's spacing): a fast stretch near a singularity passes, a
         jump between IK branches does not. ``line_at(arm, s) -> (7,)``: a joint-space line whose
         increments are added to each warm start, so that the redundant arm moves along it
         rather than wherever the least-squares steps take it.
@@ -501,7 +503,7 @@ class MotionPlanner:
         arms = tuple(q0)
         out_s = [0.0]
         out_q = {arm: [np.asarray(q0[arm], float)] for arm in arms}
-        min_ds = float(np.min(np.diff(s_grid))) / 8 if len(s_grid) > 1 else 1.0
+        min_ds = float(np.min(np.diff(s_grid))) / 32 if len(s_grid) > 1 else 1.0
         todo = [float(v) for v in s_grid[1:][::-1]]
         while todo:
             s_next, s_prev = todo[-1], out_s[-1]
@@ -525,6 +527,14 @@ class MotionPlanner:
                         f"the {arm} arm jumps {jump:.3f} rad at s = {s_next:.3f} (more than "
                         f"max_joint_step {self.settings.max_joint_step}: another IK branch)"
                     )
+                    break
+                # the robot interpolates joints between waypoints: the gripper must stay on
+                # its path (and on its grasp) there too
+                mid = self.robot.forward_kinematics(arm, 0.5 * (q + q_prev))[:3, 3]
+                chord = float(np.linalg.norm(mid - target_at(arm, 0.5 * (s_prev + s_next))[:3, 3]))
+                if chord > _CHORD_TOL:
+                    why = (f"the {arm} arm leaves its path by {1e3 * chord:.1f} mm at "
+                           f"s = {s_next:.3f}")
                     break
                 solved[arm] = q
             if why is None:

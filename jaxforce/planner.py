@@ -997,7 +997,7 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
         if key not in motion_paths:
             start = time.perf_counter()
             try:
-                cached = single_paths.get((found.source, found.target, found.steps))
+                cached = _chain_paths(single_paths, found)
                 motion_paths[key] = [p._replace(op=int(before_op)) for p in cached] if cached else \
                     mp.transition_paths(found, tp.poses, tp.n_task_poses, tp.joints_at,
                                         grasps.widths, tp.path_hold_margins)
@@ -1083,6 +1083,20 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
         robot=robot,
         task=task,
     )
+
+
+def _chain_paths(single_paths, transition):
+    """The motions of ``transition`` from those of its single gripper moves (``{(source,
+    target, steps): step paths}``, as the motion filter planned them), or ``None``."""
+    out, state, rest = [], tuple(transition.source), tuple(transition.steps)
+    while rest:
+        hit = next(((k, v) for k, v in single_paths.items()
+                    if k[0] == state and rest[:len(k[2])] == k[2]), None)
+        if hit is None:
+            return None
+        out += hit[1]
+        state, rest = hit[0][1], rest[len(hit[0][2]):]
+    return out if state == tuple(transition.target) else None
 
 
 def _approach(mp, tp, config, margin) -> list:
