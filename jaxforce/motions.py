@@ -620,7 +620,7 @@ class MotionPlanner:
     ):
         """Joint waypoints ``(n, 7)`` of ``arm`` from ``q_start`` to ``q_goal`` with the other arm
         at ``q_other``, collision-free: OMPL RRTConnect plus path simplification (or the straight
-        line where it is free).
+        line where it is free), the result re-checked at a quarter of ``collision_resolution``.
 
         Raises:
           MotionError: the start or goal collides, or OMPL finds no path within ``planning_time``.
@@ -663,20 +663,39 @@ class MotionPlanner:
             start[i], goal[i] = float(q_start[i]), float(q_goal[i])
         setup.setStartAndGoalStates(start, goal)
         setup.setup()
-        if info.checkMotion(start, goal):
-            return np.stack([np.asarray(q_start, float), np.asarray(q_goal, float)])
-        planner = og.RRTConnect(info)
-        setup.setPlanner(planner)
-        solved = setup.solve(self.settings.planning_time)
-        if not (solved and setup.haveExactSolutionPath()):
-            raise MotionError(
-                step,
-                f"OMPL found no collision-free path for the {arm} arm within "
-                f"{self.settings.planning_time} s",
-            )
-        setup.simplifySolution(self.settings.simplify_time)
-        states = setup.getSolutionPath().getStates()
-        return np.array([[s[i] for i in range(dof)] for s in states])
+        fine = 0.25 * self.settings.collision_resolution
+        direct = np.stack([np.asarray(q_start, float), np.asarray(q_goal, float)])
+        if info.checkMotion(start, goal) and self._free_at(direct, collides, fine):
+            return direct
+        setup.setPlanner(og.RRTConnect(info))
+        for attempt in range(2):
+            solved = setup.solve(self.settings.planning_time)
+            if not (solved and setup.haveExactSolutionPath()):
+                break
+            setup.simplifySolution(self.settings.simplify_time)
+            states = setup.getSolutionPath().getStates()
+            path = np.array([[s[i] for i in range(dof)] for s in states])
+            # OMPL checked its segments every collision_resolution: a thin object can hide
+            # between two checks, so the path is checked four times as densely, and planned
+            # again at that resolution where that finds a collision
+            if self._free_at(path, collides, fine):
+                return path
+            setup.clear()
+            info.setStateValidityCheckingResolution(fine / space.getMaximumExtent())
+        raise MotionError(
+            step,
+            f"OMPL found no collision-free path for the {arm} arm within "
+            f"{self.settings.planning_time} s",
+        )
+
+    @staticmethod
+    def _free_at(path, collides, resolution) -> bool:
+        """Whether the straight joint segments of ``path (n, 7)`` are free at ``resolution``."""
+        for a, b in zip(path[:-1], path[1:]):
+            m = int(math.ceil(np.linalg.norm(b - a) / resolution))
+            if any(collides(a + f * (b - a)) for f in np.arange(1, m) / m):
+                return False
+        return True
 
     # ---- the three kinds of path
 
