@@ -251,8 +251,8 @@ def _se3_log(T):
     w = Rotation.from_matrix(T[:3, :3]).as_rotvec()
     theta = np.linalg.norm(w)
     W = _hat(w)
-    if theta < 1e-9:
-        V_inv = np.eye(3) - 0.5 * W
+    if theta < 1e-4:  # the series: the closed form cancels catastrophically
+        V_inv = np.eye(3) - 0.5 * W + (1.0 / 12.0 + theta**2 / 720.0) * W @ W
     else:
         V_inv = (
             np.eye(3)
@@ -275,10 +275,10 @@ def geodesic(T0, T1, s) -> np.ndarray:
     phi = s[:, None] * xi[None, 3:]
     theta = np.linalg.norm(phi, axis=1)
     W = np.stack([_hat(p) for p in phi])
-    small = theta < 1e-9
+    small = theta < 1e-4  # the series where the closed forms cancel catastrophically
     th = np.where(small, 1.0, theta)
-    a = np.where(small, 0.5, (1 - np.cos(th)) / th**2)
-    b = np.where(small, 1.0 / 6.0, (th - np.sin(th)) / th**3)
+    a = np.where(small, 0.5 - theta**2 / 24.0, (1 - np.cos(th)) / th**2)
+    b = np.where(small, 1.0 / 6.0 - theta**2 / 120.0, (th - np.sin(th)) / th**3)
     V = np.eye(3) + a[:, None, None] * W + b[:, None, None] * W @ W
     out = np.zeros((len(s), 4, 4))
     out[:, :3, :3] = Rotation.from_rotvec(phi).as_matrix()

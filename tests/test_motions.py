@@ -87,6 +87,12 @@ def test_geodesic_matches_the_matrix_exponential():
         s = np.array([0.0, 0.25, 0.7, 1.0])
         ref = np.stack([T0 @ expm(v * X) for v in s])
         np.testing.assert_allclose(M.geodesic(T0, T1, s), ref, atol=1e-9)
+    for angle in (1e-9, 1e-7, 1e-5):  # nearly equal poses, where closed forms cancel
+        T1 = T0.copy()
+        T1[:3, :3] = Rotation.from_rotvec([angle, 0.0, 0.0]).as_matrix() @ T0[:3, :3]
+        T1[:3, 3] += 1e-3
+        X = logm(np.linalg.solve(T0, T1)).real
+        np.testing.assert_allclose(M.geodesic(T0, T1, [0.5])[0], T0 @ expm(0.5 * X), atol=1e-9)
 
 
 def test_time_parameterization_stays_within_the_limits():
