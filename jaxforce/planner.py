@@ -4,8 +4,8 @@ feasibility tensor, the naive and greedy baselines, and the end-to-end :func:`pl
 State of the robot at one operation: ``(pose p, left grasp a, right grasp b)``. The cost of a
 sequence is the number of gripper moves, each gripper counted separately,
 ``sum_i [a_i != a_{i+1}] + [b_i != b_{i+1}]`` (the README's model section); a change of the
-object pose moves no gripper and only breaks ties (lexicographic order: gripper moves, then pose changes, then the
-larger smallest margin along the sequence).
+object pose moves no gripper and only breaks ties (lexicographic order: gripper moves, then pose
+changes, then the larger smallest margin along the sequence).
 
 The DP never enumerates pairs of states. Going from step ``i`` to ``i + 1`` a state can be
 reached by 8 kinds of transition (each of left gripper, right gripper and pose either stays or
