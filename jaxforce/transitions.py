@@ -3,9 +3,10 @@
 While a gripper moves, the person pauses and the remaining gripper alone must hold the object
 against gravity (the README's model section): its two-contact safety factor against ``w_g`` at
 the current object pose, with that arm's joint-torque limits at its IK solution, must be >= 1.
-When it is not, the robot first turns the object (both grippers holding) to a nearby pose where it is. A change of
-both grippers becomes two single moves through an intermediate configuration (old left + new
-right, or new left + old right) that is valid and gravity-stable with both grippers.
+When it is not, the robot first turns the object (both grippers holding) to a nearby pose where
+it is. A change of both grippers becomes two single moves through an intermediate configuration
+(old left + new right, or new left + old right) that is valid and gravity-stable with both
+grippers.
 
 Step vocabulary (tuples, in order):
   ``("move_object", k)``: both (or all remaining) grippers move the object to pose ``k`` (an index
