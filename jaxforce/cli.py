@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import os
 import sys
 import threading
@@ -48,6 +47,8 @@ def _parser():
                       help="force model (overrides the task)")
     plan.add_argument("--seed", type=int, help="sampling seed (overrides the task)")
     plan.add_argument("--no-figure", action="store_true", help="skip the plan figure")
+    plan.add_argument("--no-motions", action="store_true",
+                      help="skip the steps' joint trajectories (plan.json's steps stay empty)")
     plan.add_argument("--quiet", action="store_true", help="no progress output")
     plan.add_argument("--no-compile-cache", action="store_true",
                       help="do not keep XLA compilations on disk (default: $JAXFORCE_CACHE/xla, "
@@ -219,11 +220,12 @@ def _plan(args) -> int:
     task = _load(args)
     stages = Stages(not args.quiet)
     try:
-        plan = planner.plan_task(task, progress=stages.live, on_stage=stages.done)
+        plan = planner.plan_task(task, progress=stages.live, on_stage=stages.done,
+                                 motions=not args.no_motions)
         summary = plan.to_dict()
         stages.begin("writing")
         out.mkdir(parents=True, exist_ok=True)
-        (out / "plan.json").write_text(json.dumps(summary, indent=2))
+        plan.write(out / "plan.json")  # with the robot's URDF beside it
         stages.done("writing")
         if not args.no_figure:
             from . import plots

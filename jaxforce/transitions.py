@@ -1,11 +1,12 @@
 """Regrasps in the air: turning each configuration change of a plan into executable steps.
 
 While a gripper moves, the person pauses and the remaining gripper alone must hold the object
-against gravity (DESIGN.md): its two-contact safety factor against ``w_g`` at the current object
-pose, with that arm's joint-torque limits at its IK solution, must be >= 1. When it is not, the
-robot first turns the object (both grippers holding) to a nearby pose where it is. A change of
-both grippers becomes two single moves through an intermediate configuration (old left + new
-right, or new left + old right) that is valid and gravity-stable with both grippers.
+against gravity (the README's model section): its two-contact safety factor against ``w_g`` at
+the current object pose, with that arm's joint-torque limits at its IK solution, must be >= 1.
+When it is not, the robot first turns the object (both grippers holding) to a nearby pose where
+it is. A change of both grippers becomes two single moves through an intermediate configuration
+(old left + new right, or new left + old right) that is valid and gravity-stable with both
+grippers.
 
 Step vocabulary (tuples, in order):
   ``("move_object", k)``: both (or all remaining) grippers move the object to pose ``k`` (an index
@@ -20,11 +21,11 @@ feasible pose wins, ties within a group by the larger holding margin. Gradient a
 more candidate per hold, ranked by its angle like the others; where it finds none, the sampled
 candidates are all there is.
 
-What is checked, and what is not: reachability (FK-verified IK) of every gripper at every pose
-it is at, gravity stability of every hold (one and two grippers), collision-freedom of the two
-grippers (relative to each other, so independent of the object pose). The motion *between* poses
-is not checked (no path planning): the object is assumed to turn without the arms passing
-through joint limits or each other.
+What is checked here: reachability (FK-verified IK) of every gripper at every pose it is at,
+gravity stability of every hold (one and two grippers), collision-freedom of the two grippers
+(relative to each other, so independent of the object pose). The motions between poses, with
+the arms' links collision-checked, are ``motions.py``'s; :meth:`TransitionPlanner.path_hold_margins`
+checks gravity stability along them.
 """
 
 from __future__ import annotations
@@ -57,6 +58,8 @@ DEFAULT_N_AXES = 14
 # of compiled shapes serves a whole plan. (CPU calls are not: the solver cuts them into padded
 # pieces of its own.)
 _MIN_BATCH = 16
+# Intermediate poses per candidate group whose motions are checked (``motion_filter``).
+_MOTION_CHECKS = 4
 _PER_GRASP_FIELDS = ("reachable_left", "reachable_right", "q_left", "q_right", "jacobian_left",
                      "jacobian_right", "flipped_left", "flipped_right")
 
@@ -138,12 +141,18 @@ class TransitionPlanner:
       edges, soft, joint_limits: contact model of the gravity checks (as for the plan).
       n_axes, angles_deg: the intermediate pose search (rings of ``n_axes`` rotations per angle).
       ik_settings, cache_dir, use_cache: passed to ``kinematics.reachability``.
+      motion_filter: ``f(source, target, steps, hold_margins, new_pose) -> bool``: whether the
+        robot can move through a candidate single gripper move (its configurations, steps and
+        margins as a :class:`Transition`'s; ``new_pose (4, 4)``: the intermediate pose its steps
+        name by the next free pose index, or ``None`` where they name known poses only).
+        Candidates it rejects are skipped (``None``: every candidate is accepted).
     """
 
     def __init__(self, obj, gripper, grasps: Grasps, robot, reach, valid, *, edges: int = 8,
                  soft: bool = True, joint_limits: bool = True, n_axes: int = DEFAULT_N_AXES,
                  angles_deg=DEFAULT_ANGLES_DEG, ik_settings: IKSettings = IKSettings(),
-                 cache_dir=None, use_cache: bool = True, optimize_poses: bool = True):
+                 cache_dir=None, use_cache: bool = True, optimize_poses: bool = True,
+                 motion_filter=None):
         valid = np.asarray(valid, dtype=bool)
         n_poses, n_grasps = reach.reachable_left.shape
         if valid.shape != (n_poses, n_grasps, n_grasps):
@@ -168,6 +177,7 @@ class TransitionPlanner:
         self._rings = {}
         self._ring_ik = {}
         self.optimize_poses = optimize_poses
+        self.motion_filter = motion_filter
         self._optax_poses = {}
 
     # ---- gravity checks at task poses (cached)
@@ -200,6 +210,45 @@ class TransitionPlanner:
             self._collide_cache[key] = left != right and not grippers_collide(
                 self.gripper, g.poses[left], g.widths[left], g.poses[right], g.widths[right])
         return self._collide_cache[key]
+
+    def path_hold_margins(self, left, right, object_poses, q_left, q_right) -> np.ndarray:
+        """Gravity safety factors ``(n,)`` of the grippers holding grasps ``left`` and ``right``
+        (either ``None``: that gripper is open) along a path: the object at ``object_poses
+        (n, 4, 4)``, the arms at ``q_left``, ``q_right (n, n_dof)`` (their Jacobians there give the
+        joint-torque limits; an open arm's are ignored)."""
+        poses = np.asarray(object_poses, dtype=float).reshape(-1, 4, 4)
+        n = len(poses)
+        held = [(arm, g, q) for arm, g, q in (("left", left, q_left), ("right", right, q_right))
+                if g is not None]
+        if not held:
+            raise ValueError("path_hold_margins needs at least one holding gripper")
+        fields = {}
+        for arm, q in (("left", q_left), ("right", q_right)):
+            q = np.asarray(q, dtype=float).reshape(n, -1)
+            J = self.robot.jacobian(arm, q)
+            fields[f"reachable_{arm}"] = np.ones((n, 2), dtype=bool)
+            fields[f"q_{arm}"] = np.stack([q, q], axis=1)
+            fields[f"jacobian_{arm}"] = np.stack([J, J], axis=1)
+            fields[f"flipped_{arm}"] = np.zeros((n, 2), dtype=bool)
+        along = Reachability(object_poses=poses, tau_max_left=self.reach.tau_max_left,
+                             tau_max_right=self.reach.tau_max_right, **fields)
+        index = np.arange(n)
+        if len(held) == 2:
+            sub = self.grasps.subset(np.array([left, right]))
+            cs = Configurations(index, np.zeros(n, dtype=int), np.ones(n, dtype=int)).contact_set(
+                self.gripper, sub, along, **self.contact_kw)
+        else:
+            arm, g, _ = held[0]
+            cs = single_arm_contact_set(self.gripper, self.grasps.subset(np.array([g, g])), along,
+                                        index, np.zeros(n, dtype=int), arm=arm, **self.contact_kw)
+        return hold_margins(cs, self.obj, poses[:, :3, :3], edges=self.edges)
+
+    def joints_at(self, pose: int, arm: str, grasp: int) -> np.ndarray:
+        """``(n_dof,)`` the IK solution of ``arm`` at ``grasp`` with the object at ``pose`` (a
+        task pose or an intermediate pose this planner added)."""
+        if pose < self.n_task_poses:
+            return np.asarray(getattr(self.reach, f"q_{arm}")[pose, grasp])
+        return np.asarray(self.joints[(pose, arm, grasp)])
 
     # ---- transitions
 
@@ -265,8 +314,10 @@ class TransitionPlanner:
             if x != q and self.task_dual_margin(x, *_config(arm, new, hold)) < 1.0:
                 continue
             m = self.task_hold_margin(x, hold_arm, hold)
-            if m >= 1.0:
-                return self._steps(p, x, q, arm, new), (m,)
+            steps = self._steps(p, x, q, arm, new)
+            if m >= 1.0 and (self.motion_filter is None
+                             or self.motion_filter(source, target, steps, (m,), None)):
+                return steps, (m,)
 
         # 2. intermediate poses about the COM, ring by ring (nearest first)
         if not self.grippers_free(*_config(arm, new, hold)):
@@ -299,14 +350,25 @@ class TransitionPlanner:
             good = (checks[0] >= 1.0) & (checks[1] >= 1.0) & (single >= 1.0)
             if not good.any():
                 continue
-            best = int(np.argmax(np.where(good, single, -np.inf)))
+            best = None
+            # the best holds first; a few per group, each costing a closed-chain motion check
             x = len(self.poses)
+            steps = self._steps(p, x, q, arm, new)
+            order = np.argsort(-np.where(good, single, -np.inf))
+            order = order[: min(int(good.sum()), _MOTION_CHECKS)]
+            for j in order:
+                if self.motion_filter is None or self.motion_filter(
+                        source, target, steps, (float(single[j]),), ring[k[j]]):
+                    best = int(j)
+                    break
+            if best is None:
+                continue
             self.poses.append(ring[k[best]])
             q_arm = getattr(rc, f"q_{arm}")[k[best]]
             self.joints[(x, arm, old)] = q_arm[0]
             self.joints[(x, arm, new)] = q_arm[1]
             self.joints[(x, hold_arm, hold)] = getattr(rc, f"q_{hold_arm}")[k[best], 2]
-            return self._steps(p, x, q, arm, new), (float(single[best]),)
+            return steps, (float(single[best]),)
         return None
 
     def _candidate_groups(self, p, hold):
