@@ -824,11 +824,12 @@ class MotionPlanner:
                     step=f"{step} ({arm} arm, self-motion)",
                 )
                 other = ARMS[1 - ARMS.index(arm)]
+                added = len(back[arm]) - 1  # more than m where the tracking halved a step
                 tracked[arm] = np.concatenate([tracked[arm], back[arm][1:]])
                 tracked[other] = np.concatenate(
-                    [tracked[other], np.repeat(tracked[other][-1:], m, 0)]
+                    [tracked[other], np.repeat(tracked[other][-1:], added, 0)]
                 )
-                poses = np.concatenate([poses, np.repeat(poses[-1:], m, 0)])
+                poses = np.concatenate([poses, np.repeat(poses[-1:], added, 0)])
                 miss = float(np.max(np.abs(tracked[arm][-1] - q1)))
             if miss > self.settings.max_joint_step:
                 raise MotionError(
