@@ -29,6 +29,10 @@ def _parser():
     plan.add_argument("--no-compile-cache", action="store_true",
                       help="do not keep XLA compilations on disk (default: $JAXFORCE_CACHE/xla, "
                            "or ~/.cache/jaxforce/xla)")
+    view = sub.add_parser("view", help="write the interactive 3D viewer (one offline HTML file) of a plan")
+    view.add_argument("plan", help="a plan.json written by `jaxforce plan`")
+    view.add_argument("--out", help="HTML file to write (default: the plan's path with .html)")
+    view.add_argument("--config", type=int, metavar="K", help="show configuration K alone (its first waypoint)")
     return parser
 
 
@@ -94,7 +98,7 @@ def format_plan(task, summary: dict) -> str:
 
 
 def _plan(args) -> int:
-    from . import planner
+    from . import planner, viewer
 
     start = time.perf_counter()
     if not args.no_compile_cache:
@@ -105,6 +109,7 @@ def _plan(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "plan.json").write_text(json.dumps(summary, indent=2))
+    viewer.write_viewer(out / "plan.json", out / "plan.html")
     if not args.no_figure:
         from . import plots
 
@@ -116,11 +121,22 @@ def _plan(args) -> int:
     return 0
 
 
+def _view(args) -> int:
+    from . import viewer
+
+    out = Path(args.out) if args.out else Path(args.plan).with_suffix(".html")
+    viewer.write_viewer(args.plan, out, config=args.config)
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB); open it in a browser")
+    return 0
+
+
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     try:
         if args.command == "plan":
             return _plan(args)
+        if args.command == "view":
+            return _view(args)
     except ValueError as e:  # bad input of any kind: a clear message, no traceback
         from .planner import InfeasibleTaskError
 
