@@ -29,10 +29,11 @@ def _parser():
     plan.add_argument("--no-compile-cache", action="store_true",
                       help="do not keep XLA compilations on disk (default: $JAXFORCE_CACHE/xla, "
                            "or ~/.cache/jaxforce/xla)")
-    view = sub.add_parser("view", help="write the interactive 3D viewer (one offline HTML file) of a plan")
+    view = sub.add_parser("view", help="write a plan's 3D viewer (one offline HTML file)")
     view.add_argument("plan", help="a plan.json written by `jaxforce plan`")
     view.add_argument("--out", help="HTML file to write (default: the plan's path with .html)")
-    view.add_argument("--config", type=int, metavar="K", help="show configuration K alone (its first waypoint)")
+    view.add_argument("--config", type=int, metavar="K",
+                      help="show configuration K alone (its first waypoint)")
     return parser
 
 

@@ -21,6 +21,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .kinematics import load_robot
+
 __all__ = ["SCHEMA", "MAX_FRAMES", "ViewerData", "viewer_data", "viewer_html", "write_viewer"]
 
 SCHEMA = "jaxforce.plan/2"
@@ -131,7 +133,8 @@ def viewer_data(plan, *, config: int | None = None, max_frames: int = MAX_FRAMES
     q, widths, object_poses, times, frame_steps = (
         a[keep] for a in (q, widths, object_poses, times, frame_steps))
 
-    model = _Urdf(urdf_path)
+    model = _Urdf(urdf_path, *(_field(robot, k, str, f"{name}: robot")
+                               for k in ("left_link", "right_link")))
     meshes = model.meshes()
     links = list(meshes)
     link_poses = model.link_poses(links, joint_names, finger_names, q, widths)
@@ -363,11 +366,12 @@ def _html_escape(s):
 class _Urdf:
     """A URDF's collision geometry and forward kinematics (pytorch-kinematics parses it)."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, left_link: str, right_link: str):
         from pytorch_kinematics.urdf_parser_py.urdf import URDF
 
         self.path = path
-        self.text = path.read_text(encoding="utf-8")
+        self.robot = load_robot(path, left_link, right_link, lazy=True)
+        self.text = self.robot.urdf_text
         try:
             self.model = URDF.from_xml_string(self.text)
         except Exception as e:  # the parser raises assorted types on bad XML
@@ -394,10 +398,10 @@ class _Urdf:
 
         g = collision.geometry
         if isinstance(g, Mesh):
-            path = self._mesh_path(g.filename)
-            if path is None:
-                raise ValueError(f"robot URDF {self.path}: link {link!r}: the collision mesh "
-                                 f"{g.filename} does not exist")
+            try:
+                path = self.robot.mesh_path(g.filename)
+            except ValueError as e:
+                raise ValueError(f"link {link!r}: {e}") from None
             try:
                 mesh = trimesh.load(path, force="mesh")
             except Exception as e:  # trimesh raises assorted types on unreadable files
@@ -422,20 +426,6 @@ class _Urdf:
             transform[:3, 3] = origin.xyz or [0, 0, 0]
             mesh.apply_transform(transform)
         return mesh
-
-    def _mesh_path(self, filename: str) -> Path | None:
-        """A mesh file name as a path: absolute, ``file://``, relative to the URDF, or
-        ``package://pkg/rest`` found as a tail of ``rest`` under one of the URDF's folders."""
-        if filename.startswith("package://"):
-            parts = Path(filename[len("package://"):]).parts
-            for folder in [self.path.parent, *self.path.parent.parents]:
-                for k in range(len(parts)):
-                    candidate = folder.joinpath(*parts[k:])
-                    if candidate.is_file():
-                        return candidate
-            return None
-        path = _resolve(filename, self.path.parent)
-        return path if path.is_file() else None
 
     def link_arms(self, links, joint_names) -> dict:
         """``{link: "left" | "right" | "fixed"}``: the arm whose joints (the first or the second

@@ -18,39 +18,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxforce import viewer
+from jaxforce import kinematics, viewer
 
-DESCRIPTION_DIRS = [
-    Path(__file__).resolve().parents[1] / "jaxforce" / "robots" / "panda_description",
-    Path("/tmp/erd/cmeel.prefix/share/example-robot-data/robots/panda_description"),
-]
-ARM_JOINTS = [f"panda_joint{i}" for i in range(1, 8)]
 HOME = np.array([0.0, -0.4, 0.0, -2.2, 0.0, 1.9, 0.785])
 
 
 def _station_urdf(folder: Path) -> Path:
-    """A two-arm Panda station URDF (arms prefixed ``left_``/``right_`` at y = +-0.30 m, z =
-    0.80 m) composed from the vendored Panda description, with absolute mesh paths."""
-    description = next((d for d in DESCRIPTION_DIRS if (d / "urdf" / "panda.urdf").is_file()),
-                       None)
-    if description is None:
-        pytest.skip("the Panda description (panda_description/urdf/panda.urdf) is not available")
-    text = (description / "urdf" / "panda.urdf").read_text()
-    body = text[text.index(">", text.index("<robot")) + 1:text.rindex("</robot>")]
-    body = body.replace("package://example-robot-data/robots/panda_description/",
-                        f"{description.as_posix()}/")
-    arms = []
-    for side, y in (("left", 0.30), ("right", -0.30)):
-        prefixed = re.sub(r'(link|parent link|child link|joint)="panda_', rf'\1="{side}_panda_',
-                          body)
-        prefixed = re.sub(r'name="panda_', f'name="{side}_panda_', prefixed)
-        arms.append(f'<joint name="{side}_base" type="fixed"><parent link="world"/>'
-                    f'<child link="{side}_panda_link0"/><origin xyz="0 {y} 0.8" rpy="0 0 0"/>'
-                    f'</joint>{prefixed}')
-    path = folder / "station.urdf"
-    path.write_text('<?xml version="1.0"?>\n<robot name="station"><link name="world"/>'
-                    + "".join(arms) + "</robot>\n")
-    return path
+    """The default dual-Panda station's URDF (absolute mesh paths) in ``folder``."""
+    return kinematics.default_robot(lazy=True).write_urdf(folder / "station.urdf")
 
 
 def _trajectory(q_from, q_to, t_from, duration, n, pose, widths):
@@ -64,6 +39,7 @@ def _plan(folder: Path, *, waypoints: int = 30) -> dict:
     """A small ``jaxforce.plan/2`` plan: approach, two operations with a right-arm regrasp
     between them."""
     urdf = _station_urdf(folder)
+    robot = kinematics.default_robot(lazy=True)
     pose = np.eye(4)
     pose[:3, 3] = (0.55, 0.0, 1.0)
     home = np.concatenate([HOME, HOME])
@@ -88,11 +64,10 @@ def _plan(folder: Path, *, waypoints: int = 30) -> dict:
     grasp[:3, 3] = (0.1, 0.15, 0.0)
     return {
         "schema": viewer.SCHEMA, "task": "viewer test",
-        "robot": {"urdf": str(urdf),
-                  "joint_names": [f"{s}_{j}" for s in ("left", "right") for j in ARM_JOINTS],
-                  "finger_joint_names": [f"{s}_panda_finger_joint{k}" for s in ("left", "right")
-                                         for k in (1, 2)],
-                  "left_link": "left_panda_hand", "right_link": "right_panda_hand"},
+        "robot": {"urdf": str(urdf), "joint_names": list(robot.joint_names),
+                  "finger_joint_names": list(robot.finger_joint_names),
+                  "left_link": robot.left_link, "right_link": robot.right_link,
+                  "base_poses": {a: robot.base_pose(a).tolist() for a in ("left", "right")}},
         "object": {"name": "board", "shape": "box", "extents": [0.40, 0.30, 0.02], "mass": 1.0,
                    "com": [0.0, 0.0, 0.0]},
         "operations": [{"index": i, "kind": "cut", "point": [0.05 * i, 0.0, 0.01],
@@ -128,8 +103,7 @@ def test_link_poses_match_pytorch_kinematics_and_fingers_open(tmp_path):
     frame = 10  # the release step's first waypoint: the right gripper open (0.08 m)
     q = np.asarray(plan["steps"][2]["trajectory"]["q"][0])
     th = {n: 0.0 for n in chain.get_joint_parameter_names()}
-    th.update({f"{s}_{j}": q[7 * a + i] for a, s in enumerate(("left", "right"))
-               for i, j in enumerate(ARM_JOINTS)})
+    th.update(dict(zip(plan["robot"]["joint_names"], q)))
     th.update({"left_panda_finger_joint1": 0.01, "left_panda_finger_joint2": 0.01,
                "right_panda_finger_joint1": 0.04, "right_panda_finger_joint2": 0.04})
     fk = chain.forward_kinematics({k: torch.tensor([v], dtype=torch.float64)
