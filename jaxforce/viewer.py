@@ -141,7 +141,8 @@ def viewer_data(plan, *, config: int | None = None, max_frames: int = MAX_FRAMES
     arms = model.link_arms(links, joint_names)
 
     scene = {
-        "title": f"jaxforce plan: {plan.get('task', '')}".rstrip(": "),
+        "title": f"jaxforce plan: {plan.get('task', '')}".rstrip(": ")
+                 + ("" if config is None else f", configuration {config}"),
         "single_config": config,
         "links": links,
         "link_arms": [arms[link] for link in links],

@@ -188,7 +188,22 @@ def test_relative_urdf_resolves_against_the_plan_file(tmp_path):
     assert html.count("<script") == 3 and "https://" not in html.split("<script")[0]
 
 
-def test_cli_view(tmp_path):
+def test_mesh_object(tmp_path):
+    import trimesh
+
+    plan = _plan(tmp_path, waypoints=2)
+    trimesh.creation.icosphere(1, 0.1).export(tmp_path / "ball.stl")
+    plan["object"] = {"name": "ball", "shape": "mesh", "file": "ball.stl"}
+    obj = viewer.viewer_data(plan, base_dir=tmp_path).scene["object"]
+    vertices = np.frombuffer(base64.b64decode(obj["vertices"]), np.float32).reshape(-1, 3)
+    faces = np.frombuffer(base64.b64decode(obj["faces"]), np.uint32).reshape(-1, 3)
+    assert len(faces) == 80 and np.allclose(np.linalg.norm(vertices, axis=1), 0.1, atol=1e-6)
+    plan["object"]["file"] = "nothing.stl"
+    with pytest.raises(ValueError, match=r"nothing\.stl"):
+        viewer.viewer_data(plan, base_dir=tmp_path)
+
+
+def test_cli_view(tmp_path, capsys):
     from jaxforce import cli
 
     plan = _plan(tmp_path, waypoints=3)
@@ -198,6 +213,9 @@ def test_cli_view(tmp_path):
     out = tmp_path / "one.html"
     assert cli.main(["view", str(tmp_path / "plan.json"), "--out", str(out), "--config", "0"]) == 0
     assert out.is_file()
+    capsys.readouterr()
+    assert cli.main(["view", str(tmp_path / "absent.json")]) == 2
+    assert "absent.json" in capsys.readouterr().err
 
 
 # ---------------------------------------------------------------------------------------------
