@@ -449,8 +449,8 @@ class _Urdf:
 
     def link_poses(self, links, joint_names, finger_names, q, widths) -> np.ndarray:
         """``(n, n_links, 7)`` world poses of ``links`` for joint values ``q (n, n_arm_joints)``
-        and gripper openings ``widths (n, 2)`` [m] (each finger joint moves half the width of
-        its arm's gripper, within its limits; other joints stay at 0)."""
+        and gripper openings ``widths (n, 2)`` [m], left then right (each finger joint moves half
+        the width of the gripper of the arm it is on, within its limits; other joints stay 0)."""
         import pytorch_kinematics as pk
         import torch
 
@@ -464,11 +464,14 @@ class _Urdf:
             raise ValueError(f"robot URDF {self.path} has no movable joints {missing}")
         full = np.zeros((len(q), len(names)))
         full[:, [names.index(j) for j in joint_names]] = q
-        limits = {j.name: j.limit for j in self.model.joints}
-        half = len(finger_names) // 2 if len(finger_names) > 1 else len(finger_names)
-        for k, j in enumerate(finger_names):
-            value = widths[:, 0 if k < half else 1] / 2
-            limit = limits.get(j)
+        joints = {j.name: j for j in self.model.joints}
+        arms = self.link_arms([joints[j].child for j in finger_names if j in joints], joint_names)
+        for j in finger_names:
+            arm = arms.get(joints[j].child) if j in joints else None
+            if arm not in ("left", "right"):
+                raise ValueError(f"robot URDF {self.path}: finger joint {j!r} is on neither arm")
+            value = widths[:, 0 if arm == "left" else 1] / 2
+            limit = joints[j].limit
             if limit is not None and limit.lower is not None and limit.upper is not None:
                 value = np.clip(value, limit.lower, limit.upper)
             full[:, names.index(j)] = value

@@ -148,7 +148,7 @@
       + (s.arm ? ` (${s.arm})` : "");
     if (s.kind === "operation") b.classList.add("op");
     if (s.first === null) b.disabled = true;
-    b.addEventListener("click", () => { playing = false; setTime(times[s.first]); });
+    b.addEventListener("click", () => { playing = false; setFrame(s.first); });
     document.getElementById("step-list").appendChild(b);
     return b;
   });
@@ -178,7 +178,11 @@
     while (hi - lo > 1) { const mid = (lo + hi) >> 1; if (times[mid] <= t) lo = mid; else hi = mid; }
     if (nFrames === 1 || times[hi] <= t) lo = hi;
     const span = times[hi] - times[lo];
-    const alpha = lo === hi || span <= 0 ? 0 : (t - times[lo]) / span;
+    show(lo, hi, lo === hi || span <= 0 ? 0 : (t - times[lo]) / span, t);
+  }
+  // A frame by its index: a step of no duration shares its time with the next step's start.
+  const setFrame = (i) => show(i, i, 0, times[i]);
+  function show(lo, hi, alpha, t) {
     for (let k = 0; k < nLinks; k++) {
       place(links[k].matrix, linkPoses, nLinks * 7, k * 7, lo, hi, alpha);
       links[k].matrixWorldNeedsUpdate = true;
@@ -228,7 +232,7 @@
   function fromHash() {
     const h = new URLSearchParams(location.hash.slice(1));
     if (h.has("t")) setTime(t0 + Number(h.get("t")));
-    else if (h.has("frame")) setTime(times[Math.min(Math.max(0, Number(h.get("frame")) | 0), nFrames - 1)]);
+    else if (h.has("frame")) setFrame(Math.min(Math.max(0, Number(h.get("frame")) | 0), nFrames - 1));
   }
   window.addEventListener("hashchange", fromHash);
   fromHash();
@@ -263,6 +267,7 @@
   // For scripts and tests: t is seconds from the start of the plan.
   window.jaxforceViewer = {
     setTime: (t) => { playing = false; setTime(t0 + t); renderer.render(scene, camera); },
+    setFrame: (i) => { playing = false; setFrame(i); renderer.render(scene, camera); },
     duration: t1 - t0, nFrames, steps: data.steps.length, time: () => current.t - t0,
     step: () => current.step,
   };
