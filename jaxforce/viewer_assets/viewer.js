@@ -80,7 +80,9 @@
     const length = 0.06 + 0.10 * force.length() / maxForce;
     const arrow = new THREE.ArrowHelper(dir, point.clone().addScaledVector(dir, -length), length,
                                         COLORS.force, 0.025, 0.014);
+    for (const m of [arrow.line.material, arrow.cone.material]) m.transparent = true;
     group.add(arrow);
+    let cone = null;
     if (op.primitives.length >= 3) {  // the conic model's primitive forces as a faint fan
       const p = [point.x, point.y, point.z];
       for (const f of op.primitives) {
@@ -93,19 +95,21 @@
       const g = new THREE.BufferGeometry();
       g.setAttribute("position", new THREE.Float32BufferAttribute(p, 3));
       g.setIndex(index);
-      group.add(new THREE.Mesh(g, faint(COLORS.force, 0.16)));
+      cone = new THREE.Mesh(g, faint(COLORS.force, 0.16));
+      group.add(cone);
     }
     const r = data.scene.tool_radius, l = data.scene.tool_length;
     let keepout = null;
-    if (r > 0 && l > 0) {  // the tool keep-out cylinder out of the surface, against the force
+    if (r > 0 && l > 0) {  // the keep-out cylinder around the tool axis, out of the surface
       keepout = new THREE.Mesh(new THREE.CylinderGeometry(r, r, l, 32, 1, true),
                                faint(COLORS.keepout, 0.10));
-      keepout.quaternion.setFromUnitVectors(new THREE.Vector3(0, 1, 0), dir.clone().negate());
-      keepout.position.copy(point).addScaledVector(dir, -l / 2);
+      const axis = v3(op.direction).length() > 0 ? v3(op.direction).normalize() : dir;
+      keepout.quaternion.setFromUnitVectors(new THREE.Vector3(0, 1, 0), axis.clone().negate());
+      keepout.position.copy(point).addScaledVector(axis, -l / 2);
       group.add(keepout);
     }
     object.add(group);
-    return { group, arrow, keepout };
+    return { arrow, cone, keepout };
   });
 
   // Grasp markers: contact points and the approach axis, per grasp index.
@@ -144,13 +148,19 @@
   const stepButtons = data.steps.map((s, i) => {
     const b = document.createElement("button");
     b.type = "button";
+    const op = data.operations.find((o) => o.index === s.op);
     b.textContent = `${i}. ${s.kind.replace("_", " ")}` + (s.op !== null ? ` ${s.op}` : "")
-      + (s.arm ? ` (${s.arm})` : "");
+      + (op && op.kind ? `: ${op.kind}` : "") + (s.arm ? ` (${s.arm})` : "");
     if (s.kind === "operation") b.classList.add("op");
     if (s.first === null) b.disabled = true;
     b.addEventListener("click", () => { playing = false; setFrame(s.first); });
     document.getElementById("step-list").appendChild(b);
     return b;
+  });
+  const focusOp = data.steps.map((s, i) => {
+    const next = data.steps.slice(i).find((n) => n.kind === "operation")
+      || data.steps.slice(0, i).reverse().find((n) => n.kind === "operation");
+    return s.kind === "operation" ? s.op : next ? next.op : null;
   });
   const slider = document.getElementById("slider");
   slider.min = t0;
@@ -203,11 +213,13 @@
     const c = s.configuration;
     for (const g of Object.values(grasps)) g.visible = false;
     for (const key of [c.left, c.right]) if (key !== null && grasps[key]) grasps[key].visible = true;
+    // The operation in focus (its step's, or the next one's) in full; the others as faint arrows.
+    const focus = focusOp[index];
     operations.forEach((o, i) => {
-      const active = s.op === null || data.operations[i].index === s.op;
-      o.group.visible = active || s.kind !== "operation";
-      o.arrow.line.material.opacity = active ? 1 : 0.3;
-      o.arrow.line.material.transparent = !active;
+      const active = data.operations[i].index === focus;
+      o.arrow.line.material.opacity = o.arrow.cone.material.opacity = active ? 1 : 0.25;
+      if (o.cone) o.cone.visible = active;
+      if (o.keepout) o.keepout.visible = active;
     });
     document.getElementById("status").textContent = `step ${index}: ${s.kind.replace("_", " ")}`
       + (s.op !== null ? `, operation ${s.op}` : "") + (s.arm ? `, ${s.arm} arm` : "");
@@ -220,11 +232,11 @@
   setTime(t0);
   scene.updateMatrixWorld(true);
   const box = new THREE.Box3();
-  links.forEach((l) => box.expandByObject(l));
+  links.forEach((l, i) => { if (data.link_arms[i] !== "fixed") box.expandByObject(l); });
   box.expandByObject(object);
   const centre = box.getCenter(new THREE.Vector3());
   const radius = Math.max(0.3, box.getSize(new THREE.Vector3()).length() / 2);
-  camera.position.copy(centre).add(new THREE.Vector3(2.2, -1.1, 1.2).multiplyScalar(radius));
+  camera.position.copy(centre).add(new THREE.Vector3(2.3, -1.1, 0.9).multiplyScalar(radius));
   const controls = new THREE.OrbitControls(camera, renderer.domElement);
   controls.target.copy(centre);
   controls.update();
