@@ -231,17 +231,21 @@ ARTIFACTS = Path(os.environ.get("JAXFORCE_TEST_ARTIFACTS",
                                 Path(tempfile.gettempdir()) / "jaxforce-viewer-artifacts"))
 
 
+def _under_ci() -> bool:
+    return os.environ.get("CI", "").lower() not in ("", "0", "false", "no")
+
+
 def _need_chromium():
     if CHROMIUM is None:
         message = ("Chromium is not installed (Debian: apt-get install chromium); "
                    "the viewer's browser test needs it")
-        if os.environ.get("CI"):
+        if _under_ci():
             pytest.fail(message)
         pytest.skip(message)
     try:
         import websockets.sync.client  # noqa: F401
     except ImportError:
-        if os.environ.get("CI"):
+        if _under_ci():
             pytest.fail("the 'websockets' package (test extra) is missing")
         pytest.skip("the 'websockets' package is not installed")
 
