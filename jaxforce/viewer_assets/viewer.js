@@ -145,12 +145,17 @@
     ["tool keep-out", COLORS.keepout]].map(([label, c]) =>
     `<span class="key" style="background:#${c.toString(16).padStart(6, "0")}"></span>${label}`)
     .join("");
+  // "operation 3: cut", "release right (for operation 9)", "approach left".
+  function label(s) {
+    const op = data.operations.find((o) => o.index === s.op);
+    if (s.kind === "operation") return `operation ${s.op}` + (op && op.kind ? `: ${op.kind}` : "");
+    return s.kind.replace("_", " ") + (s.arm ? ` ${s.arm}` : "")
+      + (s.op !== null ? ` (for op ${s.op})` : "");
+  }
   const stepButtons = data.steps.map((s, i) => {
     const b = document.createElement("button");
     b.type = "button";
-    const op = data.operations.find((o) => o.index === s.op);
-    b.textContent = `${i}. ${s.kind.replace("_", " ")}` + (s.op !== null ? ` ${s.op}` : "")
-      + (op && op.kind ? `: ${op.kind}` : "") + (s.arm ? ` (${s.arm})` : "");
+    b.textContent = `${i}. ${label(s)}`;
     if (s.kind === "operation") b.classList.add("op");
     if (s.first === null) b.disabled = true;
     b.addEventListener("click", () => { playing = false; setFrame(s.first); });
@@ -160,7 +165,7 @@
   const focusOp = data.steps.map((s, i) => {
     const next = data.steps.slice(i).find((n) => n.kind === "operation")
       || data.steps.slice(0, i).reverse().find((n) => n.kind === "operation");
-    return s.kind === "operation" ? s.op : next ? next.op : null;
+    return s.op !== null ? s.op : next ? next.op : null;
   });
   const slider = document.getElementById("slider");
   slider.min = t0;
@@ -221,8 +226,7 @@
       if (o.cone) o.cone.visible = active;
       if (o.keepout) o.keepout.visible = active;
     });
-    document.getElementById("status").textContent = `step ${index}: ${s.kind.replace("_", " ")}`
-      + (s.op !== null ? `, operation ${s.op}` : "") + (s.arm ? `, ${s.arm} arm` : "");
+    document.getElementById("status").textContent = `step ${index}: ${label(s)}`;
     document.getElementById("margin").textContent = c.margin === null || c.margin === undefined
       ? "" : `configuration: pose ${c.pose}, left grasp ${c.left}, right grasp ${c.right}; `
              + `safety margin ${Number(c.margin).toFixed(3)}`;
