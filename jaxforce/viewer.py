@@ -22,10 +22,9 @@ from typing import NamedTuple
 import numpy as np
 
 from .kinematics import load_robot
+from .planner import PLAN_SCHEMA
 
-__all__ = ["SCHEMA", "MAX_FRAMES", "ViewerData", "viewer_data", "viewer_html", "write_viewer"]
-
-SCHEMA = "jaxforce.plan/2"
+__all__ = ["MAX_FRAMES", "ViewerData", "viewer_data", "viewer_html", "write_viewer"]
 
 # Waypoints kept for the timeline. 30 links x 7 float32 each is ~1.1 KB of base64 a frame, so
 # 4000 frames keep the default plan's file a few MB (the page interpolates between frames).
@@ -174,8 +173,8 @@ def _read_plan(plan, base_dir):
     if not isinstance(plan, dict):
         raise ValueError(f"{name}: a plan is a JSON object, got {type(plan).__name__}")
     schema = plan.get("schema")
-    if schema != SCHEMA:
-        raise ValueError(f"{name}: schema {schema!r} is not the viewer's {SCHEMA!r}; "
+    if schema != PLAN_SCHEMA:
+        raise ValueError(f"{name}: schema {schema!r} is not the viewer's {PLAN_SCHEMA!r}; "
                          f"write the plan again with this jaxforce")
     return plan, name, Path(base_dir if base_dir is not None else ".")
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxforce import kinematics, viewer
+from jaxforce import kinematics, planner, viewer
 
 HOME = np.array([0.0, -0.4, 0.0, -2.2, 0.0, 1.9, 0.785])
 
@@ -63,7 +63,7 @@ def _plan(folder: Path, *, waypoints: int = 30) -> dict:
     grasp = np.eye(4)
     grasp[:3, 3] = (0.1, 0.15, 0.0)
     return {
-        "schema": viewer.SCHEMA, "task": "viewer test",
+        "schema": planner.PLAN_SCHEMA, "task": "viewer test",
         "robot": {"urdf": str(urdf), "joint_names": list(robot.joint_names),
                   "finger_joint_names": list(robot.finger_joint_names),
                   "left_link": robot.left_link, "right_link": robot.right_link,
