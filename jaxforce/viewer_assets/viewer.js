@@ -46,8 +46,8 @@
     g.computeVertexNormals();
     return g;
   }
-  const solid = (color) => new THREE.MeshStandardMaterial(
-    { color, flatShading: true, roughness: 0.6, metalness: 0.05 });
+  // Lambert shading: software WebGL (a machine without a GPU) compiles and draws it quickly.
+  const solid = (color) => new THREE.MeshLambertMaterial({ color, flatShading: true });
   const faint = (color, opacity) => new THREE.MeshBasicMaterial(
     { color, transparent: true, opacity, depthWrite: false, side: THREE.DoubleSide });
 
@@ -240,7 +240,7 @@
   box.expandByObject(object);
   const centre = box.getCenter(new THREE.Vector3());
   const radius = Math.max(0.3, box.getSize(new THREE.Vector3()).length() / 2);
-  camera.position.copy(centre).add(new THREE.Vector3(2.3, -1.1, 0.9).multiplyScalar(radius));
+  camera.position.copy(centre).add(new THREE.Vector3(1.95, -0.95, 0.8).multiplyScalar(radius));
   const controls = new THREE.OrbitControls(camera, renderer.domElement);
   controls.target.copy(centre);
   controls.update();
