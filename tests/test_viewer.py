@@ -352,6 +352,18 @@ def test_page_in_headless_chromium(tmp_path):
             browser.evaluate("new Promise(r => requestAnimationFrame(() => r(1)))")
             shots.append(browser.screenshot(ARTIFACTS / f"viewer_t{t}.png"))
         held, moved = shots
+        # The active configuration's safety margin; the step list's labels; play.
+        assert "safety margin 0.170" in browser.evaluate(
+            "document.getElementById('margin').textContent")
+        browser.evaluate("document.querySelectorAll('#step-list button')[1].click()")
+        assert browser.evaluate("window.jaxforceViewer.step()") == 1
+        assert browser.evaluate("window.jaxforceViewer.time()") == pytest.approx(2.0, abs=1e-4)
+        assert "safety margin 0.420" in browser.evaluate(
+            "document.getElementById('margin').textContent")
+        browser.evaluate("document.getElementById('play').click()")
+        browser.evaluate("new Promise(r => setTimeout(r, 400))")
+        assert browser.evaluate("window.jaxforceViewer.time()") > 2.05
+        browser.evaluate("document.getElementById('play').click()")
         # The same through the URL hash.
         browser.evaluate("location.hash = 't=0'")
         browser.evaluate("new Promise(r => requestAnimationFrame(() => r(1)))")
