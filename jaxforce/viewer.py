@@ -21,7 +21,10 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .collisions import collision_scene
 from .kinematics import load_robot
+from .objects import Object
+from .operations import Operations
 from .planner import PLAN_SCHEMA
 
 __all__ = ["MAX_FRAMES", "ViewerData", "viewer_data", "viewer_html", "write_viewer"]
@@ -139,15 +142,19 @@ def viewer_data(plan, *, config: int | None = None, max_frames: int = MAX_FRAMES
     link_poses = model.link_poses(links, joint_names, finger_names, q, widths)
     arms = model.link_arms(links, joint_names)
 
+    object_record, solid = _object(plan, base_dir, name)
+    operations, scene_record = _operations(plan, name), _scene(plan)
+    segments = _tool_segments(model.robot, solid, operations, scene_record)
+    for k, op in enumerate(operations):
+        op["keepout"] = None if segments is None else segments[k].tolist()
     scene = {
         "title": f"jaxforce plan: {plan.get('task', '')}".rstrip(": ")
                  + ("" if config is None else f", configuration {config}"),
-        "single_config": config,
         "links": links,
         "link_arms": [arms[link] for link in links],
-        "object": _object(plan, base_dir, name),
-        "operations": _operations(plan, name),
-        "scene": _scene(plan),
+        "object": object_record,
+        "operations": operations,
+        "scene": scene_record,
         "grasps": _grasps(plan, name),
         "steps": [_step(s, i, frame_steps) for i, s in enumerate(steps)],
     }
@@ -214,7 +221,10 @@ def _trajectories(steps, n_joints, name):
             raise ValueError(f"{where}: trajectory t starts before the previous step ends")
         if n > 1 and np.any(np.diff(t) < 0):
             raise ValueError(f"{where}: trajectory t decreases")
-        qs.append(q), ws.append(width), ps.append(pose), ts.append(t)
+        qs.append(q)
+        ws.append(width)
+        ps.append(pose)
+        ts.append(t)
         owner.append(np.full(n, i))
         ranges.append((start, start + n))
         start += n
@@ -250,8 +260,8 @@ def _thin(step_frames, n, max_frames):
 
 
 def _config_frame(steps, step_frames, config, name):
-    n_ops = sorted({s.get("op") for s in steps if s.get("kind") == "operation"
-                    and isinstance(s.get("op"), int)})
+    ops = sorted({s.get("op") for s in steps if s.get("kind") == "operation"
+                  and isinstance(s.get("op"), int)})
     for i, step in enumerate(steps):
         if step.get("kind") == "operation" and step.get("op") == config:
             first, end = step_frames[i]
@@ -260,7 +270,7 @@ def _config_frame(steps, step_frames, config, name):
             raise ValueError(f"{name}: the operation step of configuration {config} "
                              f"(steps[{i}]) has no waypoint")
     raise ValueError(f"{name}: no configuration {config}; the plan's operation steps are "
-                     f"{n_ops}")
+                     f"{ops}")
 
 
 def _step(step, i, frame_steps):
@@ -284,26 +294,43 @@ def _pose7(poses):
 
 
 def _object(plan, base_dir, name):
+    """The page's object record and the :class:`objects.Object` (its mass as the plan's or
+    1 kg: only its shape is used)."""
     obj = _field(plan, "object", dict, name)
     shape = obj.get("shape")
     out = {"name": str(obj.get("name", "object")), "shape": shape}
+    mass = float(obj.get("mass") or 1.0)
     if shape == "box":
         extents = np.asarray(obj.get("extents", []), dtype=float)
         if extents.shape != (3,) or not np.all(extents > 0):
             raise ValueError(f"{name}: object extents must be three positive lengths")
         out["extents"] = extents.tolist()
+        solid = Object.box(extents, mass=mass, name=out["name"])
     elif shape == "mesh":
-        import trimesh
-
         path = _resolve(_field(obj, "file", str, f"{name}: object"), base_dir)
         if not path.is_file():
             raise ValueError(f"{name}: the object mesh {path} does not exist")
-        mesh = trimesh.load(path, force="mesh")
-        out["vertices"] = _b64(np.asarray(mesh.vertices, dtype=np.float32))
-        out["faces"] = _b64(np.asarray(mesh.faces, dtype=np.uint32))
+        solid = Object.from_file(path, mass=mass, name=out["name"])
+        out["vertices"] = _b64(np.asarray(solid.mesh.vertices, dtype=np.float32))
+        out["faces"] = _b64(np.asarray(solid.mesh.faces, dtype=np.uint32))
     else:
         raise ValueError(f"{name}: object shape {shape!r} is neither 'box' nor 'mesh'")
-    return out
+    return out, solid
+
+
+def _tool_segments(robot, solid, operations, scene):
+    """Each operation's keep-out cylinder axis ``(start, end)`` in the object frame, as the
+    collision checks place it (``collisions.CollisionScene.tool_segments``), or None without a
+    keep-out zone."""
+    if not operations or scene["tool_radius"] <= 0 or scene["tool_length"] <= 0:
+        return None
+    ops = Operations(kinds=tuple(op["kind"] for op in operations),
+                     points=np.array([op["point"] for op in operations]),
+                     forces=np.array([op["force"] for op in operations]),
+                     torques=np.zeros(len(operations)), half_angles=np.zeros(len(operations)))
+    start, end = collision_scene(robot, solid, ops, tool_radius=scene["tool_radius"],
+                                 tool_length=scene["tool_length"]).tool_segments
+    return np.stack([start, end], axis=1)
 
 
 def _operations(plan, name):

@@ -146,6 +146,15 @@ def test_thinning_keeps_step_ends_and_bounds_frames(tmp_path):
         assert data.times[step["last"]] == pytest.approx(t[-1])
 
 
+def test_keepout_on_the_cut_surface_normal(tmp_path):
+    """A cut's keep-out cylinder stands on the board's top face (z = +0.01 m, 0.02 m thick):
+    from 1 cm below the far side to tool_length (0.3 m) above the point."""
+    data = viewer.viewer_data(_plan(tmp_path, waypoints=2))
+    for i, op in enumerate(data.scene["operations"]):
+        np.testing.assert_allclose(op["keepout"], [[0.05 * i, 0.0, -0.02], [0.05 * i, 0.0, 0.31]],
+                                   atol=1e-9)
+
+
 def test_single_configuration(tmp_path):
     plan = _plan(tmp_path, waypoints=4)
     data = viewer.viewer_data(plan, config=1)

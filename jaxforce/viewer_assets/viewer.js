@@ -98,14 +98,14 @@
       cone = new THREE.Mesh(g, faint(COLORS.force, 0.16));
       group.add(cone);
     }
-    const r = data.scene.tool_radius, l = data.scene.tool_length;
     let keepout = null;
-    if (r > 0 && l > 0) {  // the keep-out cylinder around the tool axis, out of the surface
-      keepout = new THREE.Mesh(new THREE.CylinderGeometry(r, r, l, 32, 1, true),
+    if (op.keepout) {  // the keep-out cylinder on the tool axis, as the collision checks place it
+      const a = v3(op.keepout[0]), b = v3(op.keepout[1]), r = data.scene.tool_radius;
+      const axis = b.clone().sub(a);
+      keepout = new THREE.Mesh(new THREE.CylinderGeometry(r, r, axis.length(), 32, 1, true),
                                faint(COLORS.keepout, 0.10));
-      const axis = v3(op.direction).length() > 0 ? v3(op.direction).normalize() : dir;
-      keepout.quaternion.setFromUnitVectors(new THREE.Vector3(0, 1, 0), axis.clone().negate());
-      keepout.position.copy(point).addScaledVector(axis, -l / 2);
+      keepout.quaternion.setFromUnitVectors(new THREE.Vector3(0, 1, 0), axis.clone().normalize());
+      keepout.position.copy(a).add(b).multiplyScalar(0.5);
       group.add(keepout);
     }
     object.add(group);
