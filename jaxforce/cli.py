@@ -57,6 +57,11 @@ def _parser():
                            "($JAXFORCE_CACHE, or ~/.cache/jaxforce)")
     cache.add_argument("action", choices=("clear", "info"),
                        help="clear: remove every entry; info: count them")
+    view = sub.add_parser("view", parents=[common], help="write a plan's 3D viewer (one offline HTML file)")
+    view.add_argument("plan", help="a plan.json written by `jaxforce plan`")
+    view.add_argument("--out", help="HTML file to write (default: the plan's path with .html)")
+    view.add_argument("--config", type=int, metavar="K",
+                      help="show configuration K alone (its first waypoint)")
     return parser
 
 
@@ -211,7 +216,7 @@ def format_plan(task, summary: dict) -> str:
 
 
 def _plan(args) -> int:
-    from . import planner
+    from . import planner, viewer
 
     start = time.perf_counter()
     out = _check_out(Path(args.out))
@@ -227,6 +232,10 @@ def _plan(args) -> int:
         out.mkdir(parents=True, exist_ok=True)
         plan.write(out / "plan.json")  # with the robot's URDF beside it
         stages.done("writing")
+        if plan.steps:  # the viewer replays the steps' trajectories (none with --no-motions)
+            stages.begin("viewer")
+            viewer.write_viewer(out / "plan.json", out / "plan.html")
+            stages.done("viewer")
         if not args.no_figure:
             from . import plots
 
@@ -238,8 +247,17 @@ def _plan(args) -> int:
     finally:
         stages.close()
     print(format_plan(task, summary))
-    print(f"total {time.perf_counter() - start:.1f} s; wrote {out / 'plan.json'}"
-          + ("" if args.no_figure else f" and {out / 'plan.png'}"))
+    written = ["plan.json"] + ["plan.html"] * bool(plan.steps) + ["plan.png"] * (not args.no_figure)
+    print(f"total {time.perf_counter() - start:.1f} s; wrote {', '.join(written)} in {out}")
+    return 0
+
+
+def _view(args) -> int:
+    from . import viewer
+
+    out = Path(args.out) if args.out else Path(args.plan).with_suffix(".html")
+    viewer.write_viewer(args.plan, out, config=args.config)
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB); open it in a browser")
     return 0
 
 
@@ -253,7 +271,7 @@ def _cache(args) -> int:
     return 0
 
 
-COMMANDS = {"plan": _plan, "cache": _cache}
+COMMANDS = {"plan": _plan, "view": _view, "cache": _cache}
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None, show=None):
