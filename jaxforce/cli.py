@@ -29,7 +29,23 @@ def _parser():
     plan.add_argument("--no-compile-cache", action="store_true",
                       help="do not keep XLA compilations on disk (default: $JAXFORCE_CACHE/xla, "
                            "or ~/.cache/jaxforce/xla)")
+    _add_replay_parser(sub)
     return parser
+
+
+def _add_replay_parser(sub):
+    replay = sub.add_parser("replay", help="replay a plan.json in MuJoCo physics; exit 0 if it holds, 1 if it slips")
+    replay.add_argument("plan", help="plan.json written by `jaxforce plan` (schema jaxforce.plan/2)")
+    replay.add_argument("--video", help="write the replay to a .gif, .mp4 or .png (frame strip)")
+    replay.add_argument("--fast", action="store_true", help="coarser steps and short holds")
+
+
+def _replay(args) -> int:
+    from . import replay
+
+    result = replay.replay_plan(args.plan, fast=args.fast, video=args.video)
+    print(result.summary())
+    return 0 if result.ok else 1
 
 
 # Cache every compilation, however quick: besides the solvers a plan compiles ~50 small programs,
@@ -121,6 +137,8 @@ def main(argv=None) -> int:
     try:
         if args.command == "plan":
             return _plan(args)
+        if args.command == "replay":
+            return _replay(args)
     except ValueError as e:  # bad input of any kind: a clear message, no traceback
         from .planner import InfeasibleTaskError
 

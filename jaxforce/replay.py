@@ -362,6 +362,7 @@ def build_replay_scene(plan, settings: ReplaySettings = ReplaySettings()) -> Rep
             body.gravcomp = 1.0
     for geom in spec.geoms:
         geom.contype, geom.conaffinity = 1, 0
+        geom.rgba = [0.82, 0.83, 0.86, 1.0]
     for name in joint_names:
         joints[name].armature = settings.arm_armature
     fingers = {arm: [j for j in finger_joints if _arm_of(j, links[arm], spec, finger_joints, links)] for arm in ARMS}
@@ -461,6 +462,8 @@ def build_replay_scene(plan, settings: ReplaySettings = ReplaySettings()) -> Rep
         top.pos = centre - [0.0, 0.0, thickness / 2]
         top.contype, top.conaffinity = 0, 2
         top.rgba = [0.55, 0.55, 0.6, 1.0]
+    light = spec.worldbody.add_light()
+    light.pos, light.dir = [1.5, -0.5, 3.0], [-0.4, 0.15, -1.0]
     spec.visual.global_.offwidth = max(spec.visual.global_.offwidth, 640)
     spec.visual.global_.offheight = max(spec.visual.global_.offheight, 480)
     try:
@@ -834,8 +837,8 @@ class _Recorder:
             self.renderer = None
             return
         self.camera = mujoco.MjvCamera()
-        self.camera.lookat[:] = d.xpos[model.body("object").id] + np.array([-0.25, 0.0, 0.05])
-        self.camera.distance, self.camera.azimuth, self.camera.elevation = 2.0, 145.0, -22.0
+        self.camera.lookat[:] = d.xpos[model.body("object").id] + np.array([-0.2, 0.0, 0.1])
+        self.camera.distance, self.camera.azimuth, self.camera.elevation = 1.6, 150.0, -20.0
         self.maybe_capture(model, d)
 
     def maybe_capture(self, model, d):
