@@ -106,17 +106,23 @@ class ReplaySettings:
 
     def __post_init__(self):
         if not isinstance(self.sim, SimParams):
-            raise ValueError(f"ReplaySettings.sim must be a SimParams, got {type(self.sim).__name__}")
+            raise ValueError(
+                f"ReplaySettings.sim must be a SimParams, got {type(self.sim).__name__}"
+            )
         for name in ("arm_kp", "arm_kv"):
             value = np.asarray(getattr(self, name), float)
             if value.shape != (7,) or not np.all(np.isfinite(value)) or np.any(value <= 0):
-                raise ValueError(f"ReplaySettings.{name} must be 7 finite values > 0, got {value!r}")
+                raise ValueError(
+                    f"ReplaySettings.{name} must be 7 finite values > 0, got {value!r}"
+                )
         for name in ("arm_armature", "settle_time", "ramp_time", "force_scale"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"ReplaySettings.{name} must be finite and > 0, got {value!r}")
         if not (np.isfinite(self.hold_time) and self.hold_time >= 0):
-            raise ValueError(f"ReplaySettings.hold_time must be finite and >= 0, got {self.hold_time!r}")
+            raise ValueError(
+                f"ReplaySettings.hold_time must be finite and >= 0, got {self.hold_time!r}"
+            )
 
     @staticmethod
     def fast(**overrides) -> "ReplaySettings":
@@ -174,12 +180,15 @@ class ReplayResult(NamedTuple):
 
     def summary(self) -> str:
         """The one-line verdict."""
-        line = (f"replay {self.verdict}: largest slip {self.slip_mm:.2f} mm (step {self.slip_mm_step}, "
-                f"t={self.slip_mm_time:.2f} s), {self.slip_deg:.2f} deg (step {self.slip_deg_step}, "
-                f"t={self.slip_deg_time:.2f} s)")
+        line = (
+            f"replay {self.verdict}: largest slip {self.slip_mm:.2f} mm (step {self.slip_mm_step}, "
+            f"t={self.slip_mm_time:.2f} s), {self.slip_deg:.2f} deg (step {self.slip_deg_step}, "
+            f"t={self.slip_deg_time:.2f} s)"
+        )
         if self.touching:
             line += ", touching the object: " + ", ".join(
-                f"{t.body} (step {t.step}, t={t.time:.2f} s)" for t in self.touching)
+                f"{t.body} (step {t.step}, t={t.time:.2f} s)" for t in self.touching
+            )
         line += f"; {self.n_steps} steps, {self.sim_time:.1f} s simulated in {self.wall_time:.1f} s"
         return line + (f" [{self.reason}]" if self.reason else "")
 
@@ -240,7 +249,9 @@ def load_plan_dict(plan) -> tuple[dict, Path]:
     schema = data.get("schema")
     if schema != PLAN_SCHEMA:
         found = "no schema (an older plan file)" if schema is None else f"schema {schema!r}"
-        raise ValueError(f"{source}: {found}; replay needs schema {PLAN_SCHEMA!r} (re-run `jaxforce plan`)")
+        raise ValueError(
+            f"{source}: {found}; replay needs schema {PLAN_SCHEMA!r} (re-run `jaxforce plan`)"
+        )
     for key in ("robot", "object", "operations", "steps"):
         if key not in data:
             raise ValueError(f"{source}: missing field {key!r}")
@@ -254,16 +265,23 @@ def _check_plan(data, source):
         if key not in robot:
             raise ValueError(f"{source}: robot.{key} is missing")
     if len(robot["joint_names"]) != 14:
-        raise ValueError(f"{source}: robot.joint_names must name 14 arm joints, got {len(robot['joint_names'])}")
+        raise ValueError(
+            f"{source}: robot.joint_names must name 14 arm joints, got {len(robot['joint_names'])}"
+        )
     obj = data["object"]
     if obj.get("shape") not in ("box", "mesh"):
-        raise ValueError(f"{source}: object.shape must be 'box' or 'mesh', got {obj.get('shape')!r}")
+        raise ValueError(
+            f"{source}: object.shape must be 'box' or 'mesh', got {obj.get('shape')!r}"
+        )
     if not (np.isfinite(obj.get("mass", np.nan)) and obj["mass"] > 0):
         raise ValueError(f"{source}: object.mass must be > 0, got {obj.get('mass')!r}")
     if obj["shape"] == "box":
         extents = np.asarray(obj.get("extents", ()), float)
         if extents.shape != (3,) or not np.all(extents > 0):
-            raise ValueError(f"{source}: object.extents must be three positive lengths, got {obj.get('extents')!r}")
+            raise ValueError(
+                f"{source}: object.extents must be three positive lengths, "
+                f"got {obj.get('extents')!r}"
+            )
     elif "file" not in obj:
         raise ValueError(f"{source}: a mesh object needs object.file")
     n_ops = len(data["operations"])
@@ -275,21 +293,35 @@ def _check_plan(data, source):
         if step.get("kind") not in STEP_KINDS:
             raise ValueError(f"{where}.kind must be one of {STEP_KINDS}, got {step.get('kind')!r}")
         if step.get("arm") not in (*ARMS, None):
-            raise ValueError(f"{where}.arm must be 'left', 'right' or null, got {step.get('arm')!r}")
-        if step["kind"] == "operation" and not (isinstance(step.get("op"), int) and 0 <= step["op"] < n_ops):
-            raise ValueError(f"{where}.op must index operations (0..{n_ops - 1}), got {step.get('op')!r}")
+            raise ValueError(
+                f"{where}.arm must be 'left', 'right' or null, got {step.get('arm')!r}"
+            )
+        if step["kind"] == "operation" and not (
+            isinstance(step.get("op"), int) and 0 <= step["op"] < n_ops
+        ):
+            raise ValueError(
+                f"{where}.op must index operations (0..{n_ops - 1}), got {step.get('op')!r}"
+            )
         traj = step.get("trajectory")
         if not isinstance(traj, dict):
             raise ValueError(f"{where}.trajectory is missing")
-        t = np.asarray(traj.get("t", ()), float)
+        try:
+            t = np.asarray(traj.get("t", ()), float)
+        except (TypeError, ValueError):
+            t = np.zeros((0, 0))
         n = len(t)
         shapes = {"q": (n, 14), "object_pose": (n, 4, 4), "gripper_width": (n, 2)}
         if n == 0 or t.ndim != 1:
             raise ValueError(f"{where}.trajectory.t must be a non-empty list of times")
         for key, shape in shapes.items():
-            value = np.asarray(traj.get(key, ()), float)
+            try:
+                value = np.asarray(traj.get(key, ()), float)
+            except (TypeError, ValueError):
+                value = np.zeros(0)  # ragged or non-numeric
             if value.shape != shape:
-                raise ValueError(f"{where}.trajectory.{key} must have shape {shape}, got {value.shape}")
+                raise ValueError(
+                    f"{where}.trajectory.{key} must have shape {shape}, got {value.shape}"
+                )
             if not np.all(np.isfinite(value)):
                 raise ValueError(f"{where}.trajectory.{key} contains NaN or inf")
         if not np.all(np.isfinite(t)) or np.any(np.diff(t) < 0) or t[0] < last_t - 1e-9:
@@ -313,7 +345,7 @@ def _quat_wxyz(R):
 
 
 def build_replay_scene(plan, settings: ReplaySettings = ReplaySettings()) -> ReplayScene:
-    """The MuJoCo scene of a plan (module docstring): robot, grippers' pads and servos, object, table.
+    """The MuJoCo scene of a plan (module docstring): robot, pads and servos, object, table.
 
     Args:
       plan: a ``plan.json`` path or its dict (:func:`load_plan_dict`).
@@ -351,12 +383,16 @@ def build_replay_scene(plan, settings: ReplaySettings = ReplaySettings()) -> Rep
     joints = {j.name: j for j in spec.joints}
     for name in joint_names + finger_joints:
         if name not in joints:
-            raise ValueError(f"robot URDF {str(urdf)!r} has no joint {name!r} (plan robot.joint_names)")
+            raise ValueError(
+                f"robot URDF {str(urdf)!r} has no joint {name!r} (plan robot.joint_names)"
+            )
     bodies = {b.name: b for b in spec.bodies}
     links = {arm: robot[f"{arm}_link"] for arm in ARMS}
     for arm, link in links.items():
         if link not in bodies:
-            raise ValueError(f"robot URDF {str(urdf)!r} has no link {link!r} (plan robot.{arm}_link)")
+            raise ValueError(
+                f"robot URDF {str(urdf)!r} has no link {link!r} (plan robot.{arm}_link)"
+            )
     for body in spec.bodies:
         if body.name != "world":
             body.gravcomp = 1.0
@@ -365,11 +401,16 @@ def build_replay_scene(plan, settings: ReplaySettings = ReplaySettings()) -> Rep
         geom.rgba = [0.82, 0.83, 0.86, 1.0]
     for name in joint_names:
         joints[name].armature = settings.arm_armature
-    fingers = {arm: [j for j in finger_joints if _arm_of(j, links[arm], spec, finger_joints, links)] for arm in ARMS}
+    fingers = {
+        arm: [j for j in finger_joints if _arm_of(j, links[arm], spec, finger_joints, links)]
+        for arm in ARMS
+    }
     for arm in ARMS:
         if len(fingers[arm]) != 2:
-            raise ValueError(f"robot URDF {str(urdf)!r}: expected two finger joints under "
-                             f"{links[arm]!r}'s hand, found {fingers[arm]}")
+            raise ValueError(
+                f"robot URDF {str(urdf)!r}: expected two finger joints under "
+                f"{links[arm]!r}'s hand, found {fingers[arm]}"
+            )
     for name in finger_joints:
         joints[name].armature = sim.finger_mass  # the stiff lock needs inertia (physics module)
 
@@ -432,10 +473,26 @@ def build_replay_scene(plan, settings: ReplaySettings = ReplaySettings()) -> Rep
         body.mass = mass
         body.ipos = com
         shift = com @ com * np.eye(3) - np.outer(com, com)  # the box is centred on the origin
-        inertia = mass / 12 * np.diag([extents[1] ** 2 + extents[2] ** 2, extents[0] ** 2 + extents[2] ** 2,
-                                       extents[0] ** 2 + extents[1] ** 2]) - mass * shift
-        body.fullinertia = [inertia[0, 0], inertia[1, 1], inertia[2, 2], inertia[0, 1], inertia[0, 2],
-                            inertia[1, 2]]
+        inertia = (
+            mass
+            / 12
+            * np.diag(
+                [
+                    extents[1] ** 2 + extents[2] ** 2,
+                    extents[0] ** 2 + extents[2] ** 2,
+                    extents[0] ** 2 + extents[1] ** 2,
+                ]
+            )
+            - mass * shift
+        )
+        body.fullinertia = [
+            inertia[0, 0],
+            inertia[1, 1],
+            inertia[2, 2],
+            inertia[0, 1],
+            inertia[0, 2],
+            inertia[1, 2],
+        ]
     else:
         file = _resolve(base, obj["file"])
         if not file.is_file():
@@ -469,22 +526,39 @@ def build_replay_scene(plan, settings: ReplaySettings = ReplaySettings()) -> Rep
     try:
         model = spec.compile()
     except Exception as e:
-        raise ValueError(f"the replay scene of robot URDF {str(urdf)!r} does not compile: {e}") from None
+        raise ValueError(
+            f"the replay scene of robot URDF {str(urdf)!r} does not compile: {e}"
+        ) from None
 
     arm_qadr = np.array([model.jnt_qposadr[model.joint(n).id] for n in joint_names])
     arm_dadr = np.array([model.jnt_dofadr[model.joint(n).id] for n in joint_names])
     arm_act = np.array([model.actuator(f"{n}_servo").id for n in joint_names])
-    finger_qadr = {arm: np.array([model.jnt_qposadr[model.joint(n).id] for n in fingers[arm]]) for arm in ARMS}
-    finger_act = {arm: np.array([model.actuator(f"{n}_servo").id for n in fingers[arm]]) for arm in ARMS}
+    finger_qadr = {
+        arm: np.array([model.jnt_qposadr[model.joint(n).id] for n in fingers[arm]]) for arm in ARMS
+    }
+    finger_act = {
+        arm: np.array([model.actuator(f"{n}_servo").id for n in fingers[arm]]) for arm in ARMS
+    }
     finger_bodies = frozenset(int(model.jnt_bodyid[model.joint(n).id]) for n in finger_joints)
     obj_id = model.body("object").id
     obj_joint = model.joint("object").id
     allowed = set(finger_bodies)
     if table:
         allowed.add(0)
-    return ReplayScene(model, arm_qadr, arm_dadr, arm_act, finger_qadr, finger_act,
-                       {arm: model.body(links[arm]).id for arm in ARMS}, finger_bodies, obj_id,
-                       int(model.jnt_qposadr[obj_joint]), int(model.jnt_dofadr[obj_joint]), frozenset(allowed))
+    return ReplayScene(
+        model,
+        arm_qadr,
+        arm_dadr,
+        arm_act,
+        finger_qadr,
+        finger_act,
+        {arm: model.body(links[arm]).id for arm in ARMS},
+        finger_bodies,
+        obj_id,
+        int(model.jnt_qposadr[obj_joint]),
+        int(model.jnt_dofadr[obj_joint]),
+        frozenset(allowed),
+    )
 
 
 def _set_position_servo(act, kp, kv, mujoco):
@@ -530,15 +604,20 @@ class _Trajectory(NamedTuple):
     @staticmethod
     def of(step):
         traj = step["trajectory"]
-        return _Trajectory(np.asarray(traj["t"], float), np.asarray(traj["q"], float),
-                           np.asarray(traj["object_pose"], float), np.asarray(traj["gripper_width"], float))
+        return _Trajectory(
+            np.asarray(traj["t"], float),
+            np.asarray(traj["q"], float),
+            np.asarray(traj["object_pose"], float),
+            np.asarray(traj["gripper_width"], float),
+        )
 
     @property
     def duration(self) -> float:
         return float(self.t[-1] - self.t[0])
 
     def at(self, t):
-        """``(q (14,), qdot (14,), width (2,), sample index)`` at plan time ``t`` (held at the ends)."""
+        """``(q (14,), qdot (14,), width (2,), sample index)`` at plan time ``t`` (held at the
+        ends)."""
         if len(self.t) == 1 or t <= self.t[0]:
             return self.q[0], np.zeros(14), self.width[0], 0
         if t >= self.t[-1]:
@@ -558,7 +637,9 @@ def _load_profile(operation, settings: ReplaySettings, com):
     nominal = np.asarray(operation["force"], float) * settings.force_scale
     forces = [nominal]
     if settings.primitives:
-        forces += [np.asarray(f, float) * settings.force_scale for f in operation.get("primitives") or ()]
+        forces += [
+            np.asarray(f, float) * settings.force_scale for f in operation.get("primitives") or ()
+        ]
     torque = np.asarray(operation.get("torque", (0.0, 0.0, 0.0)), float) * settings.force_scale
     axis = nominal / max(np.linalg.norm(nominal), 1e-12)
     drill = float(torque @ axis)  # a drill's torque follows its (deviated) axis
@@ -566,7 +647,10 @@ def _load_profile(operation, settings: ReplaySettings, com):
     for f in forces:
         tau = np.cross(point - com, f) + drill * f / max(np.linalg.norm(f), 1e-12)
         w = np.concatenate([f, tau])
-        knots_t += [knots_t[-1] + settings.ramp_time, knots_t[-1] + settings.ramp_time + settings.hold_time]
+        knots_t += [
+            knots_t[-1] + settings.ramp_time,
+            knots_t[-1] + settings.ramp_time + settings.hold_time,
+        ]
         knots_w += [w, w]
     knots_t.append(knots_t[-1] + settings.ramp_time)
     knots_w.append(np.zeros(6))
@@ -601,7 +685,8 @@ class _Replayer:
         self.kinematic_pose = first.object_pose[0]
         self._set_object_pose(self.kinematic_pose)
         mujoco.mj_forward(self.model, self.d)
-        self.reference = {}  # arm -> (R_go (3, 3), centre in the gripper frame (3,), centre in object (3,))
+        # arm -> (R_go (3, 3), grasp centre in the gripper frame (3,), in the object frame (3,))
+        self.reference = {}
         self.kp = np.tile(np.asarray(settings.arm_kp, float), 2)
         self.kv = np.tile(np.asarray(settings.arm_kv, float), 2)
         self.slip = {"mm": (0.0, -1, 0.0), "deg": (0.0, -1, 0.0)}
@@ -612,9 +697,9 @@ class _Replayer:
     # -- state helpers
     def _set_object_pose(self, pose):
         s = self.scene
-        self.d.qpos[s.object_qadr:s.object_qadr + 3] = pose[:3, 3]
-        self.d.qpos[s.object_qadr + 3:s.object_qadr + 7] = _quat_wxyz(pose[:3, :3])
-        self.d.qvel[s.object_dadr:s.object_dadr + 6] = 0.0
+        self.d.qpos[s.object_qadr : s.object_qadr + 3] = pose[:3, 3]
+        self.d.qpos[s.object_qadr + 3 : s.object_qadr + 7] = _quat_wxyz(pose[:3, :3])
+        self.d.qvel[s.object_dadr : s.object_dadr + 6] = 0.0
 
     def _frame(self, body):
         return self.d.xmat[body].reshape(3, 3), self.d.xpos[body]
@@ -623,7 +708,11 @@ class _Replayer:
         R_wg, p_wg = self._frame(self.scene.gripper_body[arm])
         R_wo, p_wo = self._frame(self.scene.object_body)
         centre_object = R_wo.T @ (p_wg - p_wo)  # the grasp centre, a material point of the object
-        self.reference[arm] = (R_wg.T @ R_wo, R_wg.T @ (p_wo + R_wo @ centre_object - p_wg), centre_object)
+        self.reference[arm] = (
+            R_wg.T @ R_wo,
+            R_wg.T @ (p_wo + R_wo @ centre_object - p_wg),
+            centre_object,
+        )
 
     def lock(self, arm):
         q = self.d.qpos[self.scene.finger_qadr[arm]]
@@ -631,10 +720,20 @@ class _Replayer:
         self.finger_mode[arm] = "locked"
 
     # -- one segment of simulated time
-    def run(self, duration, traj: _Trajectory, t_plan0, t_plan1, *, wrench_knots=None, op_pose=None,
-            support=False):
+    def run(
+        self,
+        duration,
+        traj: _Trajectory,
+        t_plan0,
+        t_plan1,
+        *,
+        wrench_knots=None,
+        op_pose=None,
+        support=False,
+    ):
         """Simulate ``duration`` seconds, following ``traj`` from plan time ``t_plan0`` to
-        ``t_plan1`` (mapped linearly onto the duration). Returns False once the replay has failed."""
+        ``t_plan1`` (mapped linearly onto the duration). Returns False once the replay has
+        failed."""
         mujoco, d, s = self.mujoco, self.d, self.scene
         n = max(1, int(round(duration / self.dt)))
         squeeze = 1.5 * self.sim.fmax / self.sim.kp
@@ -656,7 +755,9 @@ class _Replayer:
             d.xfrc_applied[s.object_body] = 0.0
             if wrench_knots is not None:
                 t_load = frac * wrench_knots[0][-1]
-                w = np.array([np.interp(t_load, wrench_knots[0], wrench_knots[1][:, i]) for i in range(6)])
+                w = np.array(
+                    [np.interp(t_load, wrench_knots[0], wrench_knots[1][:, i]) for i in range(6)]
+                )
                 d.xfrc_applied[s.object_body, :3] = R @ w[:3]
                 d.xfrc_applied[s.object_body, 3:] = R @ w[3:]
             if support:
@@ -693,19 +794,31 @@ class _Replayer:
             if deg > self.slip["deg"][0]:
                 self.slip["deg"] = (deg, self.step_index, float(d.time))
             if mm > 1e3 * DROP_DISTANCE:
-                self.reason = f"the object left the {arm} gripper (slip over {1e3 * DROP_DISTANCE:.0f} mm)"
+                self.reason = (
+                    f"the object left the {arm} gripper (slip over {1e3 * DROP_DISTANCE:.0f} mm)"
+                )
         if d.ncon:
-            geoms = np.asarray(d.contact.geom[:d.ncon])
+            geoms = np.asarray(d.contact.geom[: d.ncon])
             bodies = self.model.geom_bodyid[geoms]
             for b1, b2 in bodies:
                 if s.object_body in (b1, b2):
                     other = int(b2 if b1 == s.object_body else b1)
                     if other not in s.allowed_bodies and other not in self.touching:
-                        self.touching[other] = Touch(self.model.body(other).name, self.step_index, float(d.time))
+                        self.touching[other] = Touch(
+                            self.model.body(other).name, self.step_index, float(d.time)
+                        )
 
 
-def replay_plan(plan, *, settings: ReplaySettings | None = None, fast: bool = False, video=None,
-                video_size=(320, 240), fps: float = 12.0, progress: bool = False) -> ReplayResult:
+def replay_plan(
+    plan,
+    *,
+    settings: ReplaySettings | None = None,
+    fast: bool = False,
+    video=None,
+    video_size=(320, 240),
+    fps: float = 12.0,
+    progress: bool = False,
+) -> ReplayResult:
     """Replay a whole plan in MuJoCo and judge whether it holds (module docstring).
 
     Args:
@@ -743,8 +856,12 @@ def replay_plan(plan, *, settings: ReplaySettings | None = None, fast: bool = Fa
         traj = _Trajectory.of(step)
         t0, t1 = float(traj.t[0]), float(traj.t[-1])
         if progress:
-            print(f"step {k} {kind} {step.get('arm') or ''} at t={r.d.time:.2f} s (largest slip so far "
-                  f"{r.slip['mm'][0]:.2f} mm, {r.slip['deg'][0]:.2f} deg)", flush=True)
+            print(
+                f"step {k} {kind} {step.get('arm') or ''} at t={r.d.time:.2f} s "
+                f"(largest slip so far "
+                f"{r.slip['mm'][0]:.2f} mm, {r.slip['deg'][0]:.2f} deg)",
+                flush=True,
+            )
         if r.kinematic_pose is not None and kind not in ("approach", "close"):
             if not r.reference:
                 r.reason = f"steps[{k}] ({kind}) starts with no gripper closed on the object"
@@ -774,7 +891,9 @@ def replay_plan(plan, *, settings: ReplaySettings | None = None, fast: bool = Fa
         if not ok:
             break
     if ok and r.kinematic_pose is not None:
-        r.reason = "the plan never releases the object from its start pose (no step after the closes)"
+        r.reason = (
+            "the plan never releases the object from its start pose (no step after the closes)"
+        )
     wall = time.perf_counter() - start
     slip_mm, slip_deg = r.slip["mm"], r.slip["deg"]
     sim = settings.sim
@@ -785,9 +904,20 @@ def replay_plan(plan, *, settings: ReplaySettings | None = None, fast: bool = Fa
         reasons.append(f"rotation {slip_deg[0]:.1f} deg > {np.degrees(sim.slip_rotation):.0f} deg")
     if r.touching:
         reasons.append("links other than the fingers touch the object")
-    result = ReplayResult("failed" if reasons else "ok", slip_mm[0], slip_mm[1], slip_mm[2], slip_deg[0],
-                          slip_deg[1], slip_deg[2], tuple(r.touching.values()), "; ".join(reasons), wall,
-                          float(r.d.time), r.step_index + 1)
+    result = ReplayResult(
+        "failed" if reasons else "ok",
+        slip_mm[0],
+        slip_mm[1],
+        slip_mm[2],
+        slip_deg[0],
+        slip_deg[1],
+        slip_deg[2],
+        tuple(r.touching.values()),
+        "; ".join(reasons),
+        wall,
+        float(r.d.time),
+        r.step_index + 1,
+    )
     if recorder is not None:
         recorder.close()
     return result
@@ -819,8 +949,10 @@ class _Recorder:
             try:
                 import imageio  # noqa: F401
             except ImportError:
-                raise ValueError(f"video {str(path)!r}: MP4 needs imageio with ffmpeg (pip install "
-                                 f"imageio[ffmpeg]); write a .gif instead") from None
+                raise ValueError(
+                    f"video {str(path)!r}: MP4 needs imageio with ffmpeg (pip install "
+                    f"imageio[ffmpeg]); write a .gif instead"
+                ) from None
         if not (np.isfinite(fps) and fps > 0):
             raise ValueError(f"fps must be > 0, got {fps!r}")
         _choose_gl()
@@ -832,8 +964,11 @@ class _Recorder:
         try:
             self.renderer = mujoco.Renderer(model, height=self.size[1], width=self.size[0])
         except Exception as e:  # no OpenGL: the replay goes on without its video
-            print(f"jaxforce replay: no OpenGL for rendering ({type(e).__name__}: {e}); set MUJOCO_GL=egl "
-                  f"(GPU) or osmesa (CPU, Debian package libosmesa6); skipping the video {self.path}")
+            print(
+                f"jaxforce replay: no OpenGL for rendering ({type(e).__name__}: {e}); "
+                f"set MUJOCO_GL=egl "
+                f"(GPU) or osmesa (CPU, Debian package libosmesa6); skipping the video {self.path}"
+            )
             self.renderer = None
             return
         self.camera = mujoco.MjvCamera()
@@ -863,8 +998,16 @@ class _Recorder:
 
         if suffix == ".png":
             picks = np.linspace(0, len(self.frames) - 1, 6).round().astype(int)
-            Image.fromarray(np.concatenate([self.frames[i] for i in picks], axis=1)).save(self.path, optimize=True)
+            Image.fromarray(np.concatenate([self.frames[i] for i in picks], axis=1)).save(
+                self.path, optimize=True
+            )
             return
         images = [Image.fromarray(f).quantize(colors=128) for f in self.frames]
-        images[0].save(self.path, save_all=True, append_images=images[1:], duration=int(1000 / self.fps), loop=0,
-                       optimize=True)
+        images[0].save(
+            self.path,
+            save_all=True,
+            append_images=images[1:],
+            duration=int(1000 / self.fps),
+            loop=0,
+            optimize=True,
+        )
