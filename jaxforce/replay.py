@@ -972,8 +972,8 @@ class _Recorder:
             self.renderer = None
             return
         self.camera = mujoco.MjvCamera()
-        self.camera.lookat[:] = d.xpos[model.body("object").id] + np.array([-0.2, 0.0, 0.1])
-        self.camera.distance, self.camera.azimuth, self.camera.elevation = 1.6, 150.0, -20.0
+        self.camera.lookat[:] = d.xpos[model.body("object").id] + np.array([-0.15, 0.0, 0.1])
+        self.camera.distance, self.camera.azimuth, self.camera.elevation = 1.5, 165.0, -18.0
         self.maybe_capture(model, d)
 
     def maybe_capture(self, model, d):
