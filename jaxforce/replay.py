@@ -126,10 +126,11 @@ class ReplaySettings:
 
     @staticmethod
     def fast(**overrides) -> "ReplaySettings":
-        """Coarser steps and short holds: a quick look (``jaxforce replay --fast``, the tests).
+        """Short holds and ramps: a quick look (``jaxforce replay --fast``, the tests).
 
-        A 4 ms step keeps the finger servos stable (omega dt = 1.3 on their 1 kg armature)."""
-        sim = overrides.pop("sim", SimParams(timestep=0.004))
+        The time step stays at 2 ms: at 4 ms the default plan's closed-chain object moves
+        read 7.6 mm of slip where 2 ms reads 3.0 mm (the pads' ``solref`` follows the step)."""
+        sim = overrides.pop("sim", SimParams())
         kwargs = dict(sim=sim, settle_time=0.2, ramp_time=0.1, hold_time=0.1)
         kwargs.update(overrides)
         return ReplaySettings(**kwargs)
@@ -262,8 +263,8 @@ def load_plan_dict(plan) -> tuple[dict, Path]:
 def _check_plan(data, source):
     robot = data["robot"]
     for key in ("urdf", "joint_names", "finger_joint_names", "left_link", "right_link"):
-        if key not in robot:
-            raise ValueError(f"{source}: robot.{key} is missing")
+        if robot.get(key) is None:
+            raise ValueError(f"{source}: robot.{key} is missing (write plans with Plan.write)")
     if len(robot["joint_names"]) != 14:
         raise ValueError(
             f"{source}: robot.joint_names must name 14 arm joints, got {len(robot['joint_names'])}"

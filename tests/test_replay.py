@@ -1,32 +1,23 @@
 """The physics replay of whole plans (jaxforce.replay): good and bad plans, bad files."""
 
+import copy
 import json
 
 import numpy as np
 import pytest
 
-from contract_plan import contract_plan, station_urdf
 from jaxforce import cli, planner, replay, tasks
 
-# The default plan's first operations (no regrasp), replayed with the fast settings.
-GOOD_OPERATIONS = [0, 1, 2]
+# The default task's first operations (no regrasp): a small plan of the default task.
+N_OPERATIONS = 3
 
 
 @pytest.fixture(scope="module")
-def default_plan(tmp_path_factory):
+def good_plan_file(tmp_path_factory):
     task = tasks.default_task()
+    task = task.replace(operations=task.operations[:N_OPERATIONS])
     plan = planner.plan_task(task, progress=False)
-    folder = tmp_path_factory.mktemp("replay")
-    station_urdf(folder / "robot.urdf")
-    return task, plan, folder
-
-
-@pytest.fixture(scope="module")
-def good_plan_file(default_plan):
-    task, plan, folder = default_plan
-    path = folder / "good.json"
-    path.write_text(json.dumps(contract_plan(plan, task, "robot.urdf", operations=GOOD_OPERATIONS)))
-    return path
+    return plan.write(tmp_path_factory.mktemp("replay") / "plan.json")
 
 
 def test_default_plan_holds(good_plan_file, capsys):
@@ -44,8 +35,9 @@ def test_default_plan_holds(good_plan_file, capsys):
 
 
 def test_overloaded_plan_slips(good_plan_file, capsys):
-    """The same plan with every operation force 8x: the grasps cannot hold (margins 1.2-3.1)."""
+    """The same plan with every operation force 8x: the grasps cannot hold (margins below 8)."""
     data = json.loads(good_plan_file.read_text())
+    assert max(c["margin"] for c in data["configurations"]) < 8.0  # the LP: unstable at 8x
     for op in data["operations"]:
         for key in ("force", "torque"):
             op[key] = (8 * np.asarray(op[key])).tolist()
@@ -61,31 +53,40 @@ def test_overloaded_plan_slips(good_plan_file, capsys):
     assert data["steps"][result.slip_mm_step]["kind"] == "operation"
 
 
-def test_regrasp_without_its_intermediate_pose_fails(default_plan):
-    """The default plan regrasps the right arm before operation 11 at an intermediate pose; at
-    the task pose instead, the replay fails."""
-    task, plan, folder = default_plan
-    before = [int(t.before_op) for t in plan.transitions]
-    assert before, "the default plan has a regrasp"
-    i = before[0]
-    assert any(s[0] == "move_object" for s in plan.transitions[0].steps)
-    data = contract_plan(plan, task, "robot.urdf", operations=[0, i], object_moves=False)
-    path = folder / "no_intermediate.json"
-    path.write_text(json.dumps(data))
-    result = replay.replay_plan(path, fast=True)
+def test_single_grasp_under_the_operations_fails(good_plan_file):
+    """The right gripper opens before the first operation: the left grasp alone turns the board
+    beyond 3 degrees under the cutting forces."""
+    data = json.loads(good_plan_file.read_text())
+    steps = data["steps"]
+    k = next(i for i, s in enumerate(steps) if s["kind"] == "operation")
+    traj = steps[k]["trajectory"]
+    t0, q0, pose0, w = traj["t"][0], traj["q"][0], traj["object_pose"][0], traj["gripper_width"][0]
+    release = {"kind": "release", "arm": "right", "op": None,
+               "configuration": steps[k]["configuration"],
+               "trajectory": {"t": [t0, t0], "q": [q0, q0], "object_pose": [pose0, pose0],
+                              "gripper_width": [w, [w[0], 0.08]]}}
+    later = copy.deepcopy(steps[k:])
+    for step in later:
+        for width in step["trajectory"]["gripper_width"]:
+            width[1] = 0.08
+    data["steps"] = steps[:k] + [release] + later
+    bad = good_plan_file.with_name("single.json")
+    bad.write_text(json.dumps(data))
+    result = replay.replay_plan(bad, fast=True)
     assert result.verdict == "failed", result.summary()
     assert result.slip_mm > 5.0 or result.slip_deg > 3.0
+    assert data["steps"][result.slip_deg_step]["kind"] == "operation"
 
 
-def test_old_schema_is_a_clear_error(default_plan, capsys):
-    _, plan, folder = default_plan
+def test_old_schema_is_a_clear_error(good_plan_file, capsys):
+    folder = good_plan_file.parent
+    data = json.loads(good_plan_file.read_text())
     old = folder / "old.json"
-    old.write_text(json.dumps(plan.to_dict() | {"schema": "jaxforce.plan/1"}))
+    old.write_text(json.dumps(data | {"schema": "jaxforce.plan/1"}))
     with pytest.raises(ValueError, match=r"old\.json.*'jaxforce\.plan/1'.*'jaxforce\.plan/2'"):
         replay.replay_plan(old)
     legacy = folder / "legacy.json"
-    data = plan.to_dict()
-    data.pop("schema", None)
+    data.pop("schema")
     legacy.write_text(json.dumps(data))
     assert cli.main(["replay", str(legacy)]) == 2
     err = capsys.readouterr().err
