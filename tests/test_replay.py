@@ -78,6 +78,20 @@ def test_single_grasp_under_the_operations_fails(good_plan_file):
     assert data["steps"][result.slip_deg_step]["kind"] == "operation"
 
 
+def test_links_touching_the_object_are_named(good_plan_file):
+    """A board 1.5x larger than planned: the hands run into it as they take their grasps."""
+    data = json.loads(good_plan_file.read_text())
+    data["object"]["extents"] = (1.5 * np.asarray(data["object"]["extents"]) * [1, 1, 0]
+                                 + [0, 0, data["object"]["extents"][2]]).tolist()
+    result = replay.replay_plan(data | {"robot": data["robot"] | {
+        "urdf": str(good_plan_file.parent / data["robot"]["urdf"])}}, fast=True)
+    assert not result.ok
+    names = {t.body for t in result.touching}
+    assert names and all("finger" not in n for n in names)
+    assert any(n.endswith("panda_hand") for n in names), names
+    assert data["steps"][result.touching[0].step]["kind"] in ("approach", "close")
+
+
 def test_old_schema_is_a_clear_error(good_plan_file, capsys):
     folder = good_plan_file.parent
     data = json.loads(good_plan_file.read_text())
