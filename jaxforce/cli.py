@@ -21,6 +21,7 @@ from pathlib import Path
 __all__ = ["main"]
 
 EXIT_USER_ERROR = 2
+EXIT_SLIPPED = 3  # `jaxforce replay`: the object slipped or a link touched it
 EXIT_INTERRUPTED = 130
 
 TASK_HINT = "see the README's task-file section, or jaxforce/task_files/*.toml for examples"
@@ -57,11 +58,18 @@ def _parser():
                            "($JAXFORCE_CACHE, or ~/.cache/jaxforce)")
     cache.add_argument("action", choices=("clear", "info"),
                        help="clear: remove every entry; info: count them")
-    view = sub.add_parser("view", parents=[common], help="write a plan's 3D viewer (one offline HTML file)")
+    view = sub.add_parser("view", parents=[common],
+                          help="write a plan's 3D viewer (one offline HTML file)")
     view.add_argument("plan", help="a plan.json written by `jaxforce plan`")
     view.add_argument("--out", help="HTML file to write (default: the plan's path with .html)")
     view.add_argument("--config", type=int, metavar="K",
                       help="show configuration K alone (its first waypoint)")
+    replay = sub.add_parser("replay", parents=[common], help="replay a plan.json in MuJoCo "
+                            f"physics; exit 0 if it holds, {EXIT_SLIPPED} if it slips")
+    replay.add_argument("plan", help="plan.json written by `jaxforce plan` (schema "
+                        "jaxforce.plan/2)")
+    replay.add_argument("--video", help="write the replay to a .gif, .mp4 or .png (frame strip)")
+    replay.add_argument("--fast", action="store_true", help="short holds and ramps")
     return parser
 
 
@@ -252,6 +260,14 @@ def _plan(args) -> int:
     return 0
 
 
+def _replay(args) -> int:
+    from . import replay
+
+    result = replay.replay_plan(args.plan, fast=args.fast, video=args.video)
+    print(result.summary())
+    return 0 if result.ok else EXIT_SLIPPED
+
+
 def _view(args) -> int:
     from . import viewer
 
@@ -271,7 +287,7 @@ def _cache(args) -> int:
     return 0
 
 
-COMMANDS = {"plan": _plan, "view": _view, "cache": _cache}
+COMMANDS = {"plan": _plan, "view": _view, "replay": _replay, "cache": _cache}
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None, show=None):
