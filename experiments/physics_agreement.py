@@ -199,11 +199,14 @@ def highs_margins(points, normals, com, wg, wop, params, limit):
 # ----------------------------------------------------------------------------- physics
 
 
-def simulate(obj, R, points, normals, wop, params, backend, chunk, progress=True):
+RECHECK = {"on": False}  # --recheck: the fast mode's careful re-check (physics.validate)
+
+
+def simulate(obj, R, points, normals, wop, params, backend, chunk, progress=True, expected=None):
+    """``(PhysicsResult, simulation seconds)``; compilation is excluded (``res.seconds``)."""
     poses = np.broadcast_to(np.eye(4), (len(R), 4, 4)).copy()
     poses[:, :3, :3] = R
     poses[:, :3, 3] = [0.0, 0.0, 1.0]
-    t0 = time.perf_counter()
     res = physics.validate_contacts(
         obj,
         poses,
@@ -214,8 +217,10 @@ def simulate(obj, R, points, normals, wop, params, backend, chunk, progress=True
         backend=backend,
         chunk_size=chunk,
         progress=progress,
+        expected=expected if RECHECK["on"] else None,
+        recheck=RECHECK["on"],
     )
-    return res, time.perf_counter() - t0
+    return res, res.seconds
 
 
 def warm_up(obj, n_grippers, params, backend, chunk):
@@ -297,7 +302,7 @@ def study_agreement(rng, n, params, backend, chunk, highs_limit, board_only=Fals
         s_outer = lp_margins(pts, nrm, obj.com, wg, wop, params, outer=True)
         s_ref = highs_margins(pts, nrm, obj.com, wg, wop, params, highs_limit)
         t_compile = warm_up(obj, n_grippers, params, backend, chunk)
-        res, t_sim = simulate(obj, R, pts, nrm, wop, params, backend, chunk)
+        res, t_sim = simulate(obj, R, pts, nrm, wop, params, backend, chunk, expected=s >= 1.0)
         groups.append(
             dict(
                 obj=obj,
@@ -591,13 +596,10 @@ def plot_conic(conic, path, title):
 
 
 def device_name(backend):
+    name = physics.device_name(backend)
     if backend == "mjx":
-        import jax
-
-        d = jax.devices()[0]
-        return f"{d.platform}: {getattr(d, 'device_kind', d)}"
-    cpu = platform.processor() or platform.machine()
-    return f"cpu: {cpu}, {os.cpu_count()} threads (MuJoCo C rollout)"
+        return name
+    return f"{name}, {platform.processor() or platform.machine()}"
 
 
 def main(argv=None):
@@ -618,10 +620,17 @@ def main(argv=None):
     ap.add_argument("--chunk", type=int, default=None)
     ap.add_argument("--highs", type=int, default=None, help="cases cross-checked against HiGHS")
     ap.add_argument(
-        "--mjx-float32",
+        "--mode",
+        choices=["careful", "fast"],
+        default="careful",
+        help="physics.SimParams() or physics.SimParams.fast() (float32 MJX, capped solver, "
+        "shorter protocol)",
+    )
+    ap.add_argument(
+        "--recheck",
         action="store_true",
-        help="MJX in float32 (faster; diverged from C at impratio 100 on CPU, see "
-        "jaxforce/physics.py)",
+        help="fast mode: re-run in the careful mode the cases whose outcome differs from the LP "
+        "or is doubtful (physics.validate(expected=...)); default: the fast mode's own verdicts",
     )
     ap.add_argument(
         "--board-only",
@@ -649,10 +658,12 @@ def main(argv=None):
     )
     chunk = args.chunk or (256 if backend == "c" else 4096)
     highs_limit = args.highs if args.highs is not None else (200 if quick else 1000)
-    params = physics.SimParams(mjx_float64=not args.mjx_float32)
+    params = physics.SimParams.fast() if args.mode == "fast" else physics.SimParams()
+    RECHECK["on"] = bool(args.recheck)
     rng = np.random.default_rng(args.seed)
     print(
-        f"physics agreement: backend {backend} on {device_name(backend)}; {n} cases, seed "
+        f"physics agreement: backend {backend} on {device_name(backend)}, {args.mode} mode; "
+        f"{n} cases, seed "
         f"{args.seed}",
         flush=True,
     )
@@ -704,16 +715,24 @@ def main(argv=None):
     )
     sim_cases = sum(len(g["s"]) for g in groups)
     print(f"  LP cross-check: {lp_check}", flush=True)
+    sim_seconds_main = sum(g["t_sim"] for g in groups)
+    print(
+        f"  {sim_cases / sim_seconds_main:.0f} cases/s ({params.mode} mode, {backend}, "
+        f"{device_name(backend)})",
+        flush=True,
+    )
 
     n_settle, n_ramp, n_hold = params.steps
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    tag = args.tag or ("quick" if quick else backend)
+    tag = args.tag or ("quick" if quick else backend) + ("_fast" if args.mode == "fast" else "")
     path = out / f"physics_agreement_{tag}.json"
-    sim_seconds_main = sum(g["t_sim"] for g in groups)
     result = {
         "backend": backend,
         "device": device_name(backend),
+        "mode": params.mode,
+        "recheck": bool(args.recheck),
+        "cases_per_s": sim_cases / sim_seconds_main,
         "seed": args.seed,
         "quick": quick,
         # the CPU may be shared: its 1/5/15-minute load averages qualify every CPU timing
@@ -751,6 +770,7 @@ def main(argv=None):
             "world_steps_per_s": sim_cases * (n_settle + n_ramp + n_hold) / sim_seconds_main,
             "compile_seconds": [g["t_compile"] for g in groups],
             "chunk": chunk,
+            "rechecked": int(sum(g["res"].rechecked.sum() for g in groups)),
         },
         "backends": None,
         "conic": None,
@@ -790,7 +810,7 @@ def main(argv=None):
             other,
             chunk if other == "c" else min(chunk, m),
         )
-        res_main = physics.PhysicsResult(*(a[:m] for a in g["res"]))
+        res_main = g["res"].take(slice(0, m))
         agree = res_other.held == res_main.held
         both_held = res_other.held & res_main.held
         backends = {

@@ -74,6 +74,7 @@ import dataclasses
 import io
 import os
 import sys
+import time
 from typing import NamedTuple
 
 import numpy as np
@@ -81,7 +82,9 @@ import numpy as np
 __all__ = [
     "PhysicsResult",
     "SimParams",
+    "RECHECK_BAND",
     "build_scene_xml",
+    "device_name",
     "gripper_poses_from_contacts",
     "point_wrenches",
     "supported_backends",
@@ -105,6 +108,36 @@ _MJX_PAIRS = {
     ("box", "mesh"),
 }
 STATUS_OK, STATUS_NONFINITE = 0, 1
+_MODES = ("careful", "fast")
+_MJX_IMPLS = ("jax", "warp")
+# The numerical settings of the two modes (SimParams' defaults are the careful ones). The fast
+# values are the kept levers of experiments/bench_physics.py.
+_CAREFUL = dict(
+    mode="careful",
+    mjx_float64=True,
+    iterations=100,
+    ls_iterations=50,
+    tolerance=1e-8,
+    impratio=100.0,
+    settle_time=0.3,
+    ramp_time=0.3,
+    hold_time=1.0,
+)
+_FAST = dict(
+    mode="fast",
+    mjx_float64=False,
+    iterations=8,
+    ls_iterations=8,
+    tolerance=1e-6,
+    impratio=30.0,
+    settle_time=0.1,
+    ramp_time=0.1,
+    hold_time=0.3,
+)
+# A fast verdict is doubtful when a slip measure lies in this band of its threshold: a held case
+# that moved half the way might cross it in the careful mode's longer hold, and a slip just over
+# it may come from the shorter ramp's dynamics (experiments/bench_physics.py measures the band).
+RECHECK_BAND = (0.5, 1.5)
 # Settling servo target, in units of fmax / kp past the finger's initial (touching) position: the
 # finger pushes with fmax until it has closed 0.5 fmax / kp (0.35 mm by default; pad penetration
 # at fmax is ~0.05 mm), so gravity along a tilted closing axis cannot slide the object and both
@@ -127,13 +160,16 @@ class SimParams:
       kp, kv: finger lock stiffness [N/m] and damping [N s/m].
       timestep: [s]; settle_time, ramp_time, hold_time: protocol phases [s].
       slip_translation: [m] and slip_rotation: [rad]: failure thresholds.
-      impratio, iterations, ls_iterations: MuJoCo solver settings.
+      impratio, iterations, ls_iterations, tolerance: MuJoCo solver settings (the Newton
+        solver stops once its relative improvement or gradient falls under ``tolerance``).
       mjx_float64: run MJX in float64 (the C backend always is). In float32, impratio 100 with
         stiff pads made MJX diverge from C (a held 60 N case slipped, a spinning one went
         non-finite); in float64 it matched C. Costs GPU throughput.
       object_geom: ``"auto"`` (a box when the mesh is one, else its convex mesh), ``"box"``,
         ``"cylinder"`` (the analytic primitive of a z-axis cylinder mesh such as
         ``Object.cylinder``; MJX collides it with sphere and capsule pads only) or ``"mesh"``.
+      mode: ``"careful"`` or ``"fast"``, a label of the numerical settings (see :meth:`fast`);
+        :func:`validate` re-runs a fast mode's doubtful cases with :meth:`careful`.
     """
 
     mu: float = 0.5
@@ -154,8 +190,10 @@ class SimParams:
     impratio: float = 100.0
     iterations: int = 100
     ls_iterations: int = 50
+    tolerance: float = 1e-8
     object_geom: str = "auto"
     mjx_float64: bool = True
+    mode: str = "careful"
 
     def __post_init__(self):
         for name in (
@@ -188,6 +226,27 @@ class SimParams:
             )
         if self.iterations < 1 or self.ls_iterations < 1:
             raise ValueError("SimParams.iterations and ls_iterations must be >= 1")
+        if not (np.isfinite(self.tolerance) and self.tolerance >= 0):
+            raise ValueError(f"SimParams.tolerance must be finite and >= 0, got {self.tolerance!r}")
+        if self.mode not in _MODES:
+            raise ValueError(f"SimParams.mode must be one of {_MODES}, got {self.mode!r}")
+
+    @staticmethod
+    def fast(**overrides) -> "SimParams":
+        """The fast validation mode: float32 MJX, a capped solver with a tolerance exit, and a
+        shorter protocol; physical parameters (mu, fmax, pads, thresholds) as given.
+
+        Each lever's effect on speed and on agreement is measured by
+        ``experiments/bench_physics.py``. Its doubtful cases are re-run in the careful mode by
+        :func:`validate`.
+        """
+        kwargs = dict(_FAST)
+        kwargs.update(overrides)
+        return SimParams(**kwargs)
+
+    def careful(self) -> "SimParams":
+        """The careful mode with this instance's physical parameters (numerical ones reset)."""
+        return dataclasses.replace(self, **_CAREFUL)
 
     @property
     def gamma(self) -> float:
@@ -233,6 +292,15 @@ class PhysicsResult(NamedTuple):
         alone; a case whose settling exceeds a threshold has not held).
       settle_rotation: ``(n_cases,)`` rotation of the object during settling [rad].
       status: ``(n_cases,)`` int, 0 ok, 1 the simulation produced non-finite values.
+      rechecked: ``(n_cases,)`` bool, the case was re-run in the careful mode, whose outcome the
+        other fields then hold (only in the fast mode, see :func:`validate`).
+      mode: ``"careful"`` or ``"fast"`` (``SimParams.mode``).
+      backend: ``"c"`` or ``"mjx"``, the backend that ran the cases (re-checks ran on
+        ``validate``'s ``recheck_backend``).
+      device: that backend's device, in words (:func:`device_name`).
+      seconds: wall time of the simulation, re-checks included, compilation excluded [s].
+      cases_per_s: ``n_cases / seconds``.
+      compile_seconds: MJX compilation time spent in this call [s] (0 when warm, and for C).
     """
 
     held: np.ndarray
@@ -241,6 +309,18 @@ class PhysicsResult(NamedTuple):
     settle_slip: np.ndarray
     settle_rotation: np.ndarray
     status: np.ndarray
+    rechecked: np.ndarray
+    mode: str
+    backend: str
+    device: str
+    seconds: float
+    cases_per_s: float
+    compile_seconds: float
+
+    def take(self, index) -> "PhysicsResult":
+        """The result of a subset of cases (an index or mask over ``n_cases``)."""
+        arrays = [np.asarray(a)[index] for a in self[:7]]
+        return PhysicsResult(*arrays, *self[7:])
 
 
 # ----------------------------------------------------------------------------- scene
@@ -381,7 +461,8 @@ def build_scene_xml(obj, object_pose, grasp_poses, widths, params: SimParams = S
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{params.timestep:.10g}" gravity="0 0 -9.81" cone="elliptic"
           impratio="{params.impratio:.10g}" integrator="implicitfast" solver="Newton"
-          iterations="{params.iterations}" ls_iterations="{params.ls_iterations}"/>
+          iterations="{params.iterations}" ls_iterations="{params.ls_iterations}"
+          tolerance="{params.tolerance:.10g}"/>
   {asset}
   <worldbody>
     <body name="object" pos="{_fmt(object_pose[:3, 3])}" quat="{_fmt(obj_quat)}">
@@ -639,13 +720,18 @@ def validate(
     backend: str = "auto",
     chunk_size: int | None = None,
     progress: bool = False,
+    nthread: int | None = None,
+    mjx_impl: str = "jax",
+    expected=None,
+    recheck: bool = True,
+    recheck_backend: str = "c",
 ) -> PhysicsResult:
     """Simulate each case and report whether the grasp held.
 
     Args:
       obj: ``jaxforce.objects.Object`` (box or convex mesh).
       object_pose: ``(4, 4)`` or ``(n_cases, 4, 4)`` object frame in the world (gravity is -z
-      world).
+        world).
       grasps: gripper frames in the object frame: ``(n_cases, n_grippers, 4, 4)`` or
         ``(n_cases, 4, 4)`` arrays (then ``widths`` is needed), a ``jaxforce.grasps.Grasps``
         (one gripper) or a sequence of them (one per gripper, one grasp per case).
@@ -653,46 +739,120 @@ def validate(
         its COM, in the object frame (``jaxforce.operations.operation_wrenches``); gravity is
         not included (the scene adds it).
       widths: ``(n_cases, n_grippers)`` contact distances, with pose arrays.
-      params: :class:`SimParams` (use the same mu, fmax and gamma in the LP).
+      params: :class:`SimParams` (use the same mu, fmax and gamma in the LP);
+        ``SimParams.fast()`` for the fast mode.
       backend: ``"c"`` (MuJoCo's threaded C rollout), ``"mjx"`` (jit/vmap; GPU), or ``"auto"``
         (MJX when JAX sees a GPU).
-      chunk_size: cases per batch (default 256 for C, 4096 for MJX). MJX pads every batch to
-        an explicit chunk_size, so it compiles once per scene template for all calls.
+      chunk_size: cases per batch (default 256 for C, the whole set up to 32,768 for MJX). MJX
+        pads every batch to an explicit chunk_size, so it compiles once per scene template for
+        all calls.
       progress: show a tqdm bar over chunks.
+      nthread: C rollout threads (default: every core ``os.cpu_count()`` reports).
+      mjx_impl: MJX's implementation, ``"jax"`` or ``"warp"`` (MuJoCo Warp, where ``warp-lang``
+        is installed; ``mujoco.mjx.put_model(impl=...)``).
+      expected: optional ``(n_cases,)`` bool verdicts to check against (e.g. the LP's
+        ``s* >= 1``); in the fast mode a case whose outcome differs is re-run in the careful
+        mode.
+      recheck: in the fast mode, re-run in the careful mode (``params.careful()``) every case
+        that differs from ``expected``, became non-finite, or whose slip measure lies within
+        ``RECHECK_BAND`` of its threshold; the careful outcome decides.
+      recheck_backend: backend of the re-checks (``"c"``: MuJoCo's float64 C rollout on the
+        host's cores, no compilation).
 
     Returns:
       :class:`PhysicsResult`.
     """
     if not isinstance(params, SimParams):
         raise ValueError(f"params must be a SimParams, got {type(params).__name__}")
+    if mjx_impl not in _MJX_IMPLS:
+        raise ValueError(f"mjx_impl must be one of {_MJX_IMPLS}, got {mjx_impl!r}")
+    if nthread is not None and (int(nthread) != nthread or nthread < 1):
+        raise ValueError(f"nthread must be a positive integer, got {nthread!r}")
     backend = _resolve_backend(backend)
     xml, model, cases = _prepare(obj, object_pose, grasps, widths, wrenches, params, backend)
     n_cases = len(cases.qpos)
-    chunk = int(chunk_size or (256 if backend == "c" else 4096))
+    if expected is not None:
+        expected = np.asarray(expected)
+        if expected.shape != (n_cases,) or expected.dtype != bool:
+            raise ValueError(f"expected must be a ({n_cases},) bool array, got {expected.shape}")
+    chunk = int(chunk_size or (256 if backend == "c" else 32768))
     if chunk < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size!r}")
+    threads = int(nthread or os.cpu_count() or 1)
     if backend == "c":
-        run = _run_c
+
+        def run(part):
+            return _run_c(model, part, params, threads)
+
     else:
         # An explicit chunk_size pads every batch to it (one compilation for all calls); otherwise a
         # small batch is padded to a power of two, so varying sizes reuse few compilations.
         size = (
             chunk if chunk_size is not None else min(chunk, 1 << max(0, n_cases - 1).bit_length())
         )
-        key = (xml, params, size)
+        key = (xml, params, size, mjx_impl)
         if key not in _MJX_RUNNERS:  # jit once per scene template, parameters and chunk size
-            _MJX_RUNNERS[key] = _make_mjx_runner(model, params, key[2])
+            _MJX_RUNNERS[key] = _make_mjx_runner(model, params, size, mjx_impl)
         run = _MJX_RUNNERS[key]
     outputs = []
     starts = range(0, n_cases, chunk)
     if progress:
         from tqdm import tqdm
 
-        starts = tqdm(starts, desc=f"physics ({backend})", unit="chunk")
+        starts = tqdm(starts, desc=f"physics ({backend}, {params.mode})", unit="chunk")
+    compile_before = getattr(run, "compile_seconds", 0.0)
+    t0 = time.perf_counter()
     for start in starts:
-        part = _Cases(*(a[start : start + chunk] for a in cases))
-        outputs.append(run(model, part, params) if backend == "c" else run(part))
-    settle, settle_rot, trans, rot, status = (np.concatenate(x) for x in zip(*outputs))
+        outputs.append(run(_Cases(*(a[start : start + chunk] for a in cases))))
+    compile_seconds = getattr(run, "compile_seconds", 0.0) - compile_before
+    fields = _outcome(params, *(np.concatenate(x) for x in zip(*outputs)))
+    rechecked = np.zeros(n_cases, bool)
+    if params.mode == "fast" and recheck and n_cases:
+        rechecked = _doubtful(params, fields, expected)
+        if rechecked.any():
+            careful = params.careful()
+            recheck_backend = _resolve_backend(recheck_backend)
+            _check_pairs(_object_shape(obj, careful)[0], careful, recheck_backend)
+            sub = _Cases(*(a[rechecked] for a in cases))
+            if recheck_backend == "c":
+                again = _run_c(_model_with(xml, careful), sub, careful, threads)
+            else:
+                runner = _make_mjx_runner(
+                    _model_with(xml, careful), careful, len(sub.qpos), mjx_impl
+                )
+                again = runner(sub)
+                compile_seconds += runner.compile_seconds
+            again = _outcome(careful, *again)
+            fields = tuple(a.copy() for a in fields)
+            for a, b in zip(fields, again):
+                a[rechecked] = b
+    seconds = time.perf_counter() - t0 - compile_seconds
+    return PhysicsResult(
+        *fields,
+        rechecked,
+        params.mode,
+        backend,
+        device_name(backend, threads),
+        seconds,
+        n_cases / seconds if seconds > 0 else float("inf"),
+        compile_seconds,
+    )
+
+
+def _model_with(xml: str, params: SimParams):
+    """The compiled template ``xml`` with ``params``' solver options (same bodies and geoms)."""
+    import mujoco
+
+    model = mujoco.MjModel.from_xml_string(xml)
+    model.opt.impratio = params.impratio
+    model.opt.iterations = params.iterations
+    model.opt.ls_iterations = params.ls_iterations
+    model.opt.tolerance = params.tolerance
+    return model
+
+
+def _outcome(params, settle, settle_rot, trans, rot, status):
+    """``(held, trans, rot, settle, settle_rot, status)`` from a backend's raw measures."""
     bad = (status != STATUS_OK) | ~np.isfinite(settle) | ~np.isfinite(settle_rot)
     trans, rot, settle, settle_rot = (
         np.where(bad, np.inf, a) for a in (trans, rot, settle, settle_rot)
@@ -705,7 +865,35 @@ def validate(
         & (settle_rot <= params.slip_rotation)
     )
     status = np.where(bad, STATUS_NONFINITE, STATUS_OK).astype(np.int32)
-    return PhysicsResult(held, trans, rot, settle, settle_rot, status)
+    return held, trans, rot, settle, settle_rot, status
+
+
+def _doubtful(params, fields, expected):
+    """``(n_cases,)`` bool: fast outcomes the careful mode must decide."""
+    held, trans, rot, settle, settle_rot, status = fields
+    lo, hi = RECHECK_BAND
+    doubt = status != STATUS_OK
+    for value, limit in (
+        (trans, params.slip_translation),
+        (rot, params.slip_rotation),
+        (settle, params.slip_translation),
+        (settle_rot, params.slip_rotation),
+    ):
+        doubt |= (value >= lo * limit) & (value <= hi * limit)
+    if expected is not None:
+        doubt |= held != expected
+    return doubt
+
+
+def device_name(backend: str, nthread: int | None = None) -> str:
+    """The device a backend runs on, in words (for results and reports)."""
+    if backend == "mjx":
+        import jax
+
+        d = jax.devices()[0]
+        return f"{d.platform}: {getattr(d, 'device_kind', d)}"
+    threads = int(nthread or os.cpu_count() or 1)
+    return f"cpu: {threads} threads of {os.cpu_count()} cores (MuJoCo C rollout)"
 
 
 def point_wrenches(com, points, forces, torques=None):
@@ -779,7 +967,7 @@ def _point_np(qpos_obj, centre):
 # ----------------------------------------------------------------------------- C backend
 
 
-def _run_c(model, cases: _Cases, params: SimParams):
+def _run_c(model, cases: _Cases, params: SimParams, nthread: int):
     import mujoco
     from mujoco import rollout
 
@@ -799,8 +987,8 @@ def _run_c(model, cases: _Cases, params: SimParams):
         # instead of "the object never moved".
         m.qpos0[obj_adr : obj_adr + 3] = 1e3
         models.append(m)
-    nthread = max(1, min(os.cpu_count() or 1, n))
-    datas = [mujoco.MjData(model) for _ in range(nthread)]
+    # one MjData per thread: mujoco.rollout runs its thread pool over them (one: no pool)
+    datas = [mujoco.MjData(model) for _ in range(max(1, min(nthread, n)))]
 
     spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
     ctrl_spec = mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_XFRC_APPLIED
@@ -869,7 +1057,7 @@ def _run_c(model, cases: _Cases, params: SimParams):
 _MJX_RUNNERS: dict = {}
 
 
-def _make_mjx_runner(model, params: SimParams, chunk: int):
+def _make_mjx_runner(model, params: SimParams, chunk: int, impl: str = "jax"):
     """A function ``cases -> outputs`` running a jit(vmap) rollout on chunks of ``chunk`` cases."""
     import jax
     import jax.numpy as jnp
@@ -881,17 +1069,17 @@ def _make_mjx_runner(model, params: SimParams, chunk: int):
         return jax.enable_x64(bool(params.mjx_float64))
 
     with precision():
-        return _build_mjx_runner(jax, jnp, mjx, model, params, chunk, precision)
+        return _build_mjx_runner(jax, jnp, mjx, model, params, chunk, precision, impl)
 
 
-def _build_mjx_runner(jax, jnp, mjx, model, params, chunk, precision):
+def _build_mjx_runner(jax, jnp, mjx, model, params, chunk, precision, impl):
     support_profile, load_profile = _ramp_profile(params)
     obj_adr = int(model.jnt_qposadr[model.joint("object").id])
     object_id = int(model.body("object").id)
     finger_qadr = np.asarray(
         [model.jnt_qposadr[model.actuator_trnid[a, 0]] for a in range(model.nu)]
     )
-    mx = mjx.put_model(model)
+    mx = mjx.put_model(model, impl=impl)
     d0 = mjx.make_data(mx)
     support_profile = jnp.asarray(support_profile, dtype=d0.qpos.dtype)
     load_profile = jnp.asarray(load_profile, dtype=d0.qpos.dtype)
@@ -974,6 +1162,7 @@ def _build_mjx_runner(jax, jnp, mjx, model, params, chunk, precision):
 
     batched = jax.jit(jax.vmap(one_case))
     dtype = np.dtype(d0.qpos.dtype)
+    compiled = []
 
     def run(cases: _Cases):
         n = len(cases.qpos)
@@ -982,8 +1171,13 @@ def _build_mjx_runner(jax, jnp, mjx, model, params, chunk, precision):
             np.concatenate([a, np.repeat(a[-1:], pad, axis=0)]) if pad > 0 else a for a in cases
         ]
         with precision():
-            out = batched(*(jnp.asarray(a, dtype=dtype) for a in arrays))
-            out = [np.asarray(o) for o in out]
+            args = [jnp.asarray(a, dtype=dtype) for a in arrays]
+            if not compiled:  # compiled ahead of the first run, so its time is kept apart
+                t0 = time.perf_counter()
+                compiled.append(batched.lower(*args).compile())
+                run.compile_seconds += time.perf_counter() - t0
+            out = [np.asarray(o) for o in compiled[0](*args)]
         return tuple(o[:n].astype(float) if o.dtype != np.int32 else o[:n] for o in out)
 
+    run.compile_seconds = 0.0
     return run

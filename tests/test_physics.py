@@ -125,6 +125,73 @@ def test_force_far_beyond_the_safety_factor_slips():
     assert not result.held[0]
 
 
+def clear_cases(rng, count):
+    """Wrenches whose LP margin (HiGHS) is clearly above or below 1, and those margins."""
+    gravity = np.concatenate([BOX.mass * GRAVITY, np.zeros(3)])
+    lp = dict(mu=PARAMS.mu, fmax=PARAMS.fmax, gamma=PARAMS.gamma)
+    s_gravity = highs_safety_factor(POINTS - BOX.com, NORMALS, gravity, **lp)
+    wrenches, s = [], []
+    while len(wrenches) < count:
+        direction = rng.normal(size=6)
+        direction[3:] *= 0.02  # torques of the size a 2 cm lever gives
+        w = direction / np.linalg.norm(direction[:3]) * rng.uniform(5, 150)
+        margin = min(highs_safety_factor(POINTS - BOX.com, NORMALS, gravity + w, **lp), s_gravity)
+        if abs(margin - 1) > CLEAR_MARGIN:
+            wrenches.append(w)
+            s.append(margin)
+    return np.array(wrenches), np.array(s)
+
+
+def test_fast_mode_agrees_with_the_careful_mode_and_the_lp_on_clear_cases():
+    wrenches, s = clear_cases(np.random.default_rng(5), 8)
+    assert (s > 1).any() and (s < 1).any()
+    fast_params = physics.SimParams.fast(mu=PARAMS.mu, fmax=PARAMS.fmax)
+    assert fast_params.steps < PARAMS.steps and not fast_params.mjx_float64
+    careful = run(wrenches)
+    fast = physics.validate_contacts(
+        BOX,
+        POSE,
+        np.broadcast_to(POINTS, (8, 2, 3)),
+        wrenches,
+        params=fast_params,
+        backend="c",
+        recheck=False,
+    )
+    np.testing.assert_array_equal(careful.held, s >= 1)
+    np.testing.assert_array_equal(fast.held, careful.held)
+    assert (fast.mode, careful.mode) == ("fast", "careful")
+    assert fast.device.startswith("cpu") and fast.cases_per_s > 0 and not fast.rechecked.any()
+
+
+def test_the_careful_mode_decides_where_the_fast_mode_is_contradicted():
+    wrenches, s = clear_cases(np.random.default_rng(6), 4)
+    pts = np.broadcast_to(POINTS, (4, 2, 3))
+    fast_params = physics.SimParams.fast()
+    expected = s >= 1
+    expected[0] = ~expected[0]  # a verdict the fast mode will contradict
+    checked = physics.validate_contacts(
+        BOX, POSE, pts, wrenches, params=fast_params, backend="c", expected=expected
+    )
+    careful = run(wrenches)
+    assert checked.rechecked[0]
+    for a, b in zip(checked[:6], careful[:6]):  # re-checked cases hold the careful outcome
+        np.testing.assert_array_equal(a[checked.rechecked], b[checked.rechecked])
+    np.testing.assert_array_equal(checked.held, s >= 1)
+
+
+def test_threaded_rollout_gives_the_single_threaded_verdicts():
+    wrenches, s = clear_cases(np.random.default_rng(7), 6)
+    pts = np.broadcast_to(POINTS, (6, 2, 3))
+    single, threaded = (
+        physics.validate_contacts(BOX, POSE, pts, wrenches, params=PARAMS, backend="c", nthread=t)
+        for t in (1, 3)
+    )
+    assert single.device.startswith("cpu: 1 thread") and threaded.device.startswith("cpu: 3")
+    np.testing.assert_array_equal(threaded.held, single.held)
+    np.testing.assert_array_equal(threaded.slip_translation, single.slip_translation)
+    np.testing.assert_array_equal(single.held, s >= 1)
+
+
 def test_torque_about_the_grasp_axis_uses_torsional_friction():
     # |tau| <= 2 gamma fmax (both pads), slightly less with the weight's tangential share.
     limit = 2 * PARAMS.gamma * PARAMS.fmax
@@ -171,7 +238,7 @@ def test_batch_equals_singles_and_is_deterministic():
     )
     batch = run(wrenches)
     again = run(wrenches)
-    for a, b in zip(batch, again):
+    for a, b in zip(batch[:7], again[:7]):  # the per-case arrays (timings differ)
         np.testing.assert_array_equal(a, b)
     for i, w in enumerate(wrenches):
         single = run(w)
@@ -290,15 +357,17 @@ def test_cylinder_primitive_holds_like_its_mesh():
         (dict(wrenches=np.zeros((2, 6))), "wrenches"),
         (dict(backend="gpu"), "backend"),
         (dict(pose=np.eye(3)), "object_pose"),
+        (dict(nthread=0), "nthread"),
+        (dict(mjx_impl="triton"), "mjx_impl"),
+        (dict(expected=np.ones(2, bool)), "expected"),
     ],
 )
 def test_bad_inputs_name_the_culprit(bad, match):
     kwargs = dict(wrenches=np.zeros(6), backend="c", pose=POSE)
     kwargs.update(bad)
+    pose, w = kwargs.pop("pose"), kwargs.pop("wrenches")
     with pytest.raises(ValueError, match=match):
-        physics.validate_contacts(
-            BOX, kwargs["pose"], POINTS[None], kwargs["wrenches"], backend=kwargs["backend"]
-        )
+        physics.validate_contacts(BOX, pose, POINTS[None], w, **kwargs)
 
 
 def test_bad_params_and_contacts_are_refused():
@@ -306,6 +375,9 @@ def test_bad_params_and_contacts_are_refused():
         physics.SimParams(mu=0.0)
     with pytest.raises(ValueError, match="pad"):
         physics.SimParams(pad="cone")
+    with pytest.raises(ValueError, match="mode"):
+        physics.SimParams(mode="turbo")
+    assert physics.SimParams.fast(mu=0.3).careful() == physics.SimParams(mu=0.3)
     with pytest.raises(ValueError, match="coincide"):
         physics.gripper_poses_from_contacts(np.zeros((2, 3)))
     with pytest.raises(ValueError, match="normals"):
