@@ -286,7 +286,8 @@ class PhysicsResult(NamedTuple):
     Attributes:
       held: ``(n_cases,)`` bool, the object stayed within both slip thresholds.
       slip_translation: ``(n_cases,)`` largest displacement of the grasp centre during the load [m]
-        (``inf`` where the state became non-finite).
+        (``inf`` where the state became non-finite before either slip measure passed its
+        threshold; a case with ``status == 1`` has not held).
       slip_rotation: ``(n_cases,)`` largest rotation of the object during the load [rad].
       settle_slip: ``(n_cases,)`` displacement of the grasp centre during settling [m] (gravity
         alone; a case whose settling exceeds a threshold has not held).
@@ -854,9 +855,14 @@ def _model_with(xml: str, params: SimParams):
 def _outcome(params, settle, settle_rot, trans, rot, status):
     """``(held, trans, rot, settle, settle_rot, status)`` from a backend's raw measures."""
     bad = (status != STATUS_OK) | ~np.isfinite(settle) | ~np.isfinite(settle_rot)
-    trans, rot, settle, settle_rot = (
-        np.where(bad, np.inf, a) for a in (trans, rot, settle, settle_rot)
+    # a case that had slipped before its state became non-finite keeps its measures: a slip is
+    # decided (an object thrown out of the grasp may later meet a degenerate collision)
+    slipped_first = bad & (
+        (np.nan_to_num(trans) > params.slip_translation)
+        | (np.nan_to_num(rot) > params.slip_rotation)
     )
+    trans, rot = (np.where(bad & ~slipped_first, np.inf, a) for a in (trans, rot))
+    settle, settle_rot = (np.where(bad, np.inf, a) for a in (settle, settle_rot))
     held = (
         (~bad)
         & (trans <= params.slip_translation)
@@ -872,7 +878,8 @@ def _doubtful(params, fields, expected):
     """``(n_cases,)`` bool: fast outcomes the careful mode must decide."""
     held, trans, rot, settle, settle_rot, status = fields
     lo, hi = RECHECK_BAND
-    doubt = status != STATUS_OK
+    slipped = (trans > params.slip_translation) | (rot > params.slip_rotation)
+    doubt = (status != STATUS_OK) & ~(np.isfinite(trans) & np.isfinite(rot) & slipped)
     for value, limit in (
         (trans, params.slip_translation),
         (rot, params.slip_rotation),

@@ -1,7 +1,7 @@
 """Physics validation in MuJoCo's C backend, against closed-form statics and a HiGHS LP reference.
 
-MJX is not exercised here: its first compilation takes ~40 s on two CPU cores, too slow for CI;
-experiments/physics_agreement.py compares MJX with the C backend on shared cases.
+MJX runs once, in the fast mode (float32; its compilation takes ~10 s on two CPU cores), against
+the careful C mode; experiments/bench_physics.py compares the modes on thousands of cases.
 """
 
 import numpy as np
@@ -126,7 +126,7 @@ def test_force_far_beyond_the_safety_factor_slips():
 
 
 def clear_cases(rng, count):
-    """Wrenches whose LP margin (HiGHS) is clearly above or below 1, and those margins."""
+    """Wrenches whose LP margin (HiGHS) is clearly above or below 1 (half each), and margins."""
     gravity = np.concatenate([BOX.mass * GRAVITY, np.zeros(3)])
     lp = dict(mu=PARAMS.mu, fmax=PARAMS.fmax, gamma=PARAMS.gamma)
     s_gravity = highs_safety_factor(POINTS - BOX.com, NORMALS, gravity, **lp)
@@ -136,7 +136,7 @@ def clear_cases(rng, count):
         direction[3:] *= 0.02  # torques of the size a 2 cm lever gives
         w = direction / np.linalg.norm(direction[:3]) * rng.uniform(5, 150)
         margin = min(highs_safety_factor(POINTS - BOX.com, NORMALS, gravity + w, **lp), s_gravity)
-        if abs(margin - 1) > CLEAR_MARGIN:
+        if abs(margin - 1) > CLEAR_MARGIN and sum((x > 1) == (margin > 1) for x in s) < count / 2:
             wrenches.append(w)
             s.append(margin)
     return np.array(wrenches), np.array(s)
@@ -161,6 +161,21 @@ def test_fast_mode_agrees_with_the_careful_mode_and_the_lp_on_clear_cases():
     np.testing.assert_array_equal(fast.held, careful.held)
     assert (fast.mode, careful.mode) == ("fast", "careful")
     assert fast.device.startswith("cpu") and fast.cases_per_s > 0 and not fast.rechecked.any()
+
+
+def test_fast_mjx_float32_agrees_with_the_careful_c_mode_on_clear_cases():
+    pytest.importorskip("mujoco.mjx")
+    wrenches, s = clear_cases(np.random.default_rng(8), 8)
+    pts = np.broadcast_to(POINTS, (8, 2, 3))
+    fast = physics.validate_contacts(
+        BOX, POSE, pts, wrenches, params=physics.SimParams.fast(), backend="mjx", recheck=False
+    )
+    careful = run(wrenches)
+    assert fast.backend == "mjx" and fast.mode == "fast"
+    assert (s > 1).any() and (s < 1).any()
+    assert np.all(fast.status[fast.held] == 0)
+    np.testing.assert_array_equal(fast.held, careful.held)
+    np.testing.assert_array_equal(fast.held, s >= 1)
 
 
 def test_the_careful_mode_decides_where_the_fast_mode_is_contradicted():
