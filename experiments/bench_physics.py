@@ -12,6 +12,7 @@ Stages (each prints a table and writes experiments/results/<name>.json):
   agreement  (GPU) --n cases (16,384) in both modes on the same cases: agreement tables against
              the LP, the cases where the modes differ, the fast mode with its careful re-check
              (``physics.validate(expected=...)``), and the fast mode's best cases/s.
+  all        (GPU) agreement, then the sweep on its first --sweep-n cases.
   cpu        the C rollout in both modes on this machine's cores: cases/s, per core, and the
              single-threaded rollout's verdicts against the threaded one's.
 
@@ -19,6 +20,7 @@ Usage:
   python experiments/bench_physics.py --stage cpu --n 128
   python experiments/bench_physics.py --stage sweep --n 4096 --tag gpu_sweep
   python experiments/bench_physics.py --stage agreement --n 16384 --tag gpu
+  python experiments/bench_physics.py --stage all --n 16384 --sweep-n 4096 --tag gpu  # both
 """
 
 from __future__ import annotations
@@ -139,16 +141,22 @@ def c_throughput(cases, index, params, threads):
     return out
 
 
-def stage_sweep(args, result, save):
-    cases = board_cases(args.n, args.seed)
+def stage_sweep(args, result, save, cases=None, reference=None):
+    """The levers on ``args.sweep_n`` cases (the first of ``cases`` where given, with their
+    careful verdicts ``reference``)."""
+    n_sweep = args.sweep_n if args.stage == "all" else args.n
+    if cases is None:
+        cases = board_cases(n_sweep, args.seed)
+    cases = tuple(a[:n_sweep] if isinstance(a, np.ndarray) else a for a in cases)
     s = cases[-1]
-    everything = np.arange(args.n)
-    t0 = time.perf_counter()
-    reference = simulate(cases, everything, physics.SimParams(), "c", recheck=False)
+    everything = np.arange(n_sweep)
+    if reference is None:
+        reference = simulate(cases, everything, physics.SimParams(), "c", recheck=False)
+    else:
+        reference = reference.take(everything)
     result["careful_c"] = {
         "device": reference.device,
         "cases_per_s": reference.cases_per_s,
-        "seconds": time.perf_counter() - t0,
         "verdicts": verdicts(s, reference.held),
     }
     print(f"careful C reference: {reference.cases_per_s:.0f} cases/s on {reference.device}")
@@ -158,7 +166,7 @@ def stage_sweep(args, result, save):
         if time.perf_counter() - START > args.budget_s:
             print(f"  {name}: skipped (time budget)")
             continue
-        n = min(args.n, batch or args.n) if name == "careful" else args.n
+        n = min(n_sweep, batch or n_sweep) if name == "careful" else n_sweep
         index = np.arange(n)
         chunk = min(batch or n, n)
         res = simulate(cases, index, params, "mjx", chunk_size=chunk, recheck=False)
@@ -187,15 +195,17 @@ def stage_sweep(args, result, save):
             flush=True,
         )
         save()
-    sub = np.arange(min(args.n, 512))
-    result["c_rollout"] = {
-        "careful": c_throughput(cases, sub, physics.SimParams(), (1, os.cpu_count())),
-        "fast": c_throughput(cases, sub, physics.SimParams.fast(), (1, os.cpu_count())),
-    }
-    save()
+    if "c_rollout" not in result:
+        sub = np.arange(min(n_sweep, 512))
+        result["c_rollout"] = {
+            "careful": c_throughput(cases, sub, physics.SimParams(), (1, os.cpu_count())),
+            "fast": c_throughput(cases, sub, physics.SimParams.fast(), (1, os.cpu_count())),
+        }
+        save()
 
 
 def stage_agreement(args, result, save):
+    """Both modes on ``args.n`` cases; returns ``(cases, careful result)``."""
     cases = board_cases(args.n, args.seed)
     s = cases[-1]
     everything = np.arange(args.n)
@@ -250,6 +260,13 @@ def stage_agreement(args, result, save):
         "fast": c_throughput(cases, sub, fast, (1, os.cpu_count())),
     }
     save()
+    return cases, careful
+
+
+def stage_all(args, result, save):
+    """The agreement stage, then the lever sweep on its first ``--sweep-n`` cases."""
+    cases, careful = stage_agreement(args, result, save)
+    stage_sweep(args, result, save, cases, careful)
 
 
 def stage_cpu(args, result, save):
@@ -289,14 +306,15 @@ START = time.perf_counter()
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--stage", choices=["sweep", "agreement", "cpu"], required=True)
+    ap.add_argument("--stage", choices=["sweep", "agreement", "all", "cpu"], required=True)
     ap.add_argument("--n", type=int, default=None)
+    ap.add_argument("--sweep-n", type=int, default=4096, help="cases of the lever sweep")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--budget-s", type=float, default=240.0, help="sweep: skip levers after this")
     ap.add_argument("--tag", default=None, help="JSON name suffix (default: the stage)")
     ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
     args = ap.parse_args(argv)
-    args.n = args.n or {"sweep": 4096, "agreement": 16384, "cpu": 128}[args.stage]
+    args.n = args.n or {"sweep": 4096, "agreement": 16384, "all": 16384, "cpu": 128}[args.stage]
     import jax
     import mujoco
 
@@ -321,9 +339,8 @@ def main(argv=None):
         path.write_text(json.dumps(result, indent=1))
 
     print(f"bench_physics {args.stage}: {args.n} board cases on {result['devices']}", flush=True)
-    {"sweep": stage_sweep, "agreement": stage_agreement, "cpu": stage_cpu}[args.stage](
-        args, result, save
-    )
+    stages = {"sweep": stage_sweep, "agreement": stage_agreement, "all": stage_all}
+    stages.get(args.stage, stage_cpu)(args, result, save)
     save()
     print(f"wrote {path}")
     return result

@@ -62,6 +62,20 @@ Contact and solver settings, and why (MuJoCo's documentation and issue tracker):
     collisions (7x faster than box pads there); ``pad="box"`` and ``"capsule"`` are available;
   * pads have ``priority=1`` so the contact takes their friction, condim and solver parameters.
 
+Two modes (``SimParams.mode``). The careful mode is the protocol above with the settings below.
+``SimParams.fast()`` is a validation mode for whole sets at once: float32 MJX, the Newton solver
+capped at 8 iterations (8 line-search steps) with a tolerance exit at 1e-6, impratio 30 (float32
+at impratio 100 with a capped solver let held grasps slip), and a settle/ramp/hold of
+0.1/0.1/0.3 s (250 steps instead of 800). Contacts are generated for pad-object pairs only (the
+geoms' contype/conaffinity exclude pad-pad pairs), so MJX's collision list has two pairs per
+gripper. :func:`validate` re-runs a fast mode's doubtful cases (outcome against ``expected``,
+a slip measure near its threshold, a non-finite state) in the careful mode, which decides;
+``experiments/bench_physics.py`` measures each lever and the modes' agreement.
+
+Backends: MuJoCo's C rollout (``mujoco.rollout``, a thread pool over ``nthread`` cores, always
+float64) and MJX (``jax.jit(jax.vmap(...))``) with ``mjx_impl="jax"``; ``mjx_impl="warp"``
+passes MuJoCo Warp to ``mjx.put_model`` where ``warp-lang`` is installed (not measured here).
+
 MuJoCo is imported here only; nothing else in jaxforce imports this module at import time, and
 MJX (which prints warp warnings to stdout) is imported lazily with stdout silenced.
 """
