@@ -163,6 +163,8 @@ def stage_sweep(args, result, save, cases=None, reference=None):
     save()
     rows = result.setdefault("levers", [])
     for name, params, batch in levers():
+        if args.skip and name in args.skip.split(";"):
+            continue
         if time.perf_counter() - START > args.budget_s:
             print(f"  {name}: skipped (time budget)")
             continue
@@ -220,9 +222,9 @@ def stage_agreement(args, result, save):
     print(f"careful (C, {careful.device}): {careful.cases_per_s:.0f} cases/s", flush=True)
     save()
     fast = physics.SimParams.fast()
-    raw = simulate(cases, everything, fast, "mjx", chunk_size=args.n, recheck=False)
-    raw = simulate(cases, everything, fast, "mjx", chunk_size=args.n, recheck=False)  # warm
-    checked = simulate(cases, everything, fast, "mjx", chunk_size=args.n, expected=s >= 1.0)
+    chunk = args.chunk or args.n
+    raw = simulate(cases, everything, fast, "mjx", chunk_size=chunk, recheck=False)
+    checked = simulate(cases, everything, fast, "mjx", chunk_size=chunk, expected=s >= 1.0)
     differ = raw.held != careful.held
     result["fast"] = {
         "backend": "mjx",
@@ -247,7 +249,7 @@ def stage_agreement(args, result, save):
     )
     save()
     best = {}
-    for mult in (2,):
+    for mult in (2,) if args.best_batch else ():
         index = np.tile(everything, mult)
         res = simulate(cases, index, fast, "mjx", chunk_size=len(index), recheck=False)
         res = simulate(cases, index, fast, "mjx", chunk_size=len(index), recheck=False)
@@ -309,8 +311,16 @@ def main(argv=None):
     ap.add_argument("--stage", choices=["sweep", "agreement", "all", "cpu"], required=True)
     ap.add_argument("--n", type=int, default=None)
     ap.add_argument("--sweep-n", type=int, default=4096, help="cases of the lever sweep")
+    ap.add_argument("--chunk", type=int, default=None, help="agreement: MJX batch (default --n)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--budget-s", type=float, default=240.0, help="sweep: skip levers after this")
+    ap.add_argument("--skip", default="", help="sweep: levers to skip, ';'-separated names")
+    ap.add_argument(
+        "--no-best-batch",
+        dest="best_batch",
+        action="store_false",
+        help="agreement: skip timing the fast mode on twice the cases",
+    )
     ap.add_argument("--tag", default=None, help="JSON name suffix (default: the stage)")
     ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
     args = ap.parse_args(argv)

@@ -758,7 +758,8 @@ def validate(
         ``SimParams.fast()`` for the fast mode.
       backend: ``"c"`` (MuJoCo's threaded C rollout), ``"mjx"`` (jit/vmap; GPU), or ``"auto"``
         (MJX when JAX sees a GPU).
-      chunk_size: cases per batch (default 256 for C, the whole set up to 32,768 for MJX). MJX
+      chunk_size: cases per batch (default 256 for C; for MJX the whole set up to 32,768 on a
+        GPU, 512 on a CPU). MJX
         pads every batch to an explicit chunk_size, so it compiles once per scene template for
         all calls.
       progress: show a tqdm bar over chunks.
@@ -790,7 +791,7 @@ def validate(
         expected = np.asarray(expected)
         if expected.shape != (n_cases,) or expected.dtype != bool:
             raise ValueError(f"expected must be a ({n_cases},) bool array, got {expected.shape}")
-    chunk = int(chunk_size or (256 if backend == "c" else 32768))
+    chunk = int(chunk_size or _default_chunk(backend))
     if chunk < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size!r}")
     threads = int(nthread or os.cpu_count() or 1)
@@ -852,6 +853,16 @@ def validate(
         n_cases / seconds if seconds > 0 else float("inf"),
         compile_seconds,
     )
+
+
+def _default_chunk(backend: str) -> int:
+    if backend == "c":
+        return 256
+    import jax
+
+    # a GPU takes the whole set in one batch; on XLA's CPU runtime (JAX 0.10, MuJoCo 4.2) a
+    # 2,048-case batch of the fast mode stalled, while 512-case batches ran at full speed
+    return 32768 if jax.devices()[0].platform == "gpu" else 512
 
 
 def _model_with(xml: str, params: SimParams):
