@@ -21,6 +21,8 @@ LP.
 Usage:
   python experiments/physics_agreement.py --quick                 # CPU, C backend, ~1 min
   python experiments/physics_agreement.py --backend mjx --n 32768 # GPU
+  python experiments/physics_agreement.py --backend mjx --mode fast [--recheck]  # fast mode
+The JSON reports cases/s, device and mode.
 """
 
 from __future__ import annotations
