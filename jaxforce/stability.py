@@ -15,7 +15,7 @@ from typing import Literal, NamedTuple
 import jax
 import numpy as np
 
-from . import solver
+from .lp import certify, pieces
 from .contacts import ContactSet, outer_pyramid_mu
 from .objects import Object, gravity_wrench
 from .operations import Operations, operation_wrenches
@@ -67,7 +67,7 @@ def _solve_chunked(contacts: ContactSet, com, rows, loads_of, *, edges, s_max, p
     loads). Rows go through the solver in fixed-size chunks, so memory stays bounded (neither the
     loads nor the rows' contact data exist for all rows at once) and every chunk reuses one
     compiled solver. With ``want_dual`` also the LPs' dual vectors ``(n_rows, n_loads, 6)``
-    (float32: any ``y`` is a valid certificate, see :func:`solver.dual_bound`; NaN where the
+    (float32: any ``y`` is a valid certificate, see :func:`jaxforce.dual_bound`; NaN where the
     solver kept none)."""
     rows = np.asarray(rows)
     n_rows = len(rows)
@@ -75,10 +75,9 @@ def _solve_chunked(contacts: ContactSet, com, rows, loads_of, *, edges, s_max, p
     mu = _lp_mu(contacts, pyramid, edges)
     # On an accelerator, chunks of a power-of-two row count (the last padded): it compiles the
     # solver per batch shape, and stage sizes vary from plan to plan. The CPU solves fixed-size
-    # pieces whatever the chunk (solver.CPU_CHUNK_LPS), so padding there would only add LPs.
+    # pieces whatever the chunk (jaxforce.lp.dispatch.CPU_CHUNK_LPS), so padding there would only add LPs.
     rows_wanted = n_rows if jax.default_backend() == "cpu" else 1 << max(0, n_rows - 1).bit_length()
     per_chunk = max(1, min(rows_wanted, chunk_lps // max(n_loads, 1)))
-    n_chunks = math.ceil(n_rows / per_chunk)
     total = n_rows * n_loads
     show = progress if progress is not None else total >= PROGRESS_THRESHOLD_LPS
     bar = None
@@ -89,14 +88,13 @@ def _solve_chunked(contacts: ContactSet, com, rows, loads_of, *, edges, s_max, p
     points = contacts.points - np.asarray(com, dtype=float)
     out = np.empty((n_rows, n_loads))
     duals = np.empty((n_rows, n_loads, 6), dtype=np.float32) if want_dual else None
-    for k in range(n_chunks):
-        lo, hi = k * per_chunk, min((k + 1) * per_chunk, n_rows)
-        # Pad the last chunk by repeating its final row: every call has one shape.
-        ks = np.minimum(np.arange(lo, lo + per_chunk), hi - 1)
+    # the core's pieces: the last padded by repeating its final row, so every call has one shape
+    for real, ks in pieces.padded_pieces(np.arange(n_rows), per_chunk):
+        lo, hi = int(real[0]), int(real[-1]) + 1
         idx = rows[ks]
         chunk = contacts.take(idx)
         limits = None if chunk.limits is None else tuple(a[:, None] for a in chunk.limits)
-        s = solver.certified_safety_factor(
+        s = certify.certified_safety_factor(
             points[idx][:, None],
             chunk.normals[:, None],
             loads_of(ks),
@@ -138,10 +136,10 @@ def _bound_chunked(contacts: ContactSet, com, rows, duals, loads_of, *, edges, p
     points = contacts.points - np.asarray(com, dtype=float)
     parts = []
     size = min(BOUND_CHUNK_ROWS, 1 << max(0, len(rows) - 1).bit_length())  # few distinct shapes
-    for real, ks in solver._padded_pieces(np.arange(len(rows)), size):  # padded with the last row
+    for real, ks in pieces.padded_pieces(np.arange(len(rows)), size):  # padded with the last row
         idx = rows[ks]
         torsion = None if contacts.torsion is None else contacts.torsion[idx][:, None]
-        parts.append(solver.dual_bound(points[idx][:, None], contacts.normals[idx][:, None], loads_of(ks),
+        parts.append(certify.dual_bound(points[idx][:, None], contacts.normals[idx][:, None], loads_of(ks),
                                        duals[ks][:, None], mu=mu[idx][:, None], fmax=contacts.fmax[idx][:, None],
                                        edges=edges, torsion=torsion)[: len(real)])
     return np.concatenate(parts) if parts else np.zeros((0, 0))
@@ -183,7 +181,7 @@ def configuration_margins(
       screen: solve in stages (gravity, then each operation's nominal force, then its cone
         primitives) and skip the loads of a configuration-operation pair once one has failed.
         Before each stage the previous stage's dual vectors bound the new loads from above
-        (:func:`solver.dual_bound`); a load whose bound is below 1 certainly fails, takes no LP,
+        (:func:`jaxforce.dual_bound`); a load whose bound is below 1 certainly fails, takes no LP,
         and its bound stands in for its safety factor. ``stable`` is unchanged and ``margin`` is
         exact wherever it is >= 1; below 1 it is the smallest safety factor or bound among the
         loads examined, so an upper bound of the exact margin that is itself below 1. ``False``
@@ -220,7 +218,7 @@ def configuration_margins(
     gravity, y_gravity = gravity[:, 0], y_gravity[:, 0]
     margin = np.repeat(gravity[:, None], n_ops, axis=1)  # (n_configs, n_ops)
     # Stage 2: gravity plus each nominal force, for the configurations that hold gravity. The
-    # gravity LP's dual bounds these loads first (weak duality, solver.dual_bound): a pair whose
+    # gravity LP's dual bounds these loads first (weak duality, certify.dual_bound): a pair whose
     # bound is below 1 certainly fails and takes no LP. On the default task this settles 96% of
     # the failing pairs (experiments/solver_notes.md).
     alive = np.flatnonzero(gravity >= 1.0)

@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 
 from jaxforce import fused, solver
+from jaxforce.lp import fused as lp_fused
+from jaxforce.lp import validation
 from jaxforce.solver import Status
 from test_solver import DECISION_BAND, F64_REL_TOL, S_MAX, hard_problems, relative_error, tiny_loads
 
@@ -22,9 +24,9 @@ SHAPES = [(4, True, 300), (2, True, 150), (3, False, 150)]
 
 def prepared(P, dtype=None):
     with jax.enable_x64(True):
-        args, static, _, _ = solver._prepare(P["points"], P["normals"], P["wrench"], P["mu"], P["fmax"], P["edges"],
-                                             0.0 if P["torsion"] is None else P["torsion"], S_MAX, None, dtype)
-    return args[:6], static
+        prepared = validation.prepare(P["points"], P["normals"], P["wrench"], P["mu"], P["fmax"], P["edges"],
+                                      0.0 if P["torsion"] is None else P["torsion"], S_MAX, None, dtype)
+    return tuple(prepared.lp)[:6], prepared.static
 
 
 def fused_solve(P, dtype=None, **kw):
@@ -122,7 +124,7 @@ def test_pallas_kernel_lowers_to_triton(dtype):
     feats = np.ones((fused.n_features(4, True), 256), dtype)
 
     def solve(f):
-        return fused._solve_features_jit(f, C=4, edges=8, soft=True, n_iter=solver.N_ITERATIONS, s_max=S_MAX,
+        return lp_fused._solve_features_jit(f, C=4, edges=8, soft=True, n_iter=solver.N_ITERATIONS, s_max=S_MAX,
                                          backend="pallas", block=128, num_warps=4)
 
     with jax.enable_x64(True):

@@ -14,6 +14,9 @@ import numpy as np
 import pytest
 
 from jaxforce import simplex, solver
+from jaxforce.lp import dispatch, kernels, validation
+from jaxforce.lp import simplex as lp_simplex
+from jaxforce.lp.types import LPArrays, tolerances
 from jaxforce.solver import Status, solve_safety_factor
 from test_solver import (DECISION_BAND, F64_REL_TOL, GROUPS, S_MAX, assert_primal_feasible, hard_problems,
                          random_problems, relative_error, solve_jax, solve_reference, take, tiny_loads)
@@ -28,11 +31,17 @@ def simplex_sets():
     return sets
 
 
+def _old_prepare(*args):
+    """validation.prepare's ``(lp, static, batch, dtype)``."""
+    p = validation.prepare(*args)
+    return p.lp, p.static, p.batch, p.dtype
+
+
 def pivots_taken(P):
     with jax.enable_x64(True):
-        args, static, _, dtype = solver._prepare(P["points"], P["normals"], P["wrench"], P["mu"], P["fmax"], P["edges"],
+        args, static, _, dtype = _old_prepare(P["points"], P["normals"], P["wrench"], P["mu"], P["fmax"], P["edges"],
                                                  0.0 if P["torsion"] is None else P["torsion"], S_MAX, P["limits"], None)
-        out = simplex._solve_batched_jit(*args, np.asarray(S_MAX, dtype), np.int32(simplex.MAX_PIVOTS), **static,
+        out = lp_simplex._solve_batched_jit(*args, np.asarray(S_MAX, dtype), np.int32(simplex.MAX_PIVOTS), **static,
                                          group=16)
     return np.asarray(out[-1])
 
@@ -100,11 +109,11 @@ def test_groups_and_piece_mates_change_only_round_off():
     batch reversed); other group sizes compile other vectorized code, equal to round-off."""
     P = random_problems(np.random.default_rng(3), 48, 3, soft=True, m=2)
     with jax.enable_x64(True):
-        args, static, _, dtype = solver._prepare(P["points"], P["normals"], P["wrench"], P["mu"], P["fmax"], P["edges"],
+        args, static, _, dtype = _old_prepare(P["points"], P["normals"], P["wrench"], P["mu"], P["fmax"], P["edges"],
                                                  P["torsion"], S_MAX, P["limits"], None)
 
         def solve(arrays, group, n_real=None):
-            out = simplex.solve_batched(*arrays, np.asarray(S_MAX, dtype), n_iter=simplex.MAX_PIVOTS, group=group,
+            out = lp_simplex.solve_batched(LPArrays(*arrays), np.asarray(S_MAX, dtype), n_iter=simplex.MAX_PIVOTS, group=group,
                                         n_real=n_real, **static)
             return [np.asarray(o) for o in out]
 
@@ -152,13 +161,13 @@ def test_the_certificate_rejects_a_basis_stopped_short_that_claims_to_be_optimal
     from the data, still reject every LP whose s is not yet right. (At any basis the prices' dual
     objective equals t, so only the dual check can.)"""
     P, ref, _ = simplex_sets[0]
-    certificate = simplex._certificate
-    monkeypatch.setattr(simplex, "_certificate", lambda start, tableau, basis, improvable, *rest: certificate(
+    certificate = lp_simplex.certificate
+    monkeypatch.setattr(lp_simplex, "certificate", lambda start, tableau, basis, improvable, *rest: certificate(
         start, tableau, basis, jax.numpy.zeros_like(improvable), *rest))
     with jax.enable_x64(True):
         args, static, _, dtype = _prepared(P)
-        flat, _ = simplex._flat_lps(args)
-        solve = jax.jit(functools.partial(simplex._solve_group, **static))  # traced anew, with the patch
+        flat, _ = lp_simplex.flat_lps(args)
+        solve = jax.jit(functools.partial(lp_simplex._solve_group, **static))  # traced anew, with the patch
         out = solve(*flat, np.asarray(S_MAX, dtype), np.int32(3))
     s, status = np.asarray(out[0]), np.asarray(out[1])
     wrong = relative_error(s, ref) > F64_REL_TOL
@@ -195,12 +204,12 @@ def test_second_call_with_same_shapes_compiles_nothing():
     rng = np.random.default_rng(5)
     P1, P2 = random_problems(rng, 7, 2, soft=True), random_problems(rng, 7, 2, soft=True)
     solve_jax(P1, S_MAX, method="simplex")
-    before = simplex._solve_batched_jit._cache_size()
+    before = lp_simplex._solve_batched_jit._cache_size()
     solve_jax(P2, 3.0, method="simplex")
-    assert simplex._solve_batched_jit._cache_size() == before
+    assert lp_simplex._solve_batched_jit._cache_size() == before
     # another batch size of the same LP variant runs in the same padded piece
     solve_jax(random_problems(rng, 70, 2, soft=True), S_MAX, method="simplex")
-    assert simplex._solve_batched_jit._cache_size() == before
+    assert lp_simplex._solve_batched_jit._cache_size() == before
 
 
 def test_unknown_method_is_named():
@@ -219,7 +228,7 @@ def test_other_contact_shapes_match_highs(C, soft, m, edges):
 
 
 def _prepared(P, dtype=None):
-    return solver._prepare(P["points"], P["normals"], P["wrench"], P["mu"], P["fmax"], P["edges"],
+    return _old_prepare(P["points"], P["normals"], P["wrench"], P["mu"], P["fmax"], P["edges"],
                            0.0 if P["torsion"] is None else P["torsion"], S_MAX, P["limits"], dtype)
 
 
@@ -227,10 +236,10 @@ def test_lane_form_reports_a_short_budget():
     P = random_problems(np.random.default_rng(6), 20, 3, soft=True)
     with jax.enable_x64(True):
         args, static, _, dtype = _prepared(P)
-        out = simplex.solve_lanes(*args, np.asarray(S_MAX, dtype), n_iter=2, backend="eager", block=8, **static)
+        out = kernels.solve_lanes(args, np.asarray(S_MAX, dtype), n_iter=2, backend="eager", block=8, **static)
     assert np.all(np.asarray(out[-1]) <= 2) and np.mean(np.asarray(out[1]) != Status.CONVERGED) > 0.5
     with pytest.raises(ValueError, match="backend"):
-        simplex.solve_lanes(*args, np.asarray(S_MAX, dtype), n_iter=2, backend="xla", **static)
+        kernels.solve_lanes(args, np.asarray(S_MAX, dtype), n_iter=2, backend="xla", **static)
 
 
 # The CPU stand-ins of the two Pallas kernels: the block form in Pallas's interpreter, the lane
@@ -270,11 +279,11 @@ def test_block_form_reports_a_short_budget_and_pads_the_last_piece():
     P = random_problems(np.random.default_rng(6), 21, 3, soft=True)
     with jax.enable_x64(True):
         args, static, _, dtype = _prepared(P)
-        solve = functools.partial(simplex.solve_blocks, *args, np.asarray(S_MAX, dtype), backend="interpret", block=4,
+        solve = functools.partial(kernels.solve_blocks, args, np.asarray(S_MAX, dtype), backend="interpret", block=4,
                                   **static)
         short = solve(n_iter=2, piece=8)  # 21 LPs in three pieces, the last one padded
         full = solve(n_iter=simplex.MAX_PIVOTS)
-        grouped = simplex._solve_batched_jit(*args, np.asarray(S_MAX, dtype), np.int32(simplex.MAX_PIVOTS), **static)
+        grouped = lp_simplex._solve_batched_jit(*args, np.asarray(S_MAX, dtype), np.int32(simplex.MAX_PIVOTS), **static)
         with pytest.raises(ValueError, match="backend"):
             solve(n_iter=2, backend="xla")
         with pytest.raises(ValueError, match="divide"):
@@ -292,11 +301,11 @@ def test_block_form_streams_the_outputs_asked_for_to_the_host_piece_by_piece():
     P = random_problems(np.random.default_rng(9), 21, 3, soft=True)
     with jax.enable_x64(True):
         args, static, _, dtype = _prepared(P)
-        solve = functools.partial(simplex.solve_blocks, s_max=np.asarray(S_MAX, dtype), backend="interpret", block=4,
+        solve = functools.partial(kernels.solve_blocks, s_max=np.asarray(S_MAX, dtype), backend="interpret", block=4,
                                   piece=8, n_iter=simplex.MAX_PIVOTS, **static)
-        joined = solve(*args)
+        joined = solve(args)
         as_batch = [a.reshape((3, 7) + a.shape[1:]) if a.shape[0] == 21 else a for a in args]  # a 3 x 7 batch
-        fetch = solve(*as_batch, to_host=(0, 1, 7))
+        fetch = solve(LPArrays(*as_batch), to_host=("s", "status", "pivots"))
         assert callable(fetch)
         s, status, pivots = fetch()
     for host, device in zip((s, status, pivots), (joined[0], joined[1], joined[-1])):
@@ -310,25 +319,26 @@ def test_gpu_batches_take_the_named_kernel_only(monkeypatch, kernel):
     ``GPU_KERNEL`` (``JAXFORCE_GPU_SIMPLEX``) names, and everything else to the grouped loop."""
     P = random_problems(np.random.default_rng(8), simplex.LANE_BLOCK, 3, soft=True)
     calls = []
-    grouped = simplex._solve_batched_jit
+    grouped = lp_simplex._solve_batched_jit
 
-    def stand_in(*a, n_iter, **k):  # the grouped loop's answer, plus pivots, and a record of the call
+    def stand_in(lp, s_max, n_iter, **k):  # the grouped loop's answer, and a record of the call
         calls.append(n_iter)
-        return grouped(*a, np.int32(n_iter), **k)
+        return grouped(*lp, s_max, np.int32(n_iter), **k)
 
-    monkeypatch.setattr(simplex, {"blocks": "solve_blocks", "lanes": "solve_lanes"}[kernel], stand_in)
-    monkeypatch.setattr(simplex.jax, "default_backend", lambda: "gpu")
+    monkeypatch.setattr(kernels, {"blocks": "solve_blocks", "lanes": "solve_lanes"}[kernel], stand_in)
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     with jax.enable_x64(True):
         args, static, _, dtype = _prepared(P)
-        solve = lambda a: simplex.solve_batched(*a, np.asarray(S_MAX, dtype), n_iter=50, **static)
+        solve = lambda a: dispatch.solve_whole(LPArrays(*a), np.asarray(S_MAX, dtype), n_iter=50,
+                                               method="simplex", **static)
         small = [a[:8] if a.shape[0] > 1 else a for a in args]
-        monkeypatch.setattr(simplex, "GPU_KERNEL", "xla")
+        monkeypatch.setenv("JAXFORCE_GPU_SIMPLEX", "xla")
         off = solve(args)
-        monkeypatch.setattr(simplex, "GPU_KERNEL", kernel)
+        monkeypatch.setenv("JAXFORCE_GPU_SIMPLEX", kernel)
         solve(small)
         assert calls == []  # below a block: the grouped loop
         on = solve(args)
-        monkeypatch.setattr(simplex, "GPU_KERNEL", "block")  # a misspelt $JAXFORCE_GPU_SIMPLEX
+        monkeypatch.setenv("JAXFORCE_GPU_SIMPLEX", "block")  # a misspelt $JAXFORCE_GPU_SIMPLEX
         with pytest.raises(ValueError, match="JAXFORCE_GPU_SIMPLEX.*'block'"):
             solve(args)
     assert calls == [50] and len(on) == len(off) == 7
@@ -340,16 +350,16 @@ def test_block_entering_is_dantzigs_or_blands_column(dtype):
     """The block kernel's pricing (one integer reduction): under Dantzig's rule the first most
     negative reduced cost below -tol among the columns that may enter, under Bland's the first
     such column; NaNs, artificials and padding never enter."""
-    L = simplex._Layout(4, 10, 0)
+    L = lp_simplex.Layout(4, 10, 0)
     rng = np.random.default_rng(3)
     objective = rng.integers(-4, 3, size=(256, 64)).astype(dtype)  # many exact ties
     objective[rng.random(objective.shape) < 0.1] = np.nan
     objective[0] = 1.0  # nothing to improve
     objective[1, :L.a], objective[1, L.a:] = 1.0, -10.0  # only artificials and padding "improve"
     bland = rng.random(256) < 0.5
-    tol = simplex._OPTIMAL_TOL[np.dtype(dtype)]
+    tol = tolerances(dtype).optimal
     with jax.enable_x64(True):
-        j, improvable = (np.asarray(o) for o in simplex._block_entering(jax.numpy.asarray(objective),
+        j, improvable = (np.asarray(o) for o in kernels._block_entering(jax.numpy.asarray(objective),
                                                                          jax.numpy.asarray(bland), L, tol))
     eligible = (np.arange(64) < L.a) & (objective < -tol)  # NaN < -tol is False
     np.testing.assert_array_equal(improvable, eligible.any(axis=1))
@@ -374,10 +384,10 @@ def test_leaving_keys_order_rows_as_the_grouped_simplex_does():
     bland = rng.random(n) < 0.5
     tied = rng.random((n, rows)) < 0.5
     tied[:, 0] = True
-    keys = np.asarray(simplex._leaving_keys(jax.numpy.asarray(size), jax.numpy.asarray(artificial),
+    keys = np.asarray(kernels._leaving_keys(jax.numpy.asarray(size), jax.numpy.asarray(artificial),
                                             jax.numpy.asarray(basis), jax.numpy.asarray(bland), 4))
     assert np.all(keys % 16 == 0)  # the index bits are left free
-    i, _ = (np.asarray(o) for o in simplex._packed_first_min(
+    i, _ = (np.asarray(o) for o in kernels._packed_first_min(
         jax.numpy.asarray(np.where(tied, keys, np.iinfo(np.int32).max)), 1, 4))
     dantzig = -(size.astype(np.float64) / (1.0 + size) + 2.0 * artificial)
     blands = np.where(artificial, -1, basis).astype(np.float64)
@@ -392,8 +402,8 @@ def test_block_kernel_lowers_to_triton_with_fused_updates(dtype):
     GPU. (The tests above run the same kernel in Pallas's interpreter, unfused.)"""
     pytest.importorskip("jax.experimental.pallas.triton")
     with jax.enable_x64(True):
-        L, tols = simplex._layout_and_tolerances(np.zeros((4, 3), dtype), np.zeros((0, 40), dtype), 8, True)
-        solve = functools.partial(simplex._pallas_blocks, L=L, tols=tols, max_pivots=simplex.MAX_PIVOTS, block=1,
+        L, tols = lp_simplex.layout_and_tolerances(np.zeros((4, 3), dtype), np.zeros((0, 40), dtype), 8, True)
+        solve = functools.partial(kernels.pallas_blocks, L=L, tols=tols, max_pivots=simplex.MAX_PIVOTS, block=1,
                                   num_warps=1, interpret=False)
         text = jax.jit(solve).trace(jax.ShapeDtypeStruct((256, 16, 64), dtype)).lower(
             lowering_platforms=("cuda",)).as_text()
@@ -411,7 +421,7 @@ def test_packed_argmin_is_numpys_argmin(dtype):
     with jax.enable_x64(True):
         for values in cases:
             values = values.astype(dtype)
-            i, v = simplex._first_argmin(jax.numpy.asarray(values))
+            i, v = lp_simplex.first_argmin(jax.numpy.asarray(values))
             expected = np.nanargmin(values) if not np.all(np.isnan(values)) else len(values) - 1
             assert int(i) == expected, (values, int(i), expected)
             np.testing.assert_allclose(float(v), values[expected], rtol=2.0 ** -17)

@@ -19,6 +19,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from jaxforce import solver
+from jaxforce.lp import certify, dispatch, interior_point, linalg, pieces, validation
+from jaxforce.lp import types as lp_types
 from jaxforce.solver import Status, safety_factor, solve_safety_factor
 from reference import reference_generators, reference_safety_factor
 
@@ -106,7 +108,7 @@ def take(P, idx):
 S_MAX = 10.0
 # (contacts, soft finger, H rows, problems): 1,000 LPs in all.
 # The last group has as many H rows as the dual-arm joint-torque limits (28): the looped
-# factorization path (solver._UNROLL_MAX_ROWS).
+# factorization path (linalg.UNROLL_MAX_ROWS).
 GROUPS = [(4, True, 0, 450), (2, False, 0, 150), (1, True, 0, 100), (6, False, 3, 300), (4, True, 28, 100)]
 
 
@@ -324,14 +326,14 @@ def test_float64_resolve_gathers_a_broadcast_subset_alike_from_host_and_device_a
     with jax.enable_x64(True):
         on_device = tuple(jax.numpy.asarray(a) for a in (points, P["normals"], wrench, mu))
         args = [(points, P["normals"], wrench, mu, fmax, torsion), on_device + (fmax, jax.numpy.asarray(torsion))]
-        host, device = (solver._resolve_float64(idx, (3, 2), *a[:5], 8, a[5], S_MAX, None) for a in args)
+        host, device = (certify.resolve_float64(idx, (3, 2), *a[:5], 8, a[5], S_MAX, None) for a in args)
     np.testing.assert_array_equal(host, device)
     for k, flat in enumerate(idx):
         i, j = np.unravel_index(flat, (3, 2))
         ref = reference_safety_factor(points[i, 0], P["normals"], wrench[j], mu, np.full(4, fmax), 8, torsion[i, 0],
                                       S_MAX, tol=None)
         assert abs(host[k] - ref) <= F64_REL_TOL * max(ref, 1e-3)
-    single = solver._resolve_float64(np.array([0]), (), P["points"], P["normals"], P["wrench"], mu, fmax, 8, 0.005,
+    single = certify.resolve_float64(np.array([0]), (), P["points"], P["normals"], P["wrench"], mu, fmax, 8, 0.005,
                                      S_MAX, None)
     ref = reference_safety_factor(P["points"], P["normals"], P["wrench"], mu, np.full(4, fmax), 8, np.full(4, 0.005),
                                   S_MAX, tol=None)
@@ -354,10 +356,11 @@ def test_an_uncertified_highs_answer_is_an_error_not_a_guess(monkeypatch):
     monkeypatch.setattr(scipy.optimize, "linprog", fake_linprog)
     P = {k: np.asarray(v) for k, v in STALLING_LP.items()}
     with jax.enable_x64(True):
-        args, static, _, _ = solver._prepare(P["points"], P["normals"], P["wrench"], P["mu"], 70.0, 8, 0.005, S_MAX,
-                                             None, np.float64)
+        prepared = validation.prepare(P["points"], P["normals"], P["wrench"], P["mu"], 70.0, 8, 0.005, S_MAX,
+                                      None, np.float64)
+        args, static = prepared.lp, prepared.static
     with pytest.raises(RuntimeError, match=r"stalled; at HiGHS's default tolerances: optimal \(s = 0.5, but its dual"):
-        solver._highs_safety_factor(*(np.asarray(a) for a in args), S_MAX, **static)
+        certify.highs_safety_factor(*(np.asarray(a) for a in args), S_MAX, **static)
 
 
 @PROPERTY_SETTINGS
@@ -394,7 +397,7 @@ def test_cpu_worker_threads_change_no_bit(monkeypatch, method):
     P = random_problems(rng, 700 if method == "structured" else 1100, 4, soft=True, m=2)  # several pieces
     results = {}
     for workers in (1, 2):
-        monkeypatch.setattr(solver, "CPU_WORKERS", workers)
+        monkeypatch.setattr(pieces, "CPU_WORKERS", workers)
         results[workers] = [solve_jax(P, S_MAX, method=method), solve_jax(P, S_MAX, dtype=np.float32, method=method)]
     for one, two in zip(results[1], results[2]):
         for a, b in zip(one, two):
@@ -410,12 +413,12 @@ def test_small_batches_on_an_accelerator_go_to_the_host_cpu(monkeypatch):
     P = random_problems(rng, 300, 4, soft=True, m=0)
     expected = solve_jax(P, S_MAX)
     paths = []
-    pieces, batched = solver._solve_pieces, solver._solve_batched
-    monkeypatch.setattr(solver, "_solve_pieces", lambda *a, **k: paths.append("host") or pieces(*a, **k))
-    monkeypatch.setattr(solver, "_solve_batched", lambda *a, **k: paths.append("one call") or batched(*a, **k))
-    monkeypatch.setattr(solver.jax, "default_backend", lambda: "gpu")
-    assert solver.host_device_for(solver.HOST_MAX_LPS) == jax.devices("cpu")[0]
-    assert solver.host_device_for(solver.HOST_MAX_LPS + 1) is None
+    pieces, batched = dispatch.solve_pieces, interior_point.solve_batched
+    monkeypatch.setattr(dispatch, "solve_pieces", lambda *a, **k: paths.append("host") or pieces(*a, **k))
+    monkeypatch.setattr(interior_point, "solve_batched", lambda *a, **k: paths.append("one call") or batched(*a, **k))
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert solver.host_device_for(dispatch.HOST_MAX_LPS) == jax.devices("cpu")[0]
+    assert solver.host_device_for(dispatch.HOST_MAX_LPS + 1) is None
     small = solve_jax(take(P, np.arange(20)), S_MAX)
     assert paths[0] == "host"
     paths.clear()
@@ -458,9 +461,9 @@ def test_second_call_with_same_shapes_compiles_nothing():
     rng = np.random.default_rng(5)
     P1, P2 = random_problems(rng, 7, 2, soft=True), random_problems(rng, 7, 2, soft=True)
     solve_jax(P1, S_MAX)
-    before = solver._solve_batched_jit._cache_size()
+    before = interior_point._solve_batched_jit._cache_size()
     solve_jax(P2, 3.0)  # new values, new s_max: same shapes
-    assert solver._solve_batched_jit._cache_size() == before
+    assert interior_point._solve_batched_jit._cache_size() == before
 
 
 def test_scoped_x64_leaves_global_config_alone():
@@ -532,13 +535,13 @@ def test_bad_input_raises_value_error_naming_it(change, culprit):
 def test_device_facts_are_numpys_facts_for_every_array(monkeypatch):
     """The fused check's one vector, unpacked, gives each array its own facts (the layout follows
     the arrays' sorted names): finite or not, the smallest entry, the normals' squared-norm range."""
-    monkeypatch.setattr(solver, "_arrays_to_check_on_device", lambda named: named)
+    monkeypatch.setattr(validation, "arrays_to_check_on_device", lambda named: named)
     rng = np.random.default_rng(3)
     named = {"wrench": rng.normal(size=(7, 6)), "points": rng.normal(size=(7, 2, 3)) - 5.0,
              "normals": rng.normal(size=(7, 2, 3)), "mu": rng.uniform(0.2, 0.9, size=(7, 2))}
     named["points"][4, 1, 2] = np.inf
     with jax.enable_x64(True):
-        facts = solver._device_facts({k: jax.numpy.asarray(v) for k, v in named.items()})
+        facts = validation.device_facts({k: jax.numpy.asarray(v) for k, v in named.items()})
     assert set(facts) == set(named)
     for name, a in named.items():
         assert facts[name]["finite"] == float(np.all(np.isfinite(a))) and facts[name]["min"] == a.min()
@@ -554,14 +557,14 @@ def test_an_accelerator_calls_value_checks_wait_for_its_kernel_dispatch_not_the_
     first bad entry, before any output is returned. Here the accelerator is pretended: every
     jax.Array is checked on its device, the backend is not "cpu" (so the batch runs whole, not in
     the CPU's pieces), and no batch is small enough for the host."""
-    monkeypatch.setattr(solver, "_arrays_to_check_on_device",
+    monkeypatch.setattr(validation, "arrays_to_check_on_device",
                         lambda named: {k: v for k, v in named.items() if isinstance(v, jax.Array) and v.size})
-    monkeypatch.setattr(solver.jax, "default_backend", lambda: "accelerator")
-    monkeypatch.setattr(solver, "HOST_MAX_LPS", 0)
+    monkeypatch.setattr(jax, "default_backend", lambda: "accelerator")
+    monkeypatch.setattr(dispatch, "HOST_MAX_LPS", 0)
     events = []
-    fetch, kernel = solver._fetch_facts, solver._solve_batched
-    monkeypatch.setattr(solver, "_fetch_facts", lambda pending: events.append("fetch") or fetch(pending))
-    monkeypatch.setattr(solver, "_solve_batched", lambda *a, **k: events.append("kernel") or kernel(*a, **k))
+    fetch, kernel = validation.fetch_facts, interior_point.solve_batched
+    monkeypatch.setattr(validation, "fetch_facts", lambda pending: events.append("fetch") or fetch(pending))
+    monkeypatch.setattr(interior_point, "solve_batched", lambda *a, **k: events.append("kernel") or kernel(*a, **k))
     points = np.tile(GOOD["points"], (5, 1, 1))
     normals = np.tile(GOOD["normals"], (5, 1, 1))
     wrench = np.tile(GOOD["wrench"], (5, 1))
@@ -586,11 +589,11 @@ def test_input_checks_name_the_first_bad_entry_for_host_and_device_arrays(monkey
     squared); both name the same culprit, and the unit test keeps its bound: a normal 0.9
     tolerances off 1 passes, 1.1 fails. The device path's casts (one program) change nothing."""
     put = jax.numpy.asarray if on_device else np.asarray
-    monkeypatch.setattr(solver, "_arrays_to_check_on_device",
+    monkeypatch.setattr(validation, "arrays_to_check_on_device",
                         lambda named: {k: v for k, v in named.items() if isinstance(v, jax.Array) and v.size})
     fused = []
-    facts_on_device = solver._facts_on_device
-    monkeypatch.setattr(solver, "_facts_on_device", lambda arrays, unit: fused.append(sorted(arrays))
+    facts_on_device = validation.facts_on_device
+    monkeypatch.setattr(validation, "facts_on_device", lambda arrays, unit: fused.append(sorted(arrays))
                         or facts_on_device(arrays, unit=unit))
     normals = np.tile(GOOD["normals"], (5, 1, 1))
     points = np.tile(GOOD["points"], (5, 1, 1))
@@ -598,12 +601,12 @@ def test_input_checks_name_the_first_bad_entry_for_host_and_device_arrays(monkey
     kw = dict(mu=0.5, fmax=20.0)
     with jax.enable_x64(True):
         near = normals.copy()
-        near[3, 1] *= 1 + 0.9 * solver._UNIT_TOL
+        near[3, 1] *= 1 + 0.9 * lp_types.UNIT_TOL
         s = safety_factor(put(points), put(near), put(wrench), **kw)
         assert np.all(np.isfinite(s))
         if on_device:  # the device path's one-program casts give what the NumPy path's do, to the bit
             assert np.array_equal(s, safety_factor(points, near, wrench, **kw))
-        near[3, 1] = normals[3, 1] * (1 + 1.1 * solver._UNIT_TOL)
+        near[3, 1] = normals[3, 1] * (1 + 1.1 * lp_types.UNIT_TOL)
         with pytest.raises(ValueError, match=r"normals\(3, 1\) has norm"):
             safety_factor(put(points), put(near), put(wrench), **kw)
         bad = points.copy()
@@ -741,6 +744,8 @@ def test_gradient_is_zero_when_saturated():
 SHARDED_SCRIPT = textwrap.dedent("""
     import numpy as np, jax
     from jaxforce import solver
+from jaxforce.lp import certify, dispatch, interior_point, linalg, pieces, validation
+from jaxforce.lp import types as lp_types
     assert len(jax.devices()) == 4, jax.devices()
     rng = np.random.default_rng(0)
     n = 37
@@ -774,7 +779,7 @@ def test_selected_outputs_equal_the_full_solution(method):
     full = solve_jax(P, S_MAX, method=method)
     args = (P["points"], P["normals"], P["wrench"], P["mu"], P["fmax"], P["edges"], P["torsion"], S_MAX,
             P["limits"], None, method)
-    s, status, dual = solver._solve_lps(*args, outputs=(0, 1, 4))
+    s, status, dual = dispatch.solve_lps(*args, outputs=("s", "status", "dual"))
     assert all(isinstance(a, np.ndarray) for a in (s, status, dual))
     np.testing.assert_array_equal(s, np.asarray(full.s))
     np.testing.assert_array_equal(status, np.asarray(full.status))

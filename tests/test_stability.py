@@ -83,13 +83,13 @@ def test_dual_certificates_skip_lps_and_change_no_decision(scene, monkeypatch):
     board, contacts, ops, R = scene
     full = configuration_margins(contacts, ops, board, R, model="conic", edges=EDGES, screen=False)
     solved = []
-    real = stability.solver.certified_safety_factor
+    real = stability.certify.certified_safety_factor
 
     def counting(points, normals, wrench, **kw):
         solved.append(np.broadcast_shapes(np.shape(points)[:-2], np.shape(wrench)[:-1]))
         return real(points, normals, wrench, **kw)
 
-    monkeypatch.setattr(stability.solver, "certified_safety_factor", counting)
+    monkeypatch.setattr(stability.certify, "certified_safety_factor", counting)
     monkeypatch.setattr(stability, "CERTAIN_FAILURE", -np.inf)  # no bound certifies anything
     without = configuration_margins(contacts, ops, board, R, model="conic", edges=EDGES)
     n_without = sum(int(np.prod(s)) for s in solved)
