@@ -9,7 +9,6 @@ the 40-iteration float64 answer. The data behind compacting a batch between iter
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path

@@ -42,6 +42,8 @@ except ImportError:  # a bare GPU machine without trimesh & co.: load only the s
     _pkg.__path__ = [os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "jaxforce")]
     sys.modules["jaxforce"] = _pkg
 from jaxforce import solver  # noqa: E402
+from jaxforce.lp import certify, dispatch, fused, interior_point, kernels, pieces, validation  # noqa: E402
+from jaxforce.lp import simplex as lp_simplex  # noqa: E402
 from jaxforce.contacts import contact_generators  # noqa: E402
 
 EDGES = 8
@@ -201,16 +203,23 @@ def bench_naive(P, batch, repeats, dtype=np.float64):
     return batch / t, s
 
 
+def prepare_lps(*args):
+    """``jaxforce.lp.validation.prepare``'s ``(lp, static, batch, dtype)``: the LPs as the kernels
+    take them and the kernels' static arguments."""
+    prepared = validation.prepare(*args)
+    return prepared.lp, prepared.static, prepared.batch, prepared.dtype
+
+
 def solver_flops_per_lp(P, batch, dtype):
     """XLA's flop count per LP: of one solver call at the full iteration budget, and of one
     iteration. XLA counts a while loop's body once whatever its trip count, so a call's count is
     about one iteration's (plus set-up): the iteration's share is taken as the whole."""
     args, kw = jax_inputs(P, slice(0, batch))
     with jax.enable_x64(True):
-        prepared, static, _, _ = solver._prepare(*args, kw["mu"], kw["fmax"], EDGES, kw["torsion"], S_MAX, None,
-                                                 dtype)
-        comp = solver._solve_batched_jit.lower(*prepared, jnp.asarray(S_MAX, prepared[0].dtype),
-                                               jnp.int32(solver.N_ITERATIONS), **static).compile()
+        prepared = validation.prepare(*args, kw["mu"], kw["fmax"], EDGES, kw["torsion"], S_MAX, None, dtype)
+        comp = jax.jit(interior_point.lp_kernel, static_argnames=("edges", "soft", "n_iter")).lower(
+            *prepared.lp, jnp.asarray(S_MAX, prepared.dtype), n_iter=solver.N_ITERATIONS,
+            **prepared.static).compile()
     ca = comp.cost_analysis()
     ca = ca[0] if isinstance(ca, (list, tuple)) else ca
     per_iter = ca.get("flops", float("nan")) / batch
@@ -244,7 +253,7 @@ def bench_jaxforce(P, batch, dtype, repeats):
     args, kw = jax_inputs(P, slice(0, batch))
 
     def run():
-        return np.asarray(solver.safety_factor(*args, **kw, dtype=dtype))
+        return np.asarray(solver.solve_safety_factor(*args, **kw, dtype=dtype, method="structured").s)
 
     t = time_best(run, repeats)
     return batch / t
@@ -261,50 +270,47 @@ def bench_simplex(P, batch, repeats):
 
 def kernel_solve(P, idx, dtype, form, pivots=True, **options):
     """(s, status, pivots) of one of the simplex's Pallas kernels, ``form`` "blocks"
-    (jaxforce.simplex.solve_blocks) or "lanes" (solve_lanes), the host-side preparation included,
+    (jaxforce.lp.kernels.solve_blocks) or "lanes" (solve_lanes), the host-side preparation included,
     as NumPy arrays; ``options`` go to the kernel (``block``, ``num_warps``). Off a GPU they run in
     their CPU stand-ins (Pallas's interpreter, or op by op). ``pivots=False``: (s, status) alone,
     what a certified decision needs, as the timings fetch it (the pivot counts are a diagnostic:
     on an H100, fetching them too took 3.9 ms more of a 4,194,304-LP call's ~89 ms)."""
-    from jaxforce import simplex
-
-    solve = {"blocks": simplex.solve_blocks, "lanes": simplex.solve_lanes}[form]
+    solve = {"blocks": kernels.solve_blocks, "lanes": kernels.solve_lanes}[form]
     args, kw = jax_inputs(P, idx)
     with jax.enable_x64(True):
-        prepared, static, _, dt, check_values = solver._prepare_deferred(*args, kw["mu"], kw["fmax"], EDGES,
-                                                                         kw["torsion"], S_MAX, None, dtype)
-        to_host = (0, 1, 7) if pivots else (0, 1)  # s, status, pivots (the kernels' last output)
+        prepared = validation.prepare_deferred(*args, kw["mu"], kw["fmax"], EDGES, kw["torsion"], S_MAX, None,
+                                               dtype)
+        s_max = jnp.asarray(S_MAX, prepared.dtype)
+        to_host = ("s", "status", "pivots") if pivots else ("s", "status")
         if form == "blocks":  # as the library's accelerator path: each piece's copies overlap the next pieces
-            fetch = solve(*prepared, jnp.asarray(S_MAX, dt), n_iter=simplex.MAX_PIVOTS, **static, **options,
+            fetch = solve(prepared.lp, s_max, n_iter=solver.MAX_PIVOTS, **prepared.static, **options,
                           to_host=to_host)
         else:
-            out = solve(*prepared, jnp.asarray(S_MAX, dt), n_iter=simplex.MAX_PIVOTS, **static, **options)
-            fetch = solver._fetcher(out, to_host)
-        check_values()  # as the library's solves: once the kernel is dispatched
+            out = solve(prepared.lp, s_max, n_iter=solver.MAX_PIVOTS, **prepared.static, **options)
+            fetch = pieces.fetcher(out, to_host)
+        prepared.check_values()  # as the library's solves: once the kernel is dispatched
         return fetch()
 
 
 def simplex_pivots(P, idx):
     """Pivots per LP of the simplex (jaxforce.simplex), in its CPU groups."""
-    from jaxforce import simplex
-
     args, kw = jax_inputs(P, idx)
     with jax.enable_x64(True):
-        prepared, static, _, _ = solver._prepare(*args, kw["mu"], kw["fmax"], EDGES, kw["torsion"], S_MAX, None, None)
-        out = simplex._solve_batched_jit(*prepared, jnp.asarray(S_MAX, jnp.float64), np.int32(simplex.MAX_PIVOTS),
-                                         group=solver.SIMPLEX_GROUP_LPS, **static)
-    return np.asarray(out[-1])
+        prepared = validation.prepare(*args, kw["mu"], kw["fmax"], EDGES, kw["torsion"], S_MAX, None, None)
+        out = lp_simplex.solve_with_pivots(prepared.lp, jnp.asarray(S_MAX, jnp.float64), n_iter=solver.MAX_PIVOTS,
+                                           group=dispatch.SIMPLEX_GROUP_LPS, **prepared.static)
+    return np.asarray(out.pivots)
 
 
 def fused_solve(P, idx, dtype):
     """(s, status, iterations) of the fused kernel (jaxforce.fused; Pallas on a GPU)."""
-    from jaxforce import fused
-
     args, kw = jax_inputs(P, idx)
     with jax.enable_x64(True):
-        prepared, static, _, _ = solver._prepare(*args, kw["mu"], kw["fmax"], EDGES, kw["torsion"], S_MAX, None, dtype)
-        s, status, _, iterations, _ = fused.solve_fused(*prepared[:6], n_iter=solver.N_ITERATIONS, s_max=S_MAX, **static)
-    return np.asarray(s), np.asarray(status), np.asarray(iterations)
+        prepared = validation.prepare(*args, kw["mu"], kw["fmax"], EDGES, kw["torsion"], S_MAX, None, dtype)
+        lp = prepared.lp
+        out = fused.solve_fused(lp.points, lp.normals, lp.wrench, lp.mu, lp.fmax, lp.torsion,
+                                n_iter=solver.N_ITERATIONS, s_max=S_MAX, **prepared.static)
+    return np.asarray(out.s), np.asarray(out.status), np.asarray(out.iterations)
 
 
 def fused_ops_per_iteration(dtype):
@@ -356,7 +362,7 @@ def main(argv=None):
                     help="the simplex's Pallas kernels to time (default: both on a GPU, none elsewhere)")
     ap.add_argument("--block-sizes", nargs="*", default=None, metavar="B:WARPS",
                     help="(LPs per program, warps) settings of the block kernel to time "
-                         "(default: its own, simplex.BLOCK_ENTRIES and simplex._block_warps)")
+                         "(default: its own, kernels.BLOCK_ENTRIES and kernels.block_warps)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "bench_solver.json"))
     args = ap.parse_args(argv)
     for bw in args.block_sizes or ():
@@ -371,7 +377,7 @@ def main(argv=None):
 
     idx = np.arange(n_highs)
     args64, kw64 = jax_inputs(P, idx)
-    s64 = np.asarray(solver.safety_factor(*args64, **kw64))
+    s64 = np.asarray(solver.solve_safety_factor(*args64, **kw64, method="structured").s)
     try:
         ref, lps_linprog = bench_linprog(P, idx)
         ref_hs, lps_highspy = bench_highspy(P, idx)
@@ -380,7 +386,7 @@ def main(argv=None):
         print("HiGHS unavailable:", e)
         ref, ref_hs, lps_linprog, lps_highspy = s64, s64, float("nan"), float("nan")
         reference = "jaxforce float64"
-    s32 = np.asarray(solver.safety_factor(*args64, **kw64, dtype=np.float32))
+    s32 = np.asarray(solver.solve_safety_factor(*args64, **kw64, dtype=np.float32, method="structured").s)
     simplex_sol = solver.solve_safety_factor(*args64, **kw64, method="simplex")
     s_simplex = np.asarray(simplex_sol.s)
     pivots = simplex_pivots(P, idx)
@@ -414,7 +420,7 @@ def main(argv=None):
             a_b, kw_b = jax_inputs(P, slice(0, b))
             t = time_best(lambda: np.asarray(solver.safety_factor_mixed(*a_b, **kw_b)), repeats)
             # the float32 solve takes the default method (the simplex unless $JAXFORCE_SOLVER says otherwise)
-            add(dict(method=f"jaxforce mixed ({solver._default_method()} f32 + f64 re-check)", batch=b,
+            add(dict(method=f"jaxforce mixed ({certify.default_method()} f32 + f64 re-check)", batch=b,
                      lps=b / t, err=float(np.max(np.abs(mixed[0] - ref) / np.maximum(ref, 1e-3)))))
     fused_info = {}
     if not args.no_fused:

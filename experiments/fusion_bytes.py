@@ -5,7 +5,7 @@ compiled here without a GPU: JAX's ahead-of-time compilation for a described H10
     python experiments/fusion_bytes.py --from-hlo piece_hlo.txt   # an HLO file, from trace_kernels.py --hlo
 
 GPU machines are lent for minutes; this shows, on any machine, what a change to the start or the
-certificate (``simplex._block_piece``) does to the fusions XLA builds for the GPU: which arrays it
+certificate (``kernels.block_piece``) does to the fusions XLA builds for the GPU: which arrays it
 writes out and reads again. For each fusion of the piece's entry computation it counts the bytes
 of its outputs (written) and of its operands (read; an operand used only through slices or
 gathers counts what those read, in whole 32-byte sectors), and an estimate of its time at
@@ -181,33 +181,34 @@ def split_at_kernel(rows):
 
 
 def piece_hlo(n, dtype):
-    """The optimized HLO of ``simplex._block_piece`` over ``n`` of bench_solver.py's LPs in
+    """The optimized HLO of ``kernels.block_piece`` over ``n`` of bench_solver.py's LPs in
     ``dtype``, compiled for :data:`H100_TARGET` (Triton builds the Pallas kernel too)."""
     os.environ.setdefault("CUDA_VISIBLE_DEVICES", "-1")
     os.environ.setdefault("JAX_SKIP_CUDA_CONSTRAINTS_CHECK", "1")
     import bench_solver as bench  # also puts the package on the path
     import jax
-    import jax.numpy as jnp
     import numpy as np
     from jax.experimental import topologies
 
-    from jaxforce import simplex, solver
+    from jaxforce import solver
+    from jaxforce.lp import kernels
+    from jaxforce.lp import simplex as lp_simplex
 
     topology = topologies.get_topology_desc(platform="cuda", target_config=H100_TARGET, topology="1x1x1")
     on_target = jax.sharding.NamedSharding(topologies.make_mesh(topology, (1,), ("x",)), jax.sharding.PartitionSpec())
     P = bench.random_lps(np.random.default_rng(0), 8)  # only its shapes and dtypes are used
     args, kw = bench.jax_inputs(P)
     with jax.enable_x64(True):
-        prepared, static, _, dt = solver._prepare(*args, kw["mu"], kw["fmax"], bench.EDGES, kw["torsion"],
+        prepared, static, _, dt = bench.prepare_lps(*args, kw["mu"], kw["fmax"], bench.EDGES, kw["torsion"],
                                                   bench.S_MAX, None, np.dtype(dtype))
-        flat, _ = simplex._flat_lps(prepared)
-        L, _ = simplex._layout_and_tolerances(flat[0], flat[6], static["edges"], static["soft"])
-        entries = math.prod(simplex._padded_shape(L))
-        block = max(1, simplex.BLOCK_ENTRIES // entries)  # solve_blocks's defaults
-        lowered = simplex._block_piece.lower(
+        flat, _ = lp_simplex.flat_lps(prepared)
+        L, _ = lp_simplex.layout_and_tolerances(flat[0], flat[6], static["edges"], static["soft"])
+        entries = math.prod(kernels.padded_shape(L))
+        block = max(1, kernels.BLOCK_ENTRIES // entries)  # solve_blocks's defaults
+        lowered = kernels.block_piece.lower(
             *(jax.ShapeDtypeStruct((n,) + a.shape[1:], a.dtype, sharding=on_target) for a in flat),
-            jax.ShapeDtypeStruct((), dt, sharding=on_target), **static, max_pivots=simplex.MAX_PIVOTS, block=block,
-            num_warps=simplex._block_warps(block * entries), interpret=False)
+            jax.ShapeDtypeStruct((), dt, sharding=on_target), **static, max_pivots=solver.MAX_PIVOTS, block=block,
+            num_warps=kernels.block_warps(block * entries), interpret=False)
         return lowered.compile().as_text()
 
 

@@ -35,12 +35,10 @@ def _kernel(form, dtype):
     return lambda P, idx, piece=None: bench.kernel_solve(P, idx, np.dtype(dtype), form, pivots=False, piece=piece)[0]
 
 
-def _library(dtype=None, method=None):
+def _library(dtype=None, method="structured"):
     def solve(P, idx, piece=None):  # piece: the kernels' option only
         args, kw = bench.jax_inputs(P, idx)
-        if method is not None:
-            return np.asarray(solver.solve_safety_factor(*args, **kw, method=method, dtype=dtype).s)
-        return np.asarray(solver.safety_factor(*args, **kw, dtype=dtype))
+        return np.asarray(solver.solve_safety_factor(*args, **kw, method=method, dtype=dtype).s)
     return solve
 
 
@@ -51,9 +49,9 @@ def _mixed(P, idx, piece=None):
 
 # In the order they run: the issue's target first. A "-device" method is timed on LPs already
 # on the device (bench_solver.on_device), the others on LPs in host memory, copied in each call.
-# A kernel's timed call ends with s and the certificate's status of every LP on the host (until
-# the sixty-fourth session it also fetched the pivot counts, a diagnostic: 3.9 ms more of a
-# 4,194,304-LP call of ~89 ms on an H100, 4.70e7 against 4.91e7 LP/s).
+# A kernel's timed call ends with s and the certificate's status of every LP on the host (the
+# pivot counts, a diagnostic, are not fetched: 3.9 ms more of a 4,194,304-LP call of ~89 ms on
+# an H100, 4.70e7 against 4.91e7 LP/s).
 METHODS = {
     "blocks-f32-device": _kernel("blocks", "float32"),
     "blocks-f32": _kernel("blocks", "float32"),
@@ -75,7 +73,7 @@ def main(argv=None):
     ap.add_argument("--methods", nargs="*", default=list(METHODS), choices=list(METHODS))
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--piece", type=int, default=None,
-                    help="LPs per kernel program (default: the kernels' own, simplex.BLOCK_PIECE at most)")
+                    help="LPs per kernel program (default: the kernels' own, kernels.BLOCK_PIECE at most)")
     ap.add_argument("--out", type=Path, default=None, help="JSON of the rows (default: none written)")
     args = ap.parse_args(argv)
     if args.n < 1 or args.check < 1:

@@ -3,9 +3,9 @@
     python experiments/kernel_anatomy.py [--piece 131072] [--dtypes float32 float64]
         [--budgets 0 2 4 8 16 120] [--out F.json]
 
-The Pallas pivot loop (``simplex._pallas_blocks``) over one piece of bench_solver.py's LPs,
+The Pallas pivot loop (``kernels.pallas_blocks``) over one piece of bench_solver.py's LPs,
 already on the device, with its budget cut to each of ``--budgets`` (the full budget,
-``simplex.MAX_PIVOTS``, last). Every LP stops at its own count or at the budget, so the loop's
+``solver.MAX_PIVOTS``, last). Every LP stops at its own count or at the budget, so the loop's
 time against the mean pivots actually taken splits the kernel into a fixed part (loading the
 tableaus, the first pricing, storing them) and a cost per pivot: a least-squares line through the
 points, printed with the share of the full budget's time that the pivots take.
@@ -39,7 +39,9 @@ import common  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from jaxforce import simplex, solver  # noqa: E402
+from jaxforce import solver  # noqa: E402
+from jaxforce.lp import kernels  # noqa: E402
+from jaxforce.lp import simplex as lp_simplex  # noqa: E402
 from profile_kernel import best_seconds  # noqa: E402
 
 
@@ -48,14 +50,14 @@ def budget_rows(P, n, dtype, budgets, repeats, interpret):
     args, kw = bench.jax_inputs(P, slice(0, n))
     rows = []
     with jax.enable_x64(True):
-        prepared, static, _, dt = solver._prepare(*args, kw["mu"], kw["fmax"], bench.EDGES, kw["torsion"],
+        prepared, static, _, dt = bench.prepare_lps(*args, kw["mu"], kw["fmax"], bench.EDGES, kw["torsion"],
                                                   bench.S_MAX, None, dtype)
-        flat, _ = simplex._flat_lps(prepared)
-        L, tols = simplex._layout_and_tolerances(flat[0], flat[6], static["edges"], static["soft"])
-        padded = jax.block_until_ready(simplex._block_start(*flat, jnp.asarray(bench.S_MAX, dt), **static))
+        flat, _ = lp_simplex.flat_lps(prepared)
+        L, tols = lp_simplex.layout_and_tolerances(flat[0], flat[6], static["edges"], static["soft"])
+        padded = jax.block_until_ready(kernels.block_start(*flat, jnp.asarray(bench.S_MAX, dt), **static))
         for budget in budgets:
             def loop():
-                return simplex._pallas_blocks(padded, L=L, tols=tols, max_pivots=budget, block=1, num_warps=1,
+                return kernels.pallas_blocks(padded, L=L, tols=tols, max_pivots=budget, block=1, num_warps=1,
                                               interpret=interpret)
 
             seconds = best_seconds(loop, repeats)
@@ -82,9 +84,9 @@ def fit_line(rows):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--piece", type=int, default=simplex.LANE_PIECE, help="LPs in the timed pivot loop")
+    ap.add_argument("--piece", type=int, default=kernels.LANE_PIECE, help="LPs in the timed pivot loop")
     ap.add_argument("--dtypes", nargs="*", default=["float32", "float64"])
-    ap.add_argument("--budgets", type=int, nargs="*", default=[0, 2, 4, 8, 16, simplex.MAX_PIVOTS])
+    ap.add_argument("--budgets", type=int, nargs="*", default=[0, 2, 4, 8, 16, solver.MAX_PIVOTS])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)

@@ -1,10 +1,10 @@
-"""Where the simplex's block kernel spends its time: each stage of ``simplex.solve_blocks`` timed
+"""Where the simplex's block kernel spends its time: each stage of ``kernels.solve_blocks`` timed
 on its own over one piece of LPs, already on the device, with ``block_until_ready``.
 
     python experiments/profile_kernel.py [--piece 131072] [--settings 1:1 4:4 ...] [--inputs host device]
         [--out F.json]
 
-Stages: the preparation (``solver._prepare``: the input checks, and the copy to the device
+Stages: the preparation (``jaxforce.lp.validation.prepare``: the input checks, and the copy to the device
 where ``--inputs host``; with ``--inputs device`` the LPs are on the device already), the XLA
 start (``_block_start``: the starting tableaus, padded), the Pallas pivot loop
 (``_pallas_blocks``) and the XLA certificate (``_block_certify``, which computes its own start);
@@ -33,7 +33,9 @@ import common  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from jaxforce import simplex, solver  # noqa: E402
+from jaxforce import solver  # noqa: E402
+from jaxforce.lp import kernels, validation  # noqa: E402
+from jaxforce.lp import simplex as lp_simplex  # noqa: E402
 
 
 def best_seconds(fn, repeats):
@@ -54,31 +56,31 @@ def profile(P, n, dtype, block, num_warps, repeats, interpret, inputs):
     args, kw = bench.jax_inputs(P, slice(0, n))
     with jax.enable_x64(True):
         def prepare():
-            prepared, static, _, dt = solver._prepare(*args, kw["mu"], kw["fmax"], bench.EDGES, kw["torsion"],
+            prepared, static, _, dt = bench.prepare_lps(*args, kw["mu"], kw["fmax"], bench.EDGES, kw["torsion"],
                                                       bench.S_MAX, None, dtype)
-            flat, _ = simplex._flat_lps(prepared)  # H, h broadcast per LP, as solve_blocks does
+            flat, _ = lp_simplex.flat_lps(prepared)  # H, h broadcast per LP, as solve_blocks does
             return flat, static, dt
 
         t_prepare = best_seconds(lambda: prepare()[0], repeats)
         # of which the fused input checks (accelerator inputs; NumPy inputs are checked on the host)
         named = dict(points=args[0], normals=args[1], wrench=args[2], mu=kw["mu"], fmax=kw["fmax"],
                      torsion=kw["torsion"])
-        t_checks = best_seconds(lambda: solver._device_facts(named), repeats)
+        t_checks = best_seconds(lambda: validation.device_facts(named), repeats)
         prepared, static, dt = prepare()
         s_max = jnp.asarray(bench.S_MAX, dt)
-        L, tols = simplex._layout_and_tolerances(prepared[0], prepared[6], static["edges"], static["soft"])
-        padded = jax.block_until_ready(simplex._block_start(*prepared, s_max, **static))
-        t_start = best_seconds(lambda: simplex._block_start(*prepared, s_max, **static), repeats)
+        L, tols = lp_simplex.layout_and_tolerances(prepared.points, prepared.H, static["edges"], static["soft"])
+        padded = jax.block_until_ready(kernels.block_start(*prepared, s_max, **static))
+        t_start = best_seconds(lambda: kernels.block_start(*prepared, s_max, **static), repeats)
 
         def pivots():
-            return simplex._pallas_blocks(padded, L=L, tols=tols, max_pivots=simplex.MAX_PIVOTS, block=block,
+            return kernels.pallas_blocks(padded, L=L, tols=tols, max_pivots=solver.MAX_PIVOTS, block=block,
                                           num_warps=num_warps, interpret=interpret)
 
         t_pivots = best_seconds(pivots, repeats)
         pivoted = pivots()
-        t_cert = best_seconds(lambda: simplex._block_certify(*prepared, s_max, *pivoted, **static), repeats)
-        t_piece = best_seconds(lambda: simplex._block_piece(
-            *prepared, s_max, **static, max_pivots=simplex.MAX_PIVOTS, block=block, num_warps=num_warps,
+        t_cert = best_seconds(lambda: kernels.block_certify(*prepared, s_max, *pivoted, **static), repeats)
+        t_piece = best_seconds(lambda: kernels.block_piece(
+            *prepared, s_max, **static, max_pivots=solver.MAX_PIVOTS, block=block, num_warps=num_warps,
             interpret=interpret), repeats)
         counts = np.asarray(pivoted[-1])
     RP, CP = padded.shape[1:]
@@ -103,7 +105,7 @@ def profile(P, n, dtype, block, num_warps, repeats, interpret, inputs):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--piece", type=int, default=simplex.LANE_PIECE, help="LPs timed in one call of each stage")
+    ap.add_argument("--piece", type=int, default=kernels.LANE_PIECE, help="LPs timed in one call of each stage")
     ap.add_argument("--settings", nargs="*", default=["1:1", "4:4", "2:2", "4:1", "4:8", "8:8"],
                     help="kernel settings B:W (LPs per program : warps per program; 1:1 is the default's)")
     ap.add_argument("--dtypes", nargs="*", default=["float32", "float64"])

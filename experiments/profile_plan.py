@@ -10,7 +10,7 @@ The IK cache is a fresh temporary folder, so the first run solves IK too, unless
 keeps IK solutions and XLA compilations in ``DIR`` as ``jaxforce plan`` does in its cache: run
 twice, the second process shows a user's repeated ``jaxforce plan`` (``--min-compile-s``: the
 shortest compilation kept, default ``jaxforce.cli``'s). ``--host-max-lps`` sets
-``solver.HOST_MAX_LPS`` (0: every batch stays on the accelerator); ``--then-host-max-lps N`` adds
+``dispatch.HOST_MAX_LPS`` (0: every batch stays on the accelerator); ``--then-host-max-lps N`` adds
 two runs with ``N`` after the warm one, to compare in one process.
 """
 
@@ -31,14 +31,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import common  # noqa: E402
 
-from jaxforce import cli, planner, solver  # noqa: E402
+from jaxforce import cli, planner  # noqa: E402
+from jaxforce.lp import dispatch  # noqa: E402
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("n_grasps", nargs="?", type=int, default=1000)
     parser.add_argument("out", nargs="?", type=Path, default=Path(__file__).parent / "results" / "profile_plan.json")
-    parser.add_argument("--host-max-lps", type=int, default=solver.HOST_MAX_LPS)
+    parser.add_argument("--host-max-lps", type=int, default=dispatch.HOST_MAX_LPS)
     parser.add_argument("--cache", type=Path, help="IK and XLA compilation caches (default: none kept)")
     parser.add_argument("--min-compile-s", type=float, default=cli.COMPILE_CACHE_MIN_SECONDS,
                         help="with --cache: cache compilations that took at least this long (default: jaxforce.cli's)")
@@ -48,7 +49,7 @@ def main(argv=None):
                         help="after the warm run, two more with this HOST_MAX_LPS (the first compiles what it needs)")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     n_grasps, out = args.n_grasps, args.out
-    solver.HOST_MAX_LPS = args.host_max_lps
+    dispatch.HOST_MAX_LPS = args.host_max_lps
     task = common.load_builtin_task("circular_cut").replace(n_grasps=n_grasps)
     if args.cache:
         import jax
@@ -64,7 +65,7 @@ def main(argv=None):
     if args.then_host_max_lps is not None:
         runs += [(f"host_max_lps={args.then_host_max_lps} {r}", args.then_host_max_lps) for r in ("first", "again")]
     for run, host_max_lps in runs:
-        solver.HOST_MAX_LPS = host_max_lps
+        dispatch.HOST_MAX_LPS = host_max_lps
         profile = cProfile.Profile() if run == args.profile else None
         start = time.perf_counter()
         if profile:

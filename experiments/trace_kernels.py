@@ -7,10 +7,10 @@
 Two calls are traced, each warm, ``--repeats`` times, on bench_solver.py's LPs already on the
 device:
 
-- ``piece``: ``simplex._block_piece`` over one piece (start, Pallas pivot loop and certificate as
+- ``piece``: ``kernels.block_piece`` over one piece (start, Pallas pivot loop and certificate as
   one program), its inputs prepared beforehand;
 - ``solve``: what gpu_probe.py's ``blocks-*-device`` times, ``--n`` LPs from the device arrays to
-  ``s`` on the host: the checks and casts of ``solver._prepare``, ``simplex.solve_blocks`` over
+  ``s`` on the host: the checks and casts of ``jaxforce.lp.validation.prepare``, ``kernels.solve_blocks`` over
   its pieces, and the fetch.
 
 For each it prints the host's wall time, the device's busy time (the union of its kernels'
@@ -41,7 +41,9 @@ import common  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from jaxforce import simplex, solver  # noqa: E402
+from jaxforce import solver  # noqa: E402
+from jaxforce.lp import kernels  # noqa: E402
+from jaxforce.lp import simplex as lp_simplex  # noqa: E402
 
 
 def _kernel_events(profile):
@@ -144,7 +146,7 @@ def trace(fn, repeats, top, host=False):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", type=int, default=1 << 20, help="LPs of the traced solve")
-    ap.add_argument("--piece", type=int, default=simplex.BLOCK_PIECE, help="LPs of the traced piece")
+    ap.add_argument("--piece", type=int, default=kernels.BLOCK_PIECE, help="LPs of the traced piece")
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--top", type=int, default=12, help="kernels listed per call")
@@ -166,22 +168,22 @@ def main(argv=None):
 
     args_piece, kw = bench.jax_inputs(P, slice(0, args.piece))
     with jax.enable_x64(True):
-        prepared, static, _, dt = solver._prepare(*args_piece, kw["mu"], kw["fmax"], bench.EDGES, kw["torsion"],
+        prepared, static, _, dt = bench.prepare_lps(*args_piece, kw["mu"], kw["fmax"], bench.EDGES, kw["torsion"],
                                                   bench.S_MAX, None, dtype)
-        flat, _ = simplex._flat_lps(prepared)
+        flat, _ = lp_simplex.flat_lps(prepared)
         flat = jax.block_until_ready(flat)
         s_max = jnp.asarray(bench.S_MAX, dt)
         # solve_blocks's defaults
-        L, _ = simplex._layout_and_tolerances(prepared[0], prepared[6], static["edges"], static["soft"])
-        entries = math.prod(simplex._padded_shape(L))
-        block = max(1, simplex.BLOCK_ENTRIES // entries)
-        warps = simplex._block_warps(block * entries)
-        piece_options = dict(static, max_pivots=simplex.MAX_PIVOTS, block=block, num_warps=warps, interpret=interpret)
+        L, _ = lp_simplex.layout_and_tolerances(prepared.points, prepared.H, static["edges"], static["soft"])
+        entries = math.prod(kernels.padded_shape(L))
+        block = max(1, kernels.BLOCK_ENTRIES // entries)
+        warps = kernels.block_warps(block * entries)
+        piece_options = dict(static, max_pivots=solver.MAX_PIVOTS, block=block, num_warps=warps, interpret=interpret)
         if args.hlo:
             args.hlo.parent.mkdir(parents=True, exist_ok=True)
-            args.hlo.write_text(simplex._block_piece.lower(*flat, s_max, **piece_options).compile().as_text())
+            args.hlo.write_text(kernels.block_piece.lower(*flat, s_max, **piece_options).compile().as_text())
         calls = {
-            "piece": lambda: simplex._block_piece(*flat, s_max, **piece_options),
+            "piece": lambda: kernels.block_piece(*flat, s_max, **piece_options),
             "solve": lambda: bench.kernel_solve(P, slice(0, args.n), dtype, "blocks", pivots=False)[0],
         }
         for name, fn in calls.items():

@@ -5,5 +5,13 @@ from .lp.kernels import BLOCK_ENTRIES, BLOCK_PIECE, LANE_BLOCK, solve_blocks, so
 from .lp.simplex import SimplexOutputs, solve_batched
 from .lp.types import MAX_PIVOTS
 
-__all__ = ["BLOCK_ENTRIES", "BLOCK_PIECE", "LANE_BLOCK", "MAX_PIVOTS", "SimplexOutputs", "solve_batched",
-           "solve_blocks", "solve_lanes"]
+__all__ = [
+    "BLOCK_ENTRIES",
+    "BLOCK_PIECE",
+    "LANE_BLOCK",
+    "MAX_PIVOTS",
+    "SimplexOutputs",
+    "solve_batched",
+    "solve_blocks",
+    "solve_lanes",
+]

@@ -1,7 +1,7 @@
 """Stability of grasp configurations against operations: margins and stable masks.
 
 A configuration is stable for an operation iff ``s*(w_g) >= 1`` and ``s*(w_g + w_j) >= 1`` for
-every force ``j`` of the force model (DESIGN.md). By convexity of the LP's feasible set this covers
+every force ``j`` of the force model (the README's model section). By convexity of the LP's feasible set this covers
 the whole load ramp from zero to full force and every force in the hull of the primitives; the
 margin is the smallest of those safety factors.
 """
@@ -9,7 +9,6 @@ margin is the smallest of those safety factors.
 from __future__ import annotations
 
 import functools
-import math
 from typing import Literal, NamedTuple
 
 import jax
@@ -49,8 +48,13 @@ def _rotations_per_config(rotation_world_object, n_configs):
     if R.shape == (3, 3):
         R = np.broadcast_to(R, (n_configs, 3, 3))
     if R.shape != (n_configs, 3, 3):
-        raise ValueError(f"rotation_world_object must be (3, 3) or ({n_configs}, 3, 3), got {R.shape}")
-    if not np.all(np.isfinite(R)) or np.max(np.abs(np.einsum("nij,nkj->nik", R, R) - np.eye(3))) > 1e-6:
+        raise ValueError(
+            f"rotation_world_object must be (3, 3) or ({n_configs}, 3, 3), got {R.shape}"
+        )
+    if (
+        not np.all(np.isfinite(R))
+        or np.max(np.abs(np.einsum("nij,nkj->nik", R, R) - np.eye(3))) > 1e-6
+    ):
         raise ValueError("rotation_world_object must hold finite orthonormal rotation matrices")
     return R
 
@@ -60,8 +64,21 @@ def _lp_mu(contacts: ContactSet, pyramid, edges):
     return contacts.mu if pyramid == "inner" else outer_pyramid_mu(contacts.mu, edges)
 
 
-def _solve_chunked(contacts: ContactSet, com, rows, loads_of, *, edges, s_max, pyramid, chunk_lps, progress, dtype,
-                   label, want_dual=False):
+def _solve_chunked(
+    contacts: ContactSet,
+    com,
+    rows,
+    loads_of,
+    *,
+    edges,
+    s_max,
+    pyramid,
+    chunk_lps,
+    progress,
+    dtype,
+    label,
+    want_dual=False,
+):
     """Safety factors ``(n_rows, n_loads)``: row ``k`` is configuration ``rows[k]`` against the
     loads ``loads_of(ks)[j]`` (``loads_of`` maps row positions ``ks`` to ``(len(ks), n_loads, 6)``
     loads). Rows go through the solver in fixed-size chunks, so memory stays bounded (neither the
@@ -75,7 +92,8 @@ def _solve_chunked(contacts: ContactSet, com, rows, loads_of, *, edges, s_max, p
     mu = _lp_mu(contacts, pyramid, edges)
     # On an accelerator, chunks of a power-of-two row count (the last padded): it compiles the
     # solver per batch shape, and stage sizes vary from plan to plan. The CPU solves fixed-size
-    # pieces whatever the chunk (jaxforce.lp.dispatch.CPU_CHUNK_LPS), so padding there would only add LPs.
+    # pieces whatever the chunk (jaxforce.lp.dispatch.CPU_CHUNK_LPS), so padding there would only
+    # add LPs.
     rows_wanted = n_rows if jax.default_backend() == "cpu" else 1 << max(0, n_rows - 1).bit_length()
     per_chunk = max(1, min(rows_wanted, chunk_lps // max(n_loads, 1)))
     total = n_rows * n_loads
@@ -139,9 +157,18 @@ def _bound_chunked(contacts: ContactSet, com, rows, duals, loads_of, *, edges, p
     for real, ks in pieces.padded_pieces(np.arange(len(rows)), size):  # padded with the last row
         idx = rows[ks]
         torsion = None if contacts.torsion is None else contacts.torsion[idx][:, None]
-        parts.append(certify.dual_bound(points[idx][:, None], contacts.normals[idx][:, None], loads_of(ks),
-                                       duals[ks][:, None], mu=mu[idx][:, None], fmax=contacts.fmax[idx][:, None],
-                                       edges=edges, torsion=torsion)[: len(real)])
+        parts.append(
+            certify.dual_bound(
+                points[idx][:, None],
+                contacts.normals[idx][:, None],
+                loads_of(ks),
+                duals[ks][:, None],
+                mu=mu[idx][:, None],
+                fmax=contacts.fmax[idx][:, None],
+                edges=edges,
+                torsion=torsion,
+            )[: len(real)]
+        )
     return np.concatenate(parts) if parts else np.zeros((0, 0))
 
 
@@ -161,7 +188,7 @@ def configuration_margins(
     dtype=None,
     screen: bool = True,
 ) -> StabilityResult:
-    """Margins and stable masks of configurations against operations (DESIGN.md).
+    """Margins and stable masks of configurations against operations (the README's model section).
 
     Args:
       contacts: ``n_configs`` contact sets (any number of grippers) in the object frame.
@@ -195,32 +222,51 @@ def configuration_margins(
     n_configs = contacts.n_configs
     R = _rotations_per_config(rotation_world_object, n_configs)
     w_g = gravity_wrench(obj.mass, R)  # (n_configs, 6)
-    w_ops = operation_wrenches(ops, obj.com, model=model, n_primitives=n_primitives)  # (n_ops, n_f, 6)
+    w_ops = operation_wrenches(
+        ops, obj.com, model=model, n_primitives=n_primitives
+    )  # (n_ops, n_f, 6)
     n_ops, n_forces = w_ops.shape[:2]
-    solve = functools.partial(_solve_chunked, contacts, obj.com, edges=edges, s_max=s_max, pyramid=pyramid,
-                              chunk_lps=chunk_lps, dtype=dtype)
+    solve = functools.partial(
+        _solve_chunked,
+        contacts,
+        obj.com,
+        edges=edges,
+        s_max=s_max,
+        pyramid=pyramid,
+        chunk_lps=chunk_lps,
+        dtype=dtype,
+    )
     everyone = np.arange(n_configs)
     if not screen:
         all_forces = w_ops.reshape(1, n_ops * n_forces, 6)
-        s = solve(everyone, lambda k: np.concatenate([w_g[k, None], w_g[k, None] + all_forces], axis=1),
-                  progress=progress, label=f"stability ({model})")  # gravity alone first
+        s = solve(
+            everyone,
+            lambda k: np.concatenate([w_g[k, None], w_g[k, None] + all_forces], axis=1),
+            progress=progress,
+            label=f"stability ({model})",
+        )  # gravity alone first
         gravity = s[:, 0]
         per_force = s[:, 1:].reshape(n_configs, n_ops, n_forces).min(axis=-1)  # (n_configs, n_ops)
         margin = np.minimum(per_force, gravity[:, None]).T
         return StabilityResult(margin=margin, stable=margin >= 1.0, gravity_margin=gravity)
 
-    show = progress if progress is not None else n_configs * (1 + n_ops * n_forces) >= PROGRESS_THRESHOLD_LPS
+    show = (
+        progress
+        if progress is not None
+        else n_configs * (1 + n_ops * n_forces) >= PROGRESS_THRESHOLD_LPS
+    )
     bounds = functools.partial(_bound_chunked, contacts, obj.com, edges=edges, pyramid=pyramid)
     # Stage 1: gravity alone, every configuration. One that cannot hold its own object fails
     # every operation. Its dual vector is the grasp's weakest direction under gravity.
-    gravity, y_gravity = solve(everyone, lambda k: w_g[k, None], progress=show, label="stability: gravity",
-                               want_dual=True)
+    gravity, y_gravity = solve(
+        everyone, lambda k: w_g[k, None], progress=show, label="stability: gravity", want_dual=True
+    )
     gravity, y_gravity = gravity[:, 0], y_gravity[:, 0]
     margin = np.repeat(gravity[:, None], n_ops, axis=1)  # (n_configs, n_ops)
     # Stage 2: gravity plus each nominal force, for the configurations that hold gravity. The
     # gravity LP's dual bounds these loads first (weak duality, certify.dual_bound): a pair whose
     # bound is below 1 certainly fails and takes no LP. On the default task this settles 96% of
-    # the failing pairs (experiments/solver_notes.md).
+    # the failing pairs.
     alive = np.flatnonzero(gravity >= 1.0)
     pair_cfg, pair_op, y_nominal = np.zeros(0, int), np.zeros(0, int), np.zeros((0, 6))
     if alive.size:
@@ -230,8 +276,13 @@ def configuration_margins(
         a, pair_op = np.nonzero(~certain)
         pair_cfg = alive[a]
     if pair_cfg.size:
-        nominal, y_nominal = solve(pair_cfg, lambda k: w_g[pair_cfg[k], None] + w_ops[pair_op[k], None, 0],
-                                   progress=show, label="stability: nominal forces", want_dual=True)
+        nominal, y_nominal = solve(
+            pair_cfg,
+            lambda k: w_g[pair_cfg[k], None] + w_ops[pair_op[k], None, 0],
+            progress=show,
+            label="stability: nominal forces",
+            want_dual=True,
+        )
         margin[pair_cfg, pair_op] = np.minimum(margin[pair_cfg, pair_op], nominal[:, 0])
         y_nominal = y_nominal[:, 0]
     # Stage 3: the cone primitives, for the pairs still stable, screened first by the nominal
@@ -239,13 +290,21 @@ def configuration_margins(
     keep = margin[pair_cfg, pair_op] >= 1.0
     cfg, op = pair_cfg[keep], pair_op[keep]
     if n_forces > 1 and cfg.size:
-        bound = bounds(cfg, y_nominal[keep], lambda k: w_g[cfg[k], None] + w_ops[op[k], 1:]).min(axis=1)
+        bound = bounds(cfg, y_nominal[keep], lambda k: w_g[cfg[k], None] + w_ops[op[k], 1:]).min(
+            axis=1
+        )
         certain = bound < CERTAIN_FAILURE
-        margin[cfg[certain], op[certain]] = bound[certain]  # below 1, so below the pair's margin so far
+        margin[cfg[certain], op[certain]] = bound[
+            certain
+        ]  # below 1, so below the pair's margin so far
         cfg, op = cfg[~certain], op[~certain]
     if n_forces > 1 and cfg.size:
-        primitive = solve(cfg, lambda k: w_g[cfg[k], None] + w_ops[op[k], 1:], progress=show,
-                          label=f"stability: {n_forces - 1} cone primitives")
+        primitive = solve(
+            cfg,
+            lambda k: w_g[cfg[k], None] + w_ops[op[k], 1:],
+            progress=show,
+            label=f"stability: {n_forces - 1} cone primitives",
+        )
         margin[cfg, op] = np.minimum(margin[cfg, op], primitive.min(axis=1))
     margin = margin.T
     return StabilityResult(margin=margin, stable=margin >= 1.0, gravity_margin=gravity)
@@ -270,7 +329,17 @@ def gravity_margins(
     for r in R:
         _rotations_per_config(r, 1)
     w_g = gravity_wrench(obj.mass, R)  # (n_poses, 6)
-    s = _solve_chunked(contacts, obj.com, np.arange(contacts.n_configs),
-                       lambda k: np.broadcast_to(w_g[None], (len(k),) + w_g.shape), edges=edges, s_max=s_max,
-                       pyramid="inner", chunk_lps=chunk_lps, progress=progress, dtype=dtype, label="gravity")
+    s = _solve_chunked(
+        contacts,
+        obj.com,
+        np.arange(contacts.n_configs),
+        lambda k: np.broadcast_to(w_g[None], (len(k),) + w_g.shape),
+        edges=edges,
+        s_max=s_max,
+        pyramid="inner",
+        chunk_lps=chunk_lps,
+        progress=progress,
+        dtype=dtype,
+        label="gravity",
+    )
     return s.T

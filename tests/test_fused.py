@@ -24,8 +24,18 @@ SHAPES = [(4, True, 300), (2, True, 150), (3, False, 150)]
 
 def prepared(P, dtype=None):
     with jax.enable_x64(True):
-        prepared = validation.prepare(P["points"], P["normals"], P["wrench"], P["mu"], P["fmax"], P["edges"],
-                                      0.0 if P["torsion"] is None else P["torsion"], S_MAX, None, dtype)
+        prepared = validation.prepare(
+            P["points"],
+            P["normals"],
+            P["wrench"],
+            P["mu"],
+            P["fmax"],
+            P["edges"],
+            0.0 if P["torsion"] is None else P["torsion"],
+            S_MAX,
+            None,
+            dtype,
+        )
     return tuple(prepared.lp)[:6], prepared.static
 
 
@@ -59,20 +69,36 @@ def test_fused_float64_matches_highs(fused_sets):
 def test_fused_agrees_with_structured_solver(fused_sets):
     """Same algorithm, other operation order: where both converge, s agrees to round-off."""
     for P, _, (s, status, _, _, _) in fused_sets:
-        sol = solver.solve_safety_factor(P["points"], P["normals"], P["wrench"], mu=P["mu"], fmax=P["fmax"],
-                                         edges=P["edges"], torsion=0.0 if P["torsion"] is None else P["torsion"],
-                                         s_max=S_MAX)
+        sol = solver.solve_safety_factor(
+            P["points"],
+            P["normals"],
+            P["wrench"],
+            mu=P["mu"],
+            fmax=P["fmax"],
+            edges=P["edges"],
+            torsion=0.0 if P["torsion"] is None else P["torsion"],
+            s_max=S_MAX,
+        )
         both = (status == Status.CONVERGED) & (np.asarray(sol.status) == Status.CONVERGED)
         np.testing.assert_allclose(s[both], np.asarray(sol.s)[both], rtol=1e-7, atol=1e-9)
 
 
 def test_certified_and_mixed_with_the_fused_kernel(fused_sets):
     for P, ref, _ in fused_sets:
-        kw = dict(mu=P["mu"], fmax=P["fmax"], edges=P["edges"], s_max=S_MAX,
-                  torsion=0.0 if P["torsion"] is None else P["torsion"])
-        certified = solver.certified_safety_factor(P["points"], P["normals"], P["wrench"], method="fused", **kw)
+        kw = dict(
+            mu=P["mu"],
+            fmax=P["fmax"],
+            edges=P["edges"],
+            s_max=S_MAX,
+            torsion=0.0 if P["torsion"] is None else P["torsion"],
+        )
+        certified = solver.certified_safety_factor(
+            P["points"], P["normals"], P["wrench"], method="fused", **kw
+        )
         assert relative_error(certified, ref).max() <= F64_REL_TOL
-        mixed = solver.safety_factor_mixed(P["points"], P["normals"], P["wrench"], method="fused", **kw)
+        mixed = solver.safety_factor_mixed(
+            P["points"], P["normals"], P["wrench"], method="fused", **kw
+        )
         clear = np.abs(ref - 1.0) > DECISION_BAND
         assert np.array_equal((mixed >= 1)[clear], (ref >= 1)[clear])
 
@@ -82,9 +108,21 @@ def test_fused_duals_bound_and_certify_like_the_structured_ones(fused_sets):
     (>= s* always) and a tight one where s* lies strictly inside (0, s_max)."""
     n_tight = 0
     for P, ref, _ in fused_sets:
-        kw = dict(mu=P["mu"], fmax=P["fmax"], edges=P["edges"], torsion=0.0 if P["torsion"] is None else P["torsion"])
-        s, y = solver.certified_safety_factor(P["points"], P["normals"], P["wrench"], s_max=S_MAX, method="fused",
-                                              return_dual=True, **kw)
+        kw = dict(
+            mu=P["mu"],
+            fmax=P["fmax"],
+            edges=P["edges"],
+            torsion=0.0 if P["torsion"] is None else P["torsion"],
+        )
+        s, y = solver.certified_safety_factor(
+            P["points"],
+            P["normals"],
+            P["wrench"],
+            s_max=S_MAX,
+            method="fused",
+            return_dual=True,
+            **kw,
+        )
         bound = solver.dual_bound(P["points"], P["normals"], P["wrench"], y, **kw)
         assert np.all(bound >= ref * (1 - 1e-9) - 1e-12)
         inner = (ref > 1e-3) & (ref < 0.99 * S_MAX) & np.all(np.isfinite(y), axis=-1)
@@ -94,15 +132,24 @@ def test_fused_duals_bound_and_certify_like_the_structured_ones(fused_sets):
 
 
 def test_fused_tiny_loads_are_never_certified_wrong():
-    """As test_solver's: loads 1 N .. 1e-13 N that no grasp resists (s* = 0) or that push (s_max)."""
+    """As test_solver's: loads 1 N .. 1e-13 N that no grasp resists (s* = 0) or that push
+    (s_max)."""
     points, normals, wrench, expected = tiny_loads()
-    P = dict(points=points, normals=normals, wrench=wrench, mu=np.full((len(wrench), 2), 0.5),
-             fmax=np.full((len(wrench), 2), 100.0), torsion=np.full((len(wrench), 2), 0.003), edges=8)
+    P = dict(
+        points=points,
+        normals=normals,
+        wrench=wrench,
+        mu=np.full((len(wrench), 2), 0.5),
+        fmax=np.full((len(wrench), 2), 100.0),
+        torsion=np.full((len(wrench), 2), 0.003),
+        edges=8,
+    )
     s, status, _, _, _ = fused_solve(P)
     converged = status == Status.CONVERGED
     np.testing.assert_allclose(s[converged], expected[converged], atol=1e-6 * S_MAX)
-    certified = solver.certified_safety_factor(points, normals, wrench, mu=0.5, fmax=100.0, torsion=0.003,
-                                               s_max=S_MAX, method="fused")
+    certified = solver.certified_safety_factor(
+        points, normals, wrench, mu=0.5, fmax=100.0, torsion=0.003, s_max=S_MAX, method="fused"
+    )
     np.testing.assert_allclose(certified, expected, atol=1e-9)
 
 
@@ -124,8 +171,17 @@ def test_pallas_kernel_lowers_to_triton(dtype):
     feats = np.ones((fused.n_features(4, True), 256), dtype)
 
     def solve(f):
-        return lp_fused._solve_features_jit(f, C=4, edges=8, soft=True, n_iter=solver.N_ITERATIONS, s_max=S_MAX,
-                                         backend="pallas", block=128, num_warps=4)
+        return lp_fused._solve_features_jit(
+            f,
+            C=4,
+            edges=8,
+            soft=True,
+            n_iter=solver.N_ITERATIONS,
+            s_max=S_MAX,
+            backend="pallas",
+            block=128,
+            num_warps=4,
+        )
 
     with jax.enable_x64(True):
         text = jax.jit(solve).trace(feats).lower(lowering_platforms=("cuda",)).as_text()
@@ -135,7 +191,16 @@ def test_pallas_kernel_lowers_to_triton(dtype):
 def test_bad_method_is_named():
     P, _ = hard_problems(0, 2, True, 0, 4)
     with pytest.raises(ValueError, match="method"):
-        solver.certified_safety_factor(P["points"], P["normals"], P["wrench"], mu=P["mu"], fmax=P["fmax"],
-                                       torsion=P["torsion"], method="newton")
+        solver.certified_safety_factor(
+            P["points"],
+            P["normals"],
+            P["wrench"],
+            mu=P["mu"],
+            fmax=P["fmax"],
+            torsion=P["torsion"],
+            method="newton",
+        )
     with pytest.raises(ValueError, match="backend"):
-        fused.solve_fused(*prepared(P)[0], edges=8, soft=True, n_iter=5, s_max=S_MAX, backend="cuda")
+        fused.solve_fused(
+            *prepared(P)[0], edges=8, soft=True, n_iter=5, s_max=S_MAX, backend="cuda"
+        )

@@ -24,7 +24,7 @@ def resolve(module, level, current, is_package):
         return module
     base = current.split(".")
     base = base if is_package else base[:-1]
-    base = base[:len(base) - (level - 1)]
+    base = base[: len(base) - (level - 1)]
     return ".".join(base + ([module] if module else []))
 
 
@@ -70,9 +70,14 @@ def import_graph(root):
                         if a.name.startswith("_") and not a.name.startswith("__"):
                             private.append((mod, f"{source}.{a.name}"))
         for node in ast.walk(tree):
-            if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name)
-                    and node.value.id in aliases and aliases[node.value.id] != mod
-                    and node.attr.startswith("_") and not node.attr.startswith("__")):
+            if (
+                isinstance(node, ast.Attribute)
+                and isinstance(node.value, ast.Name)
+                and node.value.id in aliases
+                and aliases[node.value.id] != mod
+                and node.attr.startswith("_")
+                and not node.attr.startswith("__")
+            ):
                 private.append((mod, f"{aliases[node.value.id]}.{node.attr}"))
     return edges, private, inner
 
@@ -86,7 +91,7 @@ def cycles(edges):
         stack.append(m)
         for n in sorted(edges[m]):
             if state.get(n) == "open":
-                found.append(stack[stack.index(n):] + [n])
+                found.append(stack[stack.index(n) :] + [n])
             elif n not in state:
                 visit(n, stack)
         stack.pop()
@@ -107,14 +112,17 @@ def write_package(root, files):
 
 def test_the_checker_finds_a_cycle_a_private_name_and_an_inner_import(tmp_path):
     pkg = tmp_path / "toy"
-    write_package(pkg, {
-        "__init__.py": "",
-        "a.py": "from . import b\n\ndef f():\n    return b._hidden\n",
-        "b.py": "from .a import f\n_hidden = 1\n",
-        "c.py": "from .b import _hidden\n\ndef g():\n    from . import a\n    return a\n",
-        "sub/__init__.py": "",
-        "sub/d.py": "from ..c import g\n",
-    })
+    write_package(
+        pkg,
+        {
+            "__init__.py": "",
+            "a.py": "from . import b\n\ndef f():\n    return b._hidden\n",
+            "b.py": "from .a import f\n_hidden = 1\n",
+            "c.py": "from .b import _hidden\n\ndef g():\n    from . import a\n    return a\n",
+            "sub/__init__.py": "",
+            "sub/d.py": "from ..c import g\n",
+        },
+    )
     edges, private, inner = import_graph(pkg)
     assert edges["toy.a"] == {"toy.b"} and edges["toy.b"] == {"toy.a"}
     assert edges["toy.sub.d"] == {"toy.c"}
@@ -125,11 +133,14 @@ def test_the_checker_finds_a_cycle_a_private_name_and_an_inner_import(tmp_path):
 
 def test_the_checker_passes_a_layered_package(tmp_path):
     pkg = tmp_path / "toy"
-    write_package(pkg, {
-        "__init__.py": "from .top import f\n",
-        "base.py": "VALUE = 1\n_own = 2\n\ndef use():\n    return _own\n",
-        "top.py": "from . import base\n\ndef f():\n    return base.VALUE\n",
-    })
+    write_package(
+        pkg,
+        {
+            "__init__.py": "from .top import f\n",
+            "base.py": "VALUE = 1\n_own = 2\n\ndef use():\n    return _own\n",
+            "top.py": "from . import base\n\ndef f():\n    return base.VALUE\n",
+        },
+    )
     edges, private, inner = import_graph(pkg)
     assert cycles(edges) == [] and private == [] and inner == []
 

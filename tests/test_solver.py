@@ -1,7 +1,9 @@
-"""The safety-factor solver against an independent HiGHS reference, plus properties and input checks.
+"""The safety-factor solver against an independent HiGHS reference, plus properties and input
+checks.
 
-The reference LP is built here from DESIGN.md's conventions with NumPy alone (tangent basis, pyramid
-edges, soft-finger columns, per-contact budgets, H rows), not through jaxforce's internals, and solved
+The reference LP is built here from the README's model conventions with NumPy alone (tangent basis, pyramid
+edges, soft-finger columns, per-contact budgets, H rows), not through jaxforce's internals, and
+solved
 one problem at a time by ``scipy.optimize.linprog(method="highs")``.
 """
 
@@ -19,7 +21,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from jaxforce import solver
-from jaxforce.lp import certify, dispatch, interior_point, linalg, pieces, validation
+from jaxforce.lp import certify, dispatch, interior_point, pieces, validation
 from jaxforce.lp import types as lp_types
 from jaxforce.solver import Status, safety_factor, solve_safety_factor
 from reference import reference_generators, reference_safety_factor
@@ -62,18 +64,33 @@ def random_problems(rng, n, C, *, soft, m=0, edges=8):
     mu = rng.uniform(0.1, 1.2, size=(n, C))
     fmax = 10 ** rng.uniform(0, 3, size=(n, C))
     torsion = rng.uniform(0, 0.02, size=(n, C)) * radius[..., 0] * 20 if soft else None
-    wrench = np.concatenate([random_unit(rng, (n,)), random_unit(rng, (n,)) * radius[:, 0] * rng.uniform(0, 2, (n, 1))], -1)
+    wrench = np.concatenate(
+        [random_unit(rng, (n,)), random_unit(rng, (n,)) * radius[:, 0] * rng.uniform(0, 2, (n, 1))],
+        -1,
+    )
     wrench *= 10 ** rng.uniform(-3, 4, size=(n, 1))
     K = edges + (2 if soft else 0)
     limits = None
     if m:
         H = rng.normal(size=(n, m, C * K)) * rng.uniform(0, 1, size=(n, m, 1))
         # rows in newton-metre-like units: a limit on some combination of coefficients
-        h = np.abs(rng.normal(size=(n, m))) * fmax.mean(-1, keepdims=True) * rng.uniform(0.05, 3, size=(n, m))
+        h = (
+            np.abs(rng.normal(size=(n, m)))
+            * fmax.mean(-1, keepdims=True)
+            * rng.uniform(0.05, 3, size=(n, m))
+        )
         h[:, 0] *= rng.uniform(0, 1, size=n) < 0.1  # some h = 0 rows
         limits = (H, h)
-    return dict(points=points, normals=normals, mu=mu, fmax=fmax, torsion=torsion, wrench=wrench,
-                limits=limits, edges=edges)
+    return dict(
+        points=points,
+        normals=normals,
+        mu=mu,
+        fmax=fmax,
+        torsion=torsion,
+        wrench=wrench,
+        limits=limits,
+        edges=edges,
+    )
 
 
 def solve_reference(P, s_max):
@@ -84,15 +101,34 @@ def solve_reference(P, s_max):
         if P["limits"] is not None:
             H, h = P["limits"][0][i], P["limits"][1][i]
         out[i] = reference_safety_factor(
-            P["points"][i], P["normals"][i], P["wrench"][i], P["mu"][i], P["fmax"][i], P["edges"],
-            None if P["torsion"] is None else P["torsion"][i], s_max, H, h)
+            P["points"][i],
+            P["normals"][i],
+            P["wrench"][i],
+            P["mu"][i],
+            P["fmax"][i],
+            P["edges"],
+            None if P["torsion"] is None else P["torsion"][i],
+            s_max,
+            H,
+            h,
+        )
     return out
 
 
 def solve_jax(P, s_max, dtype=None, **kw):
-    return solve_safety_factor(P["points"], P["normals"], P["wrench"], mu=P["mu"], fmax=P["fmax"],
-                               edges=P["edges"], torsion=0.0 if P["torsion"] is None else P["torsion"],
-                               s_max=s_max, limits=P["limits"], dtype=dtype, **kw)
+    return solve_safety_factor(
+        P["points"],
+        P["normals"],
+        P["wrench"],
+        mu=P["mu"],
+        fmax=P["fmax"],
+        edges=P["edges"],
+        torsion=0.0 if P["torsion"] is None else P["torsion"],
+        s_max=s_max,
+        limits=P["limits"],
+        dtype=dtype,
+        **kw,
+    )
 
 
 def take(P, idx):
@@ -109,11 +145,18 @@ S_MAX = 10.0
 # (contacts, soft finger, H rows, problems): 1,000 LPs in all.
 # The last group has as many H rows as the dual-arm joint-torque limits (28): the looped
 # factorization path (linalg.UNROLL_MAX_ROWS).
-GROUPS = [(4, True, 0, 450), (2, False, 0, 150), (1, True, 0, 100), (6, False, 3, 300), (4, True, 28, 100)]
+GROUPS = [
+    (4, True, 0, 450),
+    (2, False, 0, 150),
+    (1, True, 0, 100),
+    (6, False, 3, 300),
+    (4, True, 28, 100),
+]
 
 
 def hard_problems(seed, C, soft, m, n):
-    """Random LPs where about half the wrenches are rescaled so that s* lies within 1e-2..1e-5 of 1."""
+    """Random LPs where about half the wrenches are rescaled so that s* lies within 1e-2..1e-5 of
+    1."""
     rng = np.random.default_rng(seed)
     P = random_problems(rng, n, C, soft=soft, m=m)
     ref = solve_reference(P, S_MAX)
@@ -150,7 +193,9 @@ def test_float64_matches_highs(reference_sets):
         assert np.all(np.asarray(sol.status) == Status.CONVERGED)
         outside = np.abs(ref - 1) > DECISION_BAND
         np.testing.assert_array_equal(np.asarray(sol.s)[outside] >= 1, ref[outside] >= 1)
-        assert np.all(np.isfinite(np.asarray(sol.lam))) and np.all(np.isfinite(np.asarray(sol.dual)))
+        assert np.all(np.isfinite(np.asarray(sol.lam))) and np.all(
+            np.isfinite(np.asarray(sol.dual))
+        )
 
 
 def assert_primal_feasible(P, sol, rows, tol):
@@ -160,7 +205,9 @@ def assert_primal_feasible(P, sol, rows, tol):
     for i in rows:
         G = reference_generators(P["points"][i], P["normals"][i], P["mu"][i], P["edges"], None)
         scale = P["fmax"][i].mean()
-        assert np.abs(G @ lam[i] + s[i] * P["wrench"][i]).max() <= tol * scale * (1 + np.abs(G).max())
+        assert np.abs(G @ lam[i] + s[i] * P["wrench"][i]).max() <= tol * scale * (
+            1 + np.abs(G).max()
+        )
         assert lam[i].min() >= 0
         assert np.all(lam[i].reshape(len(P["fmax"][i]), -1).sum(-1) <= P["fmax"][i] * (1 + tol))
         H, h = P["limits"][0][i], P["limits"][1][i]
@@ -176,7 +223,7 @@ def test_float32_within_documented_tolerance(reference_sets):
     """float32 solves: a CONVERGED status (scaled residual <= 1e-5) is a claim the result must
     honour: s within F32_REL_TOL of HiGHS for >= 95% of them (an ill-conditioned LP, a load on
     the edge of the wrench cone where s* jumps, can still be off: decisions need float64 or the
-    mixed mode). How *often* float32 converges on these hard sets is low (see solver_notes.md);
+    mixed mode). How *often* float32 converges on these hard sets is low;
     F32_MIN_CONVERGED guards against it getting worse."""
     P, ref = reference_sets[0]
     sol = solve_jax(P, S_MAX, dtype=np.float32)
@@ -209,7 +256,8 @@ def cube_rotations():
 
 
 def rigidly_moved(P, R, d):
-    """The problems ``P`` with the whole scene rotated by ``R`` and the reference point moved to ``d``."""
+    """The problems ``P`` with the whole scene rotated by ``R`` and the reference point moved to
+    ``d``."""
     f, tau = P["wrench"][:, :3], P["wrench"][:, 3:]
     Q = dict(P)
     Q["points"] = P["points"] @ R.T - d @ R.T
@@ -220,8 +268,9 @@ def rigidly_moved(P, R, d):
 
 # Derandomized so that CI runs the same examples every time: random draws once found the solver
 # failure pinned in test_moved_scene_with_an_unresistable_load below, which made the suite flaky.
-PROPERTY_SETTINGS = settings(max_examples=15, deadline=None, derandomize=True,
-                             suppress_health_check=[HealthCheck.too_slow])
+PROPERTY_SETTINGS = settings(
+    max_examples=15, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow]
+)
 
 
 @PROPERTY_SETTINGS
@@ -244,9 +293,19 @@ def test_moved_scene_with_an_unresistable_load():
     P = random_problems(rng, 6, 3, soft=True)
     Q = rigidly_moved(P, cube_rotations()[2], rng.normal(size=3) * 0.3)
     for X in (P, Q):
-        s = solver.certified_safety_factor(X["points"], X["normals"], X["wrench"], mu=X["mu"], fmax=X["fmax"],
-                                           edges=X["edges"], torsion=X["torsion"], s_max=S_MAX)
-        np.testing.assert_allclose(s, solve_reference(X, S_MAX), rtol=F64_REL_TOL, atol=F64_REL_TOL * S_FLOOR)
+        s = solver.certified_safety_factor(
+            X["points"],
+            X["normals"],
+            X["wrench"],
+            mu=X["mu"],
+            fmax=X["fmax"],
+            edges=X["edges"],
+            torsion=X["torsion"],
+            s_max=S_MAX,
+        )
+        np.testing.assert_allclose(
+            s, solve_reference(X, S_MAX), rtol=F64_REL_TOL, atol=F64_REL_TOL * S_FLOOR
+        )
 
 
 def tiny_loads():
@@ -276,24 +335,37 @@ def test_tiny_loads_are_never_certified_wrong(dtype):
     np.testing.assert_allclose(np.asarray(raw.s)[converged], expected[converged], atol=tol * S_MAX)
     certified = solver.certified_safety_factor(points, normals, wrench, dtype=dtype, **kw)
     np.testing.assert_allclose(certified, expected, atol=1e-9)
-    np.testing.assert_allclose(solver.safety_factor_mixed(points, normals, wrench, **kw), expected, atol=1e-9)
+    np.testing.assert_allclose(
+        solver.safety_factor_mixed(points, normals, wrench, **kw), expected, atol=1e-9
+    )
 
 
 # bench_streaming's 47,065,419th LP (device draw, seed 0, chunk 179 of 262,144, LP 11,330): the
 # simplex and the interior-point method both leave it INACCURATE, and HiGHS at 1e-9 tolerances
 # stalls ("model status Unknown", scipy 1.17.1), so certified_safety_factor used to raise on it.
 STALLING_LP = dict(
-    points=[[-0.017465409190553033, -0.06805957370426656, -0.016724882221780788],
-            [0.024310662470642484, 0.05905819642131125, -0.03373409109539932],
-            [-0.06713049777419126, -0.0011779466101413678, 0.026626612377569654],
-            [-0.01964061521152915, 0.04438738663534816, -0.05348713787565336]],
-    normals=[[0.08620599215114765, 0.9876090130382513, 0.13113719641218277],
-             [0.024648020407613675, -0.6531484338659773, 0.7568286453540237],
-             [0.9113732671690239, -0.08343794931633108, -0.4030345847486843],
-             [-0.04081445564166442, -0.16606390168658547, 0.985269993842958]],
-    wrench=[-5.591668530017828, 13.598836321187765, -13.704108988773042, -2.8287742325367486, -2.8639984273798356,
-            -0.499504868390839],
-    mu=[0.5415781273600551, 0.6265967788356881, 0.5522715571379022, 0.6766304039615931])
+    points=[
+        [-0.017465409190553033, -0.06805957370426656, -0.016724882221780788],
+        [0.024310662470642484, 0.05905819642131125, -0.03373409109539932],
+        [-0.06713049777419126, -0.0011779466101413678, 0.026626612377569654],
+        [-0.01964061521152915, 0.04438738663534816, -0.05348713787565336],
+    ],
+    normals=[
+        [0.08620599215114765, 0.9876090130382513, 0.13113719641218277],
+        [0.024648020407613675, -0.6531484338659773, 0.7568286453540237],
+        [0.9113732671690239, -0.08343794931633108, -0.4030345847486843],
+        [-0.04081445564166442, -0.16606390168658547, 0.985269993842958],
+    ],
+    wrench=[
+        -5.591668530017828,
+        13.598836321187765,
+        -13.704108988773042,
+        -2.8287742325367486,
+        -2.8639984273798356,
+        -0.499504868390839,
+    ],
+    mu=[0.5415781273600551, 0.6265967788356881, 0.5522715571379022, 0.6766304039615931],
+)
 
 
 def test_an_lp_that_stalls_tight_highs_is_still_certified():
@@ -301,12 +373,27 @@ def test_an_lp_that_stalls_tight_highs_is_still_certified():
     the tight ones stall, and keeps that answer only where weak duality confirms it."""
     P = {k: np.asarray(v) for k, v in STALLING_LP.items()}
     kw = dict(mu=P["mu"], fmax=np.full(4, 70.0), torsion=np.full(4, 0.005), s_max=S_MAX)
-    ref = reference_safety_factor(P["points"], P["normals"], P["wrench"], kw["mu"], kw["fmax"], 8, kw["torsion"],
-                                  S_MAX, tol=None)
+    ref = reference_safety_factor(
+        P["points"],
+        P["normals"],
+        P["wrench"],
+        kw["mu"],
+        kw["fmax"],
+        8,
+        kw["torsion"],
+        S_MAX,
+        tol=None,
+    )
     for method in ("simplex", "structured"):
         solver.fallback_counts(reset=True)
-        s, y = solver.certified_safety_factor(P["points"][None], P["normals"][None], P["wrench"][None], method=method,
-                                              return_dual=True, **kw)
+        s, y = solver.certified_safety_factor(
+            P["points"][None],
+            P["normals"][None],
+            P["wrench"][None],
+            method=method,
+            return_dual=True,
+            **kw,
+        )
         assert abs(s[0] - ref) <= F64_REL_TOL * ref and 0.1 < ref < 0.2
         # the path it took, as counted: float64 re-solve, HiGHS, HiGHS at its default tolerances
         assert solver.fallback_counts() == {"float64": 1, "highs": 1, "highs_default_tolerances": 1}
@@ -325,18 +412,42 @@ def test_float64_resolve_gathers_a_broadcast_subset_alike_from_host_and_device_a
     idx = np.array([1, 4])
     with jax.enable_x64(True):
         on_device = tuple(jax.numpy.asarray(a) for a in (points, P["normals"], wrench, mu))
-        args = [(points, P["normals"], wrench, mu, fmax, torsion), on_device + (fmax, jax.numpy.asarray(torsion))]
-        host, device = (certify.resolve_float64(idx, (3, 2), *a[:5], 8, a[5], S_MAX, None) for a in args)
+        args = [
+            (points, P["normals"], wrench, mu, fmax, torsion),
+            on_device + (fmax, jax.numpy.asarray(torsion)),
+        ]
+        host, device = (
+            certify.resolve_float64(idx, (3, 2), *a[:5], 8, a[5], S_MAX, None) for a in args
+        )
     np.testing.assert_array_equal(host, device)
     for k, flat in enumerate(idx):
         i, j = np.unravel_index(flat, (3, 2))
-        ref = reference_safety_factor(points[i, 0], P["normals"], wrench[j], mu, np.full(4, fmax), 8, torsion[i, 0],
-                                      S_MAX, tol=None)
+        ref = reference_safety_factor(
+            points[i, 0],
+            P["normals"],
+            wrench[j],
+            mu,
+            np.full(4, fmax),
+            8,
+            torsion[i, 0],
+            S_MAX,
+            tol=None,
+        )
         assert abs(host[k] - ref) <= F64_REL_TOL * max(ref, 1e-3)
-    single = certify.resolve_float64(np.array([0]), (), P["points"], P["normals"], P["wrench"], mu, fmax, 8, 0.005,
-                                     S_MAX, None)
-    ref = reference_safety_factor(P["points"], P["normals"], P["wrench"], mu, np.full(4, fmax), 8, np.full(4, 0.005),
-                                  S_MAX, tol=None)
+    single = certify.resolve_float64(
+        np.array([0]), (), P["points"], P["normals"], P["wrench"], mu, fmax, 8, 0.005, S_MAX, None
+    )
+    ref = reference_safety_factor(
+        P["points"],
+        P["normals"],
+        P["wrench"],
+        mu,
+        np.full(4, fmax),
+        8,
+        np.full(4, 0.005),
+        S_MAX,
+        tol=None,
+    )
     assert single.shape == (1,) and abs(single[0] - ref) <= F64_REL_TOL * ref
 
 
@@ -350,16 +461,24 @@ def test_an_uncertified_highs_answer_is_an_error_not_a_guess(monkeypatch):
     def fake_linprog(*args, options, **kwargs):
         if options:  # the tight attempt
             return types.SimpleNamespace(status=4, message="stalled")
-        return types.SimpleNamespace(status=0, fun=-0.5, message="optimal", eqlin=types.SimpleNamespace(
-            marginals=np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])))
+        return types.SimpleNamespace(
+            status=0,
+            fun=-0.5,
+            message="optimal",
+            eqlin=types.SimpleNamespace(marginals=np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])),
+        )
 
     monkeypatch.setattr(scipy.optimize, "linprog", fake_linprog)
     P = {k: np.asarray(v) for k, v in STALLING_LP.items()}
     with jax.enable_x64(True):
-        prepared = validation.prepare(P["points"], P["normals"], P["wrench"], P["mu"], 70.0, 8, 0.005, S_MAX,
-                                      None, np.float64)
+        prepared = validation.prepare(
+            P["points"], P["normals"], P["wrench"], P["mu"], 70.0, 8, 0.005, S_MAX, None, np.float64
+        )
         args, static = prepared.lp, prepared.static
-    with pytest.raises(RuntimeError, match=r"stalled; at HiGHS's default tolerances: optimal \(s = 0.5, but its dual"):
+    with pytest.raises(
+        RuntimeError,
+        match=r"stalled; at HiGHS's default tolerances: optimal \(s = 0.5, but its dual",
+    ):
         certify.highs_safety_factor(*(np.asarray(a) for a in args), S_MAX, **static)
 
 
@@ -384,7 +503,8 @@ def test_batched_equals_loop_of_singles(seed):
     for i in range(5):
         single = solve_jax(take(P, i), S_MAX)
         assert single.s.shape == ()
-        # s* is unique; lam need not be (a degenerate optimum is a whole face), so only s is compared
+        # s* is unique; lam need not be (a degenerate optimum is a whole face), so only s is
+        # compared
         np.testing.assert_allclose(single.s, batched.s[i], rtol=1e-9, atol=F64_REL_TOL * S_FLOOR)
         assert int(single.status) == int(batched.status[i])
 
@@ -394,11 +514,16 @@ def test_cpu_worker_threads_change_no_bit(monkeypatch, method):
     """CPU pieces solved side by side by worker threads give bitwise the one-thread result, in
     the caller's precision (JAX's x64 setting is thread-local)."""
     rng = np.random.default_rng(5)
-    P = random_problems(rng, 700 if method == "structured" else 1100, 4, soft=True, m=2)  # several pieces
+    P = random_problems(
+        rng, 700 if method == "structured" else 1100, 4, soft=True, m=2
+    )  # several pieces
     results = {}
     for workers in (1, 2):
         monkeypatch.setattr(pieces, "CPU_WORKERS", workers)
-        results[workers] = [solve_jax(P, S_MAX, method=method), solve_jax(P, S_MAX, dtype=np.float32, method=method)]
+        results[workers] = [
+            solve_jax(P, S_MAX, method=method),
+            solve_jax(P, S_MAX, dtype=np.float32, method=method),
+        ]
     for one, two in zip(results[1], results[2]):
         for a, b in zip(one, two):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
@@ -414,8 +539,14 @@ def test_small_batches_on_an_accelerator_go_to_the_host_cpu(monkeypatch):
     expected = solve_jax(P, S_MAX)
     paths = []
     pieces, batched = dispatch.solve_pieces, interior_point.solve_batched
-    monkeypatch.setattr(dispatch, "solve_pieces", lambda *a, **k: paths.append("host") or pieces(*a, **k))
-    monkeypatch.setattr(interior_point, "solve_batched", lambda *a, **k: paths.append("one call") or batched(*a, **k))
+    monkeypatch.setattr(
+        dispatch, "solve_pieces", lambda *a, **k: paths.append("host") or pieces(*a, **k)
+    )
+    monkeypatch.setattr(
+        interior_point,
+        "solve_batched",
+        lambda *a, **k: paths.append("one call") or batched(*a, **k),
+    )
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     assert solver.host_device_for(dispatch.HOST_MAX_LPS) == jax.devices("cpu")[0]
     assert solver.host_device_for(dispatch.HOST_MAX_LPS + 1) is None
@@ -439,21 +570,37 @@ def test_broadcast_shares_configurations_across_wrenches():
     mu, fmax, tor = P["mu"][:n_cfg, None], P["fmax"][:n_cfg, None], P["torsion"][:n_cfg, None]
     s = safety_factor(pts, nrm, w, mu=mu, fmax=fmax, torsion=tor)
     assert s.shape == (n_cfg, n_w)
-    full = safety_factor(np.broadcast_to(pts, (n_cfg, n_w, 2, 3)), np.broadcast_to(nrm, (n_cfg, n_w, 2, 3)), w,
-                         mu=np.broadcast_to(mu, (n_cfg, n_w, 2)), fmax=np.broadcast_to(fmax, (n_cfg, n_w, 2)),
-                         torsion=np.broadcast_to(tor, (n_cfg, n_w, 2)))
+    full = safety_factor(
+        np.broadcast_to(pts, (n_cfg, n_w, 2, 3)),
+        np.broadcast_to(nrm, (n_cfg, n_w, 2, 3)),
+        w,
+        mu=np.broadcast_to(mu, (n_cfg, n_w, 2)),
+        fmax=np.broadcast_to(fmax, (n_cfg, n_w, 2)),
+        torsion=np.broadcast_to(tor, (n_cfg, n_w, 2)),
+    )
     np.testing.assert_allclose(s, full, rtol=1e-9, atol=1e-12)
-    ref = [reference_safety_factor(pts[i, 0], nrm[i, 0], w[i, j], mu[i, 0], fmax[i, 0], 8, tor[i, 0], 10.0)
-           for i in range(n_cfg) for j in range(n_w)]
-    np.testing.assert_allclose(np.asarray(s).ravel(), ref, rtol=F64_REL_TOL, atol=F64_REL_TOL * S_FLOOR)
+    ref = [
+        reference_safety_factor(
+            pts[i, 0], nrm[i, 0], w[i, j], mu[i, 0], fmax[i, 0], 8, tor[i, 0], 10.0
+        )
+        for i in range(n_cfg)
+        for j in range(n_w)
+    ]
+    np.testing.assert_allclose(
+        np.asarray(s).ravel(), ref, rtol=F64_REL_TOL, atol=F64_REL_TOL * S_FLOOR
+    )
 
 
 def test_scalar_parameters_and_point_contacts():
     rng = np.random.default_rng(4)
     P = random_problems(rng, 20, 3, soft=False)
     s = safety_factor(P["points"], P["normals"], P["wrench"], mu=0.5, fmax=40.0, edges=6)
-    ref = [reference_safety_factor(P["points"][i], P["normals"][i], P["wrench"][i], [0.5] * 3, [40.0] * 3, 6,
-                                   None, 10.0) for i in range(20)]
+    ref = [
+        reference_safety_factor(
+            P["points"][i], P["normals"][i], P["wrench"][i], [0.5] * 3, [40.0] * 3, 6, None, 10.0
+        )
+        for i in range(20)
+    ]
     np.testing.assert_allclose(s, ref, rtol=F64_REL_TOL, atol=F64_REL_TOL * S_FLOOR)
 
 
@@ -468,9 +615,13 @@ def test_second_call_with_same_shapes_compiles_nothing():
 
 def test_scoped_x64_leaves_global_config_alone():
     assert not jax.config.jax_enable_x64
-    s = safety_factor(np.array([[0.0, 0.1, 0.0], [0.0, -0.1, 0.0]]),
-                      np.array([[0.0, -1.0, 0.0], [0.0, 1.0, 0.0]]), np.array([0.0, 0.0, -5.0, 0, 0, 0]),
-                      mu=0.5, fmax=20.0)
+    s = safety_factor(
+        np.array([[0.0, 0.1, 0.0], [0.0, -0.1, 0.0]]),
+        np.array([[0.0, -1.0, 0.0], [0.0, 1.0, 0.0]]),
+        np.array([0.0, 0.0, -5.0, 0, 0, 0]),
+        mu=0.5,
+        fmax=20.0,
+    )
     assert s.dtype == np.float64
     assert not jax.config.jax_enable_x64
     # two 20 N fingers with mu = 0.5 (8-edge inscribed pyramid) against 5 N along the tangent
@@ -480,7 +631,10 @@ def test_scoped_x64_leaves_global_config_alone():
 def test_extreme_inputs_return_status_not_nan():
     pts = np.array([[0.0, 0.05, 0.0], [0.0, -0.05, 0.0]])
     nrm = np.array([[0.0, -1.0, 0.0], [0.0, 1.0, 0.0]])
-    w = np.array([[0, 0, -1e12, 0, 0, 0], [0, 0, 0, 0, 0, 0], [1e-12, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, 1e9]], float)
+    w = np.array(
+        [[0, 0, -1e12, 0, 0, 0], [0, 0, 0, 0, 0, 0], [1e-12, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, 1e9]],
+        float,
+    )
     sol = solve_safety_factor(pts, nrm, w, mu=0.5, fmax=1e4, torsion=0.01)
     for field in sol:
         assert np.all(np.isfinite(np.asarray(field)))
@@ -493,8 +647,11 @@ def test_extreme_inputs_return_status_not_nan():
 # Bad input
 # ------------------------------------------------------------------------------------------------
 
-GOOD = dict(points=np.array([[0.0, 0.05, 0.0], [0.0, -0.05, 0.0]]), normals=np.array([[0.0, -1.0, 0.0], [0.0, 1.0, 0.0]]),
-            wrench=np.array([0.0, 0.0, -5.0, 0.0, 0.0, 0.0]))
+GOOD = dict(
+    points=np.array([[0.0, 0.05, 0.0], [0.0, -0.05, 0.0]]),
+    normals=np.array([[0.0, -1.0, 0.0], [0.0, 1.0, 0.0]]),
+    wrench=np.array([0.0, 0.0, -5.0, 0.0, 0.0, 0.0]),
+)
 
 
 @pytest.mark.parametrize(
@@ -521,8 +678,14 @@ GOOD = dict(points=np.array([[0.0, 0.05, 0.0], [0.0, -0.05, 0.0]]), normals=np.a
         (dict(limits=(np.ones((1, 15)), np.array([1.0]))), "limits H"),
         (dict(limits=(np.full((1, 16), np.nan), np.array([1.0]))), "limits H"),
         (dict(dtype=np.int32), "dtype"),
-        (dict(wrench=np.zeros((3, 6)), points=np.zeros((2, 2, 3)), normals=np.zeros((2, 2, 3)) + [1.0, 0, 0]),
-         "broadcast"),
+        (
+            dict(
+                wrench=np.zeros((3, 6)),
+                points=np.zeros((2, 2, 3)),
+                normals=np.zeros((2, 2, 3)) + [1.0, 0, 0],
+            ),
+            "broadcast",
+        ),
     ],
 )
 def test_bad_input_raises_value_error_naming_it(change, culprit):
@@ -534,37 +697,53 @@ def test_bad_input_raises_value_error_naming_it(change, culprit):
 
 def test_device_facts_are_numpys_facts_for_every_array(monkeypatch):
     """The fused check's one vector, unpacked, gives each array its own facts (the layout follows
-    the arrays' sorted names): finite or not, the smallest entry, the normals' squared-norm range."""
+    the arrays' sorted names): finite or not, the smallest entry, the normals' squared-norm
+    range."""
     monkeypatch.setattr(validation, "arrays_to_check_on_device", lambda named: named)
     rng = np.random.default_rng(3)
-    named = {"wrench": rng.normal(size=(7, 6)), "points": rng.normal(size=(7, 2, 3)) - 5.0,
-             "normals": rng.normal(size=(7, 2, 3)), "mu": rng.uniform(0.2, 0.9, size=(7, 2))}
+    named = {
+        "wrench": rng.normal(size=(7, 6)),
+        "points": rng.normal(size=(7, 2, 3)) - 5.0,
+        "normals": rng.normal(size=(7, 2, 3)),
+        "mu": rng.uniform(0.2, 0.9, size=(7, 2)),
+    }
     named["points"][4, 1, 2] = np.inf
     with jax.enable_x64(True):
         facts = validation.device_facts({k: jax.numpy.asarray(v) for k, v in named.items()})
     assert set(facts) == set(named)
     for name, a in named.items():
-        assert facts[name]["finite"] == float(np.all(np.isfinite(a))) and facts[name]["min"] == a.min()
+        assert (
+            facts[name]["finite"] == float(np.all(np.isfinite(a))) and facts[name]["min"] == a.min()
+        )
     squared = np.sum(named["normals"] ** 2, axis=-1)
     assert facts["normals"]["smallest squared norm"] == pytest.approx(squared.min(), rel=1e-15)
     assert facts["normals"]["largest squared norm"] == pytest.approx(squared.max(), rel=1e-15)
     assert "smallest squared norm" not in facts["mu"] and facts["points"]["finite"] == 0.0
 
 
-def test_an_accelerator_calls_value_checks_wait_for_its_kernel_dispatch_not_the_reverse(monkeypatch):
+def test_an_accelerator_calls_value_checks_wait_for_its_kernel_dispatch_not_the_reverse(
+    monkeypatch,
+):
     """On an accelerator a solve's value checks are fetched once its kernel is dispatched, so that
     the device runs on through the host's round trip, and a bad input still raises, naming its
     first bad entry, before any output is returned. Here the accelerator is pretended: every
     jax.Array is checked on its device, the backend is not "cpu" (so the batch runs whole, not in
     the CPU's pieces), and no batch is small enough for the host."""
-    monkeypatch.setattr(validation, "arrays_to_check_on_device",
-                        lambda named: {k: v for k, v in named.items() if isinstance(v, jax.Array) and v.size})
+    monkeypatch.setattr(
+        validation,
+        "arrays_to_check_on_device",
+        lambda named: {k: v for k, v in named.items() if isinstance(v, jax.Array) and v.size},
+    )
     monkeypatch.setattr(jax, "default_backend", lambda: "accelerator")
     monkeypatch.setattr(dispatch, "HOST_MAX_LPS", 0)
     events = []
     fetch, kernel = validation.fetch_facts, interior_point.solve_batched
-    monkeypatch.setattr(validation, "fetch_facts", lambda pending: events.append("fetch") or fetch(pending))
-    monkeypatch.setattr(interior_point, "solve_batched", lambda *a, **k: events.append("kernel") or kernel(*a, **k))
+    monkeypatch.setattr(
+        validation, "fetch_facts", lambda pending: events.append("fetch") or fetch(pending)
+    )
+    monkeypatch.setattr(
+        interior_point, "solve_batched", lambda *a, **k: events.append("kernel") or kernel(*a, **k)
+    )
     points = np.tile(GOOD["points"], (5, 1, 1))
     normals = np.tile(GOOD["normals"], (5, 1, 1))
     wrench = np.tile(GOOD["wrench"], (5, 1))
@@ -573,11 +752,15 @@ def test_an_accelerator_calls_value_checks_wait_for_its_kernel_dispatch_not_the_
     with jax.enable_x64(True):
         s = solver.certified_safety_factor(put(points), put(normals), put(wrench), **kw)
         assert events == ["kernel", "fetch"]
-        assert np.array_equal(s, solver.certified_safety_factor(points, normals, wrench, **kw))  # NumPy's checks
+        assert np.array_equal(
+            s, solver.certified_safety_factor(points, normals, wrench, **kw)
+        )  # NumPy's checks
         bad = points.copy()
         bad[2, 0, 1] = np.nan
         events.clear()
-        with pytest.raises(ValueError, match=r"points contains NaN or inf \(first at index \(2, 0, 1\)\)"):
+        with pytest.raises(
+            ValueError, match=r"points contains NaN or inf \(first at index \(2, 0, 1\)\)"
+        ):
             solver.certified_safety_factor(put(bad), put(normals), put(wrench), **kw)
         assert events == ["kernel", "fetch"]
 
@@ -589,12 +772,18 @@ def test_input_checks_name_the_first_bad_entry_for_host_and_device_arrays(monkey
     squared); both name the same culprit, and the unit test keeps its bound: a normal 0.9
     tolerances off 1 passes, 1.1 fails. The device path's casts (one program) change nothing."""
     put = jax.numpy.asarray if on_device else np.asarray
-    monkeypatch.setattr(validation, "arrays_to_check_on_device",
-                        lambda named: {k: v for k, v in named.items() if isinstance(v, jax.Array) and v.size})
+    monkeypatch.setattr(
+        validation,
+        "arrays_to_check_on_device",
+        lambda named: {k: v for k, v in named.items() if isinstance(v, jax.Array) and v.size},
+    )
     fused = []
     facts_on_device = validation.facts_on_device
-    monkeypatch.setattr(validation, "facts_on_device", lambda arrays, unit: fused.append(sorted(arrays))
-                        or facts_on_device(arrays, unit=unit))
+    monkeypatch.setattr(
+        validation,
+        "facts_on_device",
+        lambda arrays, unit: fused.append(sorted(arrays)) or facts_on_device(arrays, unit=unit),
+    )
     normals = np.tile(GOOD["normals"], (5, 1, 1))
     points = np.tile(GOOD["points"], (5, 1, 1))
     wrench = np.tile(GOOD["wrench"], (5, 1))
@@ -604,7 +793,9 @@ def test_input_checks_name_the_first_bad_entry_for_host_and_device_arrays(monkey
         near[3, 1] *= 1 + 0.9 * lp_types.UNIT_TOL
         s = safety_factor(put(points), put(near), put(wrench), **kw)
         assert np.all(np.isfinite(s))
-        if on_device:  # the device path's one-program casts give what the NumPy path's do, to the bit
+        if (
+            on_device
+        ):  # the device path's one-program casts give what the NumPy path's do, to the bit
             assert np.array_equal(s, safety_factor(points, near, wrench, **kw))
         near[3, 1] = normals[3, 1] * (1 + 1.1 * lp_types.UNIT_TOL)
         with pytest.raises(ValueError, match=r"normals\(3, 1\) has norm"):
@@ -612,7 +803,9 @@ def test_input_checks_name_the_first_bad_entry_for_host_and_device_arrays(monkey
         bad = points.copy()
         bad[2, 0, 1] = np.nan
         bad[4, 1, 2] = np.inf
-        with pytest.raises(ValueError, match=r"points contains NaN or inf \(first at index \(2, 0, 1\)\)"):
+        with pytest.raises(
+            ValueError, match=r"points contains NaN or inf \(first at index \(2, 0, 1\)\)"
+        ):
             safety_factor(put(bad), put(normals), put(wrench), **kw)
         mu = np.full(points.shape[:2], 0.5)
         mu[1, 0] = -0.25
@@ -625,11 +818,23 @@ def test_input_checks_name_the_first_bad_entry_for_host_and_device_arrays(monkey
         h = np.full((5, 1), 1.0)
         h[2, 0] = -0.5
         with pytest.raises(ValueError, match=r"limits h must be >= 0"):
-            safety_factor(put(points), put(normals), put(wrench), **kw, limits=(put(np.ones((5, 1, 16))), put(h)))
-    # one fused check per call, of every jax.Array it was given (fmax, and mu but once, are Python scalars)
-    assert fused == ([["normals", "points", "wrench"]] * 3 + [["mu", "normals", "points", "wrench"]]
-                     + [["normals", "points", "torsion", "wrench"]]
-                     + [["limits H", "limits h", "normals", "points", "wrench"]] if on_device else [])
+            safety_factor(
+                put(points),
+                put(normals),
+                put(wrench),
+                **kw,
+                limits=(put(np.ones((5, 1, 16))), put(h)),
+            )
+    # one fused check per call, of every jax.Array it was given (fmax, and mu but once, are Python
+    # scalars)
+    assert fused == (
+        [["normals", "points", "wrench"]] * 3
+        + [["mu", "normals", "points", "wrench"]]
+        + [["normals", "points", "torsion", "wrench"]]
+        + [["limits H", "limits h", "normals", "points", "wrench"]]
+        if on_device
+        else []
+    )
 
 
 # ------------------------------------------------------------------------------------------------
@@ -639,15 +844,25 @@ def test_input_checks_name_the_first_bad_entry_for_host_and_device_arrays(monkey
 
 def test_mixed_precision_decisions_equal_float64(reference_sets):
     P, ref = reference_sets[0]
-    s, info = solver.safety_factor_mixed(P["points"], P["normals"], P["wrench"], mu=P["mu"], fmax=P["fmax"],
-                                         torsion=P["torsion"], s_max=S_MAX, return_info=True)
+    s, info = solver.safety_factor_mixed(
+        P["points"],
+        P["normals"],
+        P["wrench"],
+        mu=P["mu"],
+        fmax=P["fmax"],
+        torsion=P["torsion"],
+        s_max=S_MAX,
+        return_info=True,
+    )
     s64 = np.asarray(solve_jax(P, S_MAX).s)
     np.testing.assert_array_equal(s >= 1, s64 >= 1)
     assert 0 < info["rechecked_share"] <= 1
     # everything not re-checked was certified by float32: CONVERGED and outside the band
     assert np.all(np.abs(s - 1) > info["band"] - 1e-12) or info["rechecked_share"] > 0
     with pytest.raises(ValueError, match="band"):
-        solver.safety_factor_mixed(P["points"][:2], P["normals"][:2], P["wrench"][:2], mu=0.5, fmax=1.0, band=-1)
+        solver.safety_factor_mixed(
+            P["points"][:2], P["normals"][:2], P["wrench"][:2], mu=0.5, fmax=1.0, band=-1
+        )
 
 
 def test_dual_bound_bounds_highs_from_any_y_and_is_tight_at_the_optimal_dual(reference_sets):
@@ -661,8 +876,15 @@ def test_dual_bound_bounds_highs_from_any_y_and_is_tight_at_the_optimal_dual(ref
         for y in rng.normal(size=(3,) + P["wrench"].shape):
             bound = solver.dual_bound(P["points"], P["normals"], P["wrench"], y, **kw)
             assert np.all(bound >= ref * (1 - 1e-9) - 1e-12)
-        s, y_opt = solver.certified_safety_factor(P["points"], P["normals"], P["wrench"], s_max=S_MAX,
-                                                  limits=P["limits"], return_dual=True, **kw)
+        s, y_opt = solver.certified_safety_factor(
+            P["points"],
+            P["normals"],
+            P["wrench"],
+            s_max=S_MAX,
+            limits=P["limits"],
+            return_dual=True,
+            **kw,
+        )
         bound = solver.dual_bound(P["points"], P["normals"], P["wrench"], y_opt, **kw)
         assert np.all(bound >= ref * (1 - 1e-9) - 1e-12)
         if P["limits"] is None:
@@ -675,8 +897,18 @@ def test_dual_bound_bounds_highs_from_any_y_and_is_tight_at_the_optimal_dual(ref
     one = {k: P[k][:1] for k in ("points", "normals", "mu", "fmax", "torsion")}
     w = P["wrench"][:1]
     for y in (w, np.zeros_like(w), np.full_like(w, np.nan)):
-        assert solver.dual_bound(one["points"], one["normals"], w, y, mu=one["mu"], fmax=one["fmax"],
-                                 torsion=one["torsion"])[0] == np.inf
+        assert (
+            solver.dual_bound(
+                one["points"],
+                one["normals"],
+                w,
+                y,
+                mu=one["mu"],
+                fmax=one["fmax"],
+                torsion=one["torsion"],
+            )[0]
+            == np.inf
+        )
 
 
 # Central finite differences against the envelope-theorem gradient (float64).
@@ -699,7 +931,9 @@ def test_gradient_matches_finite_differences():
     H, h = P["limits"]
 
     def s_of(w, pts, nrm, mu, fmax, hh):
-        return solver.safety_factor(pts, nrm, w, mu=mu, fmax=fmax, torsion=P["torsion"], limits=(H, hh), s_max=S_MAX)
+        return solver.safety_factor(
+            pts, nrm, w, mu=mu, fmax=fmax, torsion=P["torsion"], limits=(H, hh), s_max=S_MAX
+        )
 
     base = (P["wrench"], P["points"], P["normals"], P["mu"], P["fmax"], h)
     with jax.enable_x64(True):
@@ -723,7 +957,13 @@ def test_gradient_matches_finite_differences():
                 fp, fm = np.asarray(s_of(*ap))[i], np.asarray(s_of(*am))[i]
                 fd = (fp - fm) / (2 * step)
                 scale = max(np.abs(np.asarray(g[i])).max(), 1e-8)
-                assert abs(g[(i,) + j] - fd) <= GRAD_REL_TOL * scale + 1e-7, (arg, i, j, g[(i,) + j], fd)
+                assert abs(g[(i,) + j] - fd) <= GRAD_REL_TOL * scale + 1e-7, (
+                    arg,
+                    i,
+                    j,
+                    g[(i,) + j],
+                    fd,
+                )
                 checked += 1
     assert checked > 50
 
@@ -758,15 +998,24 @@ from jaxforce.lp import types as lp_types
     direct = np.asarray(fn(p, nrm, w))
     assert sharded.shape == (n,)
     assert np.array_equal(sharded, one), np.abs(sharded - one).max()
-    np.testing.assert_allclose(sharded, direct, rtol=1e-9, atol=1e-12)  # other shapes: last-bit differences
+    # other shapes: last-bit differences
+    np.testing.assert_allclose(sharded, direct, rtol=1e-9, atol=1e-12)
     print("OK")
 """)
 
 
 def test_sharded_map_equals_one_device():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
-    out = subprocess.run([sys.executable, "-c", SHARDED_SCRIPT], env=env, capture_output=True, text=True,
-                         timeout=300, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    env = dict(
+        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", SHARDED_SCRIPT],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+    )
     assert out.returncode == 0 and "OK" in out.stdout, out.stdout + out.stderr
 
 
@@ -777,10 +1026,47 @@ def test_selected_outputs_equal_the_full_solution(method):
     whether or not the residual is asked for."""
     P = random_problems(np.random.default_rng(5), 150, 3, soft=True, m=4)
     full = solve_jax(P, S_MAX, method=method)
-    args = (P["points"], P["normals"], P["wrench"], P["mu"], P["fmax"], P["edges"], P["torsion"], S_MAX,
-            P["limits"], None, method)
+    args = (
+        P["points"],
+        P["normals"],
+        P["wrench"],
+        P["mu"],
+        P["fmax"],
+        P["edges"],
+        P["torsion"],
+        S_MAX,
+        P["limits"],
+        None,
+        method,
+    )
     s, status, dual = dispatch.solve_lps(*args, outputs=("s", "status", "dual"))
     assert all(isinstance(a, np.ndarray) for a in (s, status, dual))
     np.testing.assert_array_equal(s, np.asarray(full.s))
     np.testing.assert_array_equal(status, np.asarray(full.status))
     np.testing.assert_array_equal(dual, np.asarray(full.dual))
+
+
+def test_safety_factor_takes_the_certified_simplex_route():
+    """``safety_factor``'s values are ``certified_safety_factor``'s with the simplex, bit for bit
+    (the tiny loads included, which the simplex may leave to the fallbacks), and under ``jit``
+    they agree with HiGHS as well."""
+    points, normals, wrench, expected = tiny_loads()
+    kw = dict(mu=0.5, fmax=100.0, torsion=0.003, s_max=S_MAX)
+    with jax.enable_x64(True):
+        s = np.asarray(solver.safety_factor(points, normals, wrench, **kw))
+        jitted = jax.jit(lambda w: solver.safety_factor(points, normals, w, **kw))(wrench)
+    certified = solver.certified_safety_factor(points, normals, wrench, method="simplex", **kw)
+    np.testing.assert_array_equal(s, certified)
+    np.testing.assert_allclose(s, expected, atol=1e-9)
+    P, ref = hard_problems(30, 4, True, 0, 40)
+    with jax.enable_x64(True):
+        fast = np.asarray(solver.safety_factor(P["points"], P["normals"], P["wrench"], mu=P["mu"],
+                                               fmax=P["fmax"], torsion=P["torsion"], s_max=S_MAX))
+    certified = solver.certified_safety_factor(P["points"], P["normals"], P["wrench"], mu=P["mu"],
+                                               fmax=P["fmax"], torsion=P["torsion"], s_max=S_MAX,
+                                               method="simplex")
+    np.testing.assert_array_equal(fast, certified)
+    assert relative_error(fast, ref).max() <= F64_REL_TOL
+    # under jit an LP the simplex leaves INACCURATE takes the interior point's s
+    assert relative_error(np.asarray(jitted), expected).max() <= 1e-6 or np.all(
+        np.abs(np.asarray(jitted) - expected) <= 1e-6 * S_MAX)

@@ -5,7 +5,7 @@ import pytest
 
 from jaxforce.contacts import ContactSet
 from jaxforce.objects import Object, gravity_wrench, rotation_matrix
-from jaxforce.operations import circular_cut, operation_wrenches, operations_on_face
+from jaxforce.operations import circular_cut, operation_wrenches
 from jaxforce.stability import configuration_margins, gravity_margins
 from reference import reference_safety_factor
 
@@ -20,10 +20,18 @@ def edge_pinches(board, n_configs, rng, n_grippers=2):
     for _ in range(n_grippers):
         x = rng.uniform(-hx + 0.02, hx - 0.02, n_configs)
         y = rng.choice([-1.0, 1.0], n_configs) * (hy - rng.uniform(0.005, 0.03, n_configs))
-        points += [np.stack([x, y, np.full(n_configs, hz)], 1), np.stack([x, y, np.full(n_configs, -hz)], 1)]
+        points += [
+            np.stack([x, y, np.full(n_configs, hz)], 1),
+            np.stack([x, y, np.full(n_configs, -hz)], 1),
+        ]
         normals += [np.tile([0, 0, -1.0], (n_configs, 1)), np.tile([0, 0, 1.0], (n_configs, 1))]
-    return ContactSet.create(np.stack(points, 1), np.stack(normals, 1), mu=0.5, fmax=rng.uniform(15, 70, (n_configs, 1)),
-                             torsion=0.0033)
+    return ContactSet.create(
+        np.stack(points, 1),
+        np.stack(normals, 1),
+        mu=0.5,
+        fmax=rng.uniform(15, 70, (n_configs, 1)),
+        torsion=0.0033,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -42,10 +50,18 @@ def reference_margins(board, contacts, ops, R, model):
     margin = np.empty((len(ops), contacts.n_configs))
     for c in range(contacts.n_configs):
         args = (contacts.points[c] - board.com, contacts.normals[c])
-        kw = dict(mu=contacts.mu[c], fmax=contacts.fmax[c], edges=EDGES, torsion=contacts.torsion[c], s_max=10.0)
+        kw = dict(
+            mu=contacts.mu[c],
+            fmax=contacts.fmax[c],
+            edges=EDGES,
+            torsion=contacts.torsion[c],
+            s_max=10.0,
+        )
         s_g = reference_safety_factor(*args, w_g, **kw)
         for i in range(len(ops)):
-            margin[i, c] = min([s_g] + [reference_safety_factor(*args, w_g + w, **kw) for w in w_ops[i]])
+            margin[i, c] = min(
+                [s_g] + [reference_safety_factor(*args, w_g + w, **kw) for w in w_ops[i]]
+            )
     return margin
 
 
@@ -131,9 +147,16 @@ def test_gravity_margins_per_pose(scene):
     assert s.shape == (2, contacts.n_configs)
     for p, R in enumerate(rotations):
         for c in (0, 5):
-            ref = reference_safety_factor(contacts.points[c] - board.com, contacts.normals[c], gravity_wrench(board.mass, R),
-                                          mu=contacts.mu[c], fmax=contacts.fmax[c], edges=EDGES,
-                                          torsion=contacts.torsion[c], s_max=10.0)
+            ref = reference_safety_factor(
+                contacts.points[c] - board.com,
+                contacts.normals[c],
+                gravity_wrench(board.mass, R),
+                mu=contacts.mu[c],
+                fmax=contacts.fmax[c],
+                edges=EDGES,
+                torsion=contacts.torsion[c],
+                s_max=10.0,
+            )
             assert abs(s[p, c] - ref) <= REL_TOL * max(ref, 1e-3)
 
 

@@ -14,7 +14,13 @@ Layers, each importing only those above it in this list:
 * :mod:`~jaxforce.lp.gradients`: :func:`safety_factor` and its JVP.
 """
 
-from .certify import METHODS, certified_safety_factor, dual_bound, fallback_counts, safety_factor_mixed
+from .certify import (
+    METHODS,
+    certified_safety_factor,
+    dual_bound,
+    fallback_counts,
+    safety_factor_mixed,
+)
 from .dispatch import host_device_for, sharded_map, solve_safety_factor
 from .gradients import safety_factor
 from .types import MAX_PIVOTS, MIXED_BAND, N_ITERATIONS, SafetyFactorSolution, Status

@@ -25,9 +25,19 @@ from ..contacts import contact_generators, edge_angles, tangent_basis
 from . import dispatch, fused, validation
 from .types import MIXED_BAND, MIXED_RESIDUAL, N_ITERATIONS, Status
 
-__all__ = ["METHODS", "FirstSolve", "certified_safety_factor", "count_fallback", "default_method",
-           "dual_bound", "fallback_counts", "first_solve", "highs_safety_factor", "resolve_float64",
-           "safety_factor_mixed"]
+__all__ = [
+    "METHODS",
+    "FirstSolve",
+    "certified_safety_factor",
+    "count_fallback",
+    "default_method",
+    "dual_bound",
+    "fallback_counts",
+    "first_solve",
+    "highs_safety_factor",
+    "resolve_float64",
+    "safety_factor_mixed",
+]
 
 
 # LPs the certified paths handed on, since the process started or the last reset: to the float64
@@ -49,7 +59,9 @@ def fallback_counts(reset=False):
     default tolerances and certified by weak duality. Counted since the process started, or
     since the last call with ``reset=True`` (which zeroes them after reading)."""
     with _FALLBACKS_LOCK:
-        counts = {kind: _FALLBACKS[kind] for kind in ("float64", "highs", "highs_default_tolerances")}
+        counts = {
+            kind: _FALLBACKS[kind] for kind in ("float64", "highs", "highs_default_tolerances")
+        }
         if reset:
             _FALLBACKS.clear()
     return counts
@@ -66,7 +78,9 @@ def highs_safety_factor(points, normals, wrench, mu, fmax, torsion, H, h, s_max,
         return float(s_max)  # nothing to balance
     wrench, fmax, h = wrench / scale, fmax / scale, h / scale
     C = points.shape[0]
-    G = np.asarray(contact_generators(points, normals, mu, edges=edges, torsion=torsion if soft else None))
+    G = np.asarray(
+        contact_generators(points, normals, mu, edges=edges, torsion=torsion if soft else None)
+    )
     G = G.reshape(-1, 6).T  # (6, C*K), contact-major columns
     K = G.shape[1] // C
     budget = np.kron(np.eye(C), np.ones((1, K)))
@@ -78,8 +92,16 @@ def highs_safety_factor(points, normals, wrench, mu, fmax, torsion, H, h, s_max,
     A_eq = np.hstack([G, wrench[:, None]])
 
     def solve(options):
-        return scipy.optimize.linprog(cost, A_ub=A_ub, b_ub=b_ub, A_eq=A_eq, b_eq=np.zeros(6),
-                       bounds=[(0, None)] * (C * K) + [(0, s_max)], method="highs", options=options)
+        return scipy.optimize.linprog(
+            cost,
+            A_ub=A_ub,
+            b_ub=b_ub,
+            A_eq=A_eq,
+            b_eq=np.zeros(6),
+            bounds=[(0, None)] * (C * K) + [(0, s_max)],
+            method="highs",
+            options=options,
+        )
 
     res = solve(dict(primal_feasibility_tolerance=1e-9, dual_feasibility_tolerance=1e-9))
     if res.status == 0:
@@ -93,13 +115,19 @@ def highs_safety_factor(points, normals, wrench, mu, fmax, torsion, H, h, s_max,
         s = -loose.fun
         y = loose.eqlin.marginals
         contacts = dict(mu=mu, fmax=fmax, edges=edges, torsion=torsion if soft else 0.0)
-        bound = float(min(dual_bound(points, normals, wrench, sign * y, **contacts) for sign in (1, -1)))
+        bound = float(
+            min(dual_bound(points, normals, wrench, sign * y, **contacts) for sign in (1, -1))
+        )
         if abs(bound - s) <= 1e-6 * max(1.0, s):
             count_fallback("highs_default_tolerances")
             return min(max(min(s, bound), 0.0), float(s_max))
-    uncertified = "" if loose.status else f" (s = {-loose.fun:.9g}, but its dual bound is {bound:.9g})"
-    raise RuntimeError(f"HiGHS failed on a safety-factor LP: {res.message}; at HiGHS's default tolerances: "
-                       f"{loose.message}{uncertified}")
+    uncertified = (
+        "" if loose.status else f" (s = {-loose.fun:.9g}, but its dual bound is {bound:.9g})"
+    )
+    raise RuntimeError(
+        f"HiGHS failed on a safety-factor LP: {res.message}; at HiGHS's default tolerances: "
+        f"{loose.message}{uncertified}"
+    )
 
 
 def resolve_float64(idx, batch, points, normals, wrench, mu, fmax, edges, torsion, s_max, limits):
@@ -115,30 +143,62 @@ def resolve_float64(idx, batch, points, normals, wrench, mu, fmax, edges, torsio
             a = np.asarray(a, dtype=float)
         if per_contact and a.ndim == 0:
             return np.asarray(a, dtype=float)
-        core = a.shape[a.ndim - n_core:]
+        core = a.shape[a.ndim - n_core :]
         lead = a.shape[: a.ndim - n_core]
         skipped = len(batch) - len(lead)  # batch axes that ``a`` lacks (broadcast from the left)
-        index = tuple(at[skipped + i] if n > 1 else np.zeros_like(padded) for i, n in enumerate(lead))
+        index = tuple(
+            at[skipped + i] if n > 1 else np.zeros_like(padded) for i, n in enumerate(lead)
+        )
         return np.broadcast_to(np.asarray(a[index], dtype=float), (size,) + core)
 
     # Pad the subset to a power of two (>= 64) so re-solves reuse a few compiled shapes.
     size = max(64, 1 << int(np.ceil(np.log2(idx.size))))
     padded = np.concatenate([idx, np.full(size - idx.size, idx[0])])
-    at = np.unravel_index(padded, batch) if batch else ()  # the subset's index along each batch axis
-    sub = dict(points=pick(points, 2), normals=pick(normals, 2), wrench=pick(wrench, 1), mu=pick(mu, 1, True),
-               fmax=pick(fmax, 1, True), torsion=torsion if validation.is_point_contact(torsion) else pick(torsion, 1, True),
-               limits=None if limits is None else (pick(limits[0], 2), pick(limits[1], 1)))
-    s, status = dispatch.solve_lps(sub["points"], sub["normals"], sub["wrench"], sub["mu"], sub["fmax"], edges,
-                                   sub["torsion"], s_max, sub["limits"], None, "structured", 3 * N_ITERATIONS,
-                                   outputs=("s", "status"))
+    at = (
+        np.unravel_index(padded, batch) if batch else ()
+    )  # the subset's index along each batch axis
+    sub = dict(
+        points=pick(points, 2),
+        normals=pick(normals, 2),
+        wrench=pick(wrench, 1),
+        mu=pick(mu, 1, True),
+        fmax=pick(fmax, 1, True),
+        torsion=torsion if validation.is_point_contact(torsion) else pick(torsion, 1, True),
+        limits=None if limits is None else (pick(limits[0], 2), pick(limits[1], 1)),
+    )
+    s, status = dispatch.solve_lps(
+        sub["points"],
+        sub["normals"],
+        sub["wrench"],
+        sub["mu"],
+        sub["fmax"],
+        edges,
+        sub["torsion"],
+        s_max,
+        sub["limits"],
+        None,
+        "structured",
+        3 * N_ITERATIONS,
+        outputs=("s", "status"),
+    )
     s = s[: idx.size].copy()
     stuck = np.flatnonzero(status[: idx.size] != Status.CONVERGED)
     count_fallback("float64", idx.size)
     count_fallback("highs", stuck.size)
     if stuck.size:
         with jax.enable_x64(True):
-            prepared = validation.prepare(sub["points"], sub["normals"], sub["wrench"], sub["mu"], sub["fmax"],
-                                          edges, sub["torsion"], s_max, sub["limits"], np.float64)
+            prepared = validation.prepare(
+                sub["points"],
+                sub["normals"],
+                sub["wrench"],
+                sub["mu"],
+                sub["fmax"],
+                edges,
+                sub["torsion"],
+                s_max,
+                sub["limits"],
+                np.float64,
+            )
         arrays = [np.broadcast_to(np.asarray(a), (size,) + a.shape[1:]) for a in prepared.lp]
         for k in stuck:
             s[k] = highs_safety_factor(*(a[k] for a in arrays), s_max, **prepared.static)
@@ -172,7 +232,9 @@ class FirstSolve(NamedTuple):
     dual: np.ndarray | None
 
 
-def first_solve(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, dtype, method, want_dual=False):
+def first_solve(
+    points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, dtype, method, want_dual=False
+):
     """``(s, status, residual, dual)`` as NumPy, by ``method``; ``dual`` is the equality rows'
     multipliers ``y (..., 6)`` where ``want_dual``, else ``None``. With "fused", LPs with limits
     (H rows; the fused kernel has none) take the structured kernel, and a batch small enough for
@@ -185,25 +247,61 @@ def first_solve(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits
     if method == "fused":
         kernel = "structured"  # for LPs with limits
         with jax.enable_x64(True):
-            prepared = validation.prepare(points, normals, wrench, mu, fmax, edges, torsion, s_max, None, dtype)
+            prepared = validation.prepare(
+                points, normals, wrench, mu, fmax, edges, torsion, s_max, None, dtype
+            )
             lp = prepared.lp
             if dispatch.host_device_for(math.prod(prepared.batch)) is not None:
                 kernel = "simplex"  # a small batch runs on the host CPU: the simplex
             elif limits is None:
                 contact = (lp.points, lp.normals, lp.wrench, lp.mu, lp.fmax, lp.torsion)
-                out = fused.solve_fused(*contact, n_iter=N_ITERATIONS, s_max=s_max, **prepared.static)
-                dual = (fused.dual_in_original_rows(out.y, *contact, s_max, **prepared.static)
-                        if want_dual else None)
-                return FirstSolve(np.asarray(out.s), np.asarray(out.status), np.asarray(out.residual),
-                                  None if dual is None else np.asarray(dual))
+                out = fused.solve_fused(
+                    *contact, n_iter=N_ITERATIONS, s_max=s_max, **prepared.static
+                )
+                dual = (
+                    fused.dual_in_original_rows(out.y, *contact, s_max, **prepared.static)
+                    if want_dual
+                    else None
+                )
+                return FirstSolve(
+                    np.asarray(out.s),
+                    np.asarray(out.status),
+                    np.asarray(out.residual),
+                    None if dual is None else np.asarray(dual),
+                )
     names = ("s", "status", "residual", "dual") if want_dual else ("s", "status", "residual")
-    out = dispatch.solve_lps(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, dtype, kernel,
-                             outputs=names)
+    out = dispatch.solve_lps(
+        points,
+        normals,
+        wrench,
+        mu,
+        fmax,
+        edges,
+        torsion,
+        s_max,
+        limits,
+        dtype,
+        kernel,
+        outputs=names,
+    )
     return FirstSolve(*out[:3], out[3] if want_dual else None)
 
 
-def certified_safety_factor(points, normals, wrench, *, mu, fmax, edges=8, torsion=0.0, s_max=10.0, limits=None,
-                            dtype=None, method=None, return_dual=False):
+def certified_safety_factor(
+    points,
+    normals,
+    wrench,
+    *,
+    mu,
+    fmax,
+    edges=8,
+    torsion=0.0,
+    s_max=10.0,
+    limits=None,
+    dtype=None,
+    method=None,
+    return_dual=False,
+):
     """Safety factors ``s* (...,)`` whose every value comes from a CONVERGED solve.
 
     Arguments as :func:`safety_factor` (host arrays; not traceable, not differentiable). Every LP
@@ -215,13 +313,27 @@ def certified_safety_factor(points, normals, wrench, *, mu, fmax, edges=8, torsi
     of the equality rows, for :func:`dual_bound` (NaN for the LPs solved again). Any ``y`` gives
     a valid bound; this one is near-optimal.
     """
-    s, status, _, dual = first_solve(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, dtype,
-                                     method, want_dual=return_dual)
+    s, status, _, dual = first_solve(
+        points,
+        normals,
+        wrench,
+        mu,
+        fmax,
+        edges,
+        torsion,
+        s_max,
+        limits,
+        dtype,
+        method,
+        want_dual=return_dual,
+    )
     s = np.array(s, dtype=np.float64)  # a writable copy
     idx = np.flatnonzero(status.ravel() != Status.CONVERGED)
     if idx.size:
         flat = s.reshape(-1)
-        flat[idx] = resolve_float64(idx, s.shape, points, normals, wrench, mu, fmax, edges, torsion, s_max, limits)
+        flat[idx] = resolve_float64(
+            idx, s.shape, points, normals, wrench, mu, fmax, edges, torsion, s_max, limits
+        )
         s = flat.reshape(s.shape)
     if not return_dual:
         return s
@@ -247,8 +359,10 @@ def dual_bound(points, normals, wrench, y, *, mu, fmax, edges=8, torsion=0.0):
     margins the callers demand.
     """
     soft = not validation.is_point_contact(torsion)
-    arrays = [np.asarray(a, dtype=np.float64) for a in (points, normals, wrench, y, mu, fmax,
-                                                         torsion if soft else 0.0)]
+    arrays = [
+        np.asarray(a, dtype=np.float64)
+        for a in (points, normals, wrench, y, mu, fmax, torsion if soft else 0.0)
+    ]
     # One jitted XLA pass on the default device: the stability stages bound millions of loads,
     # and NumPy's temporaries made that a host-bound share of a GPU plan.
     with jax.enable_x64(True):
@@ -258,7 +372,8 @@ def dual_bound(points, normals, wrench, y, *, mu, fmax, edges=8, torsion=0.0):
 @functools.partial(jax.jit, static_argnames=("edges", "soft"))
 def _dual_bound_jit(points, normals, wrench, y, mu, fmax, torsion, *, edges, soft):
     # Without forming the generators: [d; p x d] . y = d . z with z = y_f + y_tau x p, and
-    # d_l = n + mu (cos_l t1 + sin_l t2), so max_l d_l . z = n . z + mu max_l (cos_l t1.z + sin_l t2.z);
+    # d_l = n + mu (cos_l t1 + sin_l t2), so max_l d_l . z = n . z + mu max_l (cos_l t1.z + sin_l
+    # t2.z);
     # the torsion columns [n; p x n +- gamma n] reach n . z + gamma |n . y_tau|.
     t1, t2 = tangent_basis(normals)
     y_f, y_tau = y[..., None, :3], y[..., None, 3:]
@@ -276,8 +391,21 @@ def _dual_bound_jit(points, normals, wrench, y, mu, fmax, torsion, *, edges, sof
     return jnp.where(finite, support / jnp.where(finite, push, 1.0), jnp.inf)
 
 
-def safety_factor_mixed(points, normals, wrench, *, mu, fmax, edges=8, torsion=0.0, s_max=10.0, limits=None,
-                        band=MIXED_BAND, return_info=False, method=None):
+def safety_factor_mixed(
+    points,
+    normals,
+    wrench,
+    *,
+    mu,
+    fmax,
+    edges=8,
+    torsion=0.0,
+    s_max=10.0,
+    limits=None,
+    band=MIXED_BAND,
+    return_info=False,
+    method=None,
+):
     """Safety factors solved in float32, re-solved in float64 where the decision is uncertain.
 
     Every LP is solved in float32; those that are not CONVERGED, whose residual exceeds
@@ -291,18 +419,21 @@ def safety_factor_mixed(points, normals, wrench, *, mu, fmax, edges=8, torsion=0
     """
     if not (np.isfinite(band) and band >= 0):
         raise ValueError(f"band must be finite and >= 0; got {band!r}")
-    s, status, residual, _ = first_solve(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits,
-                                          np.float32, method)
+    s, status, residual, _ = first_solve(
+        points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, np.float32, method
+    )
     s = np.array(s, dtype=np.float64)  # a writable copy
     uncertain = ~(residual <= MIXED_RESIDUAL) | (status != Status.CONVERGED)
     uncertain |= np.abs(s - 1.0) <= band
     idx = np.flatnonzero(uncertain.ravel())
     if idx.size:
         flat = s.reshape(-1)
-        flat[idx] = resolve_float64(idx, s.shape, points, normals, wrench, mu, fmax, edges, torsion, s_max, limits)
+        flat[idx] = resolve_float64(
+            idx, s.shape, points, normals, wrench, mu, fmax, edges, torsion, s_max, limits
+        )
         s = flat.reshape(s.shape)
     if return_info:
-        return s, dict(rechecked_share=idx.size / max(s.size, 1), band=band, n_rechecked=int(idx.size))
+        return s, dict(
+            rechecked_share=idx.size / max(s.size, 1), band=band, n_rechecked=int(idx.size)
+        )
     return s
-
-

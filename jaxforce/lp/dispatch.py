@@ -18,18 +18,38 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import interior_point, kernels, pieces, simplex, validation
-from .types import (CORE_NDIM, MAX_PIVOTS, N_ITERATIONS, OUTPUT_NAMES, LPArrays, LPOutputs, SafetyFactorSolution,
-                    tolerances)
+from .types import (
+    CORE_NDIM,
+    MAX_PIVOTS,
+    N_ITERATIONS,
+    OUTPUT_NAMES,
+    LPArrays,
+    LPOutputs,
+    SafetyFactorSolution,
+    tolerances,
+)
 
 try:
     from jax import shard_map as _shard_map
 except ImportError:  # pragma: no cover - older JAX
     from jax.experimental.shard_map import shard_map as _shard_map
 
-__all__ = ["CPU_CHUNK_LPS", "CPU_FIRST_SEGMENT", "GPU_SIMPLEX_KERNELS", "HOST_MAX_LPS",
-           "SIMPLEX_GROUP_LPS", "SIMPLEX_PIECE_LPS", "batched_solver", "gpu_simplex_kernel",
-           "host_device_for", "sharded_map", "solve", "solve_lps", "solve_pieces",
-           "solve_safety_factor"]
+__all__ = [
+    "CPU_CHUNK_LPS",
+    "CPU_FIRST_SEGMENT",
+    "GPU_SIMPLEX_KERNELS",
+    "HOST_MAX_LPS",
+    "SIMPLEX_GROUP_LPS",
+    "SIMPLEX_PIECE_LPS",
+    "batched_solver",
+    "gpu_simplex_kernel",
+    "host_device_for",
+    "sharded_map",
+    "solve",
+    "solve_lps",
+    "solve_pieces",
+    "solve_safety_factor",
+]
 
 # On CPU the batch is solved in pieces of exactly this many LPs: a piece's iteration state stays in
 # cache between XLA's fused passes, a piece of easy LPs stops iterating early, and one compiled
@@ -45,7 +65,8 @@ CPU_CHUNK_LPS = 64
 SIMPLEX_PIECE_LPS = 512
 SIMPLEX_GROUP_LPS = 16
 # A short simplex piece (a batch's last or only one) keeps the full piece shape, padded, and its
-# call skips the groups past its real LPs (:func:`jaxforce.lp.simplex.solve_batched`'s ``n_real``): one compile per LP
+# call skips the groups past its real LPs (:func:`jaxforce.lp.simplex.solve_batched`'s ``n_real``):
+# one compile per LP
 # variant (1.3 s each on 2 cores, whatever the piece size), and a tiny batch pays for one group.
 # Iterations every CPU piece gets before the LPs not yet frozen are re-solved with the full budget
 # (see :func:`solve_pieces`; 99.4% of grasp LPs freeze within 16).
@@ -67,7 +88,6 @@ def host_device_for(n_lps: int):
         return jax.devices("cpu")[0]
     except RuntimeError:  # pragma: no cover - a JAX build without the CPU platform
         return None
-
 
 
 # The Pallas kernels ``$JAXFORCE_GPU_SIMPLEX`` may name for concrete GPU batches of the simplex:
@@ -93,9 +113,11 @@ def batched_solver(method, group=None):
     (:func:`jaxforce.lp.simplex.solve_batched`, in groups of ``group`` LPs; ``n_real``: the
     piece's real LPs, the rest padding)."""
     if method == "simplex":
+
         def solve_simplex(lp, s_max, *, edges, soft, n_iter, n_real=None):
-            return simplex.solve_batched(lp, s_max, edges=edges, soft=soft, n_iter=n_iter, group=group,
-                                         n_real=n_real)
+            return simplex.solve_batched(
+                lp, s_max, edges=edges, soft=soft, n_iter=n_iter, group=group, n_real=n_real
+            )
 
         return solve_simplex
 
@@ -106,7 +128,7 @@ def batched_solver(method, group=None):
 
 
 def _batch_of(lp):
-    return tuple(np.broadcast_shapes(*(a.shape[:a.ndim - n] for a, n in zip(lp, CORE_NDIM))))
+    return tuple(np.broadcast_shapes(*(a.shape[: a.ndim - n] for a, n in zip(lp, CORE_NDIM))))
 
 
 def solve_whole(lp, s_max, *, edges, soft, n_iter, method, to_host=None):
@@ -116,10 +138,15 @@ def solve_whole(lp, s_max, *, edges, soft, n_iter, method, to_host=None):
     batch of at least :data:`jaxforce.lp.kernels.LANE_BLOCK` LPs on a GPU takes the Pallas kernel
     that :func:`gpu_simplex_kernel` names."""
     if method == "simplex":
-        kernel = {"blocks": kernels.solve_blocks, "lanes": kernels.solve_lanes}.get(gpu_simplex_kernel())
-        if (kernel is not None and jax.default_backend() == "gpu"
-                and all(validation.is_concrete(a) for a in lp)
-                and math.prod(_batch_of(lp)) >= kernels.LANE_BLOCK):
+        kernel = {"blocks": kernels.solve_blocks, "lanes": kernels.solve_lanes}.get(
+            gpu_simplex_kernel()
+        )
+        if (
+            kernel is not None
+            and jax.default_backend() == "gpu"
+            and all(validation.is_concrete(a) for a in lp)
+            and math.prod(_batch_of(lp)) >= kernels.LANE_BLOCK
+        ):
             if to_host is not None and kernel is kernels.solve_blocks:
                 return kernel(lp, s_max, edges=edges, soft=soft, n_iter=n_iter, to_host=to_host)
             out = kernel(lp, s_max, edges=edges, soft=soft, n_iter=n_iter).lp_outputs()
@@ -153,15 +180,23 @@ def solve(lp, s_max, *, edges, soft, n_iter, method="structured", outputs=None, 
             check_values()
 
     def whole():
-        out = solve_whole(lp, s_max, edges=edges, soft=soft, n_iter=n_iter, method=method,
-                          to_host=None if outputs is None else keep)
+        out = solve_whole(
+            lp,
+            s_max,
+            edges=edges,
+            soft=soft,
+            n_iter=n_iter,
+            method=method,
+            to_host=None if outputs is None else keep,
+        )
         checked()  # a bad input raises here, its facts fetched while the kernel runs
         return out if outputs is None else out()
 
     def in_pieces():
         checked()
-        out = solve_pieces(batch, lp, s_max, edges=edges, soft=soft, n_iter=n_iter, method=method,
-                           outputs=keep)
+        out = solve_pieces(
+            batch, lp, s_max, edges=edges, soft=soft, n_iter=n_iter, method=method, outputs=keep
+        )
         if outputs is None:
             return LPOutputs(*(jnp.asarray(o) for o in out))
         return out
@@ -177,7 +212,9 @@ def solve(lp, s_max, *, edges, soft, n_iter, method="structured", outputs=None, 
     return in_pieces()
 
 
-def solve_pieces(batch, lp, s_max, *, edges, soft, n_iter, method="structured", outputs=OUTPUT_NAMES):
+def solve_pieces(
+    batch, lp, s_max, *, edges, soft, n_iter, method="structured", outputs=OUTPUT_NAMES
+):
     """The kernel outputs ``outputs`` (field names, as NumPy arrays) of ``method`` over the
     flattened ``batch``, in padded pieces of :data:`CPU_CHUNK_LPS` LPs
     (:data:`SIMPLEX_PIECE_LPS` for the simplex) on the default device (a CPU), on the worker
@@ -210,7 +247,7 @@ def solve_pieces(batch, lp, s_max, *, edges, soft, n_iter, method="structured", 
         multi = np.unravel_index(flat, batch)
         sub = []
         for a, n_core in zip(host, CORE_NDIM):
-            lead = a.shape[:a.ndim - n_core]  # as many axes as batch (see prepare), each full or 1
+            lead = a.shape[: a.ndim - n_core]  # as many axes as batch (see prepare), each full or 1
             sub.append(a[tuple(m if d > 1 else np.zeros_like(m) for m, d in zip(multi, lead))])
         real = n_real if method == "simplex" else None
         out = kernel(LPArrays(*sub), s_max, edges=edges, soft=soft, n_iter=budget, n_real=real)
@@ -220,7 +257,8 @@ def solve_pieces(batch, lp, s_max, *, edges, soft, n_iter, method="structured", 
         """Yields ``(idx, outputs)`` for the pieces of ``indices``, solved by the worker threads."""
         return pieces.map_on_cpu_workers(
             lambda piece: (piece[0], solve_piece(piece[1], len(piece[0]), budget)),
-            list(pieces.padded_pieces(indices, piece_lps)))
+            list(pieces.padded_pieces(indices, piece_lps)),
+        )
 
     outs = None
     for idx, res in run(np.arange(n_lps), first):
@@ -228,12 +266,12 @@ def solve_pieces(batch, lp, s_max, *, edges, soft, n_iter, method="structured", 
             outs = [np.empty((n_lps,) + r.shape[1:], r.dtype) for r in res]
         rows = slice(idx[0], idx[0] + len(idx))  # consecutive: a slice copies faster than an index
         for o, r in zip(outs, res):
-            o[rows] = r[:len(idx)]
+            o[rows] = r[: len(idx)]
     if first < n_iter:
         residual = outs[outputs.index("residual")]
         for idx, res in run(np.flatnonzero(~(residual < freeze)), n_iter):
             for o, r in zip(outs, res):
-                o[idx] = r[:len(idx)]
+                o[idx] = r[: len(idx)]
     by_name = dict(zip(outputs, outs))
     return tuple(by_name[k].reshape(shape + by_name[k].shape[1:]) for k in wanted)
 
@@ -241,23 +279,56 @@ def solve_pieces(batch, lp, s_max, *, edges, soft, n_iter, method="structured", 
 METHOD_NAMES = ("structured", "simplex")
 
 
-def solve_lps(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, dtype, method,
-              n_iter=None, outputs=None):
+def solve_lps(
+    points,
+    normals,
+    wrench,
+    mu,
+    fmax,
+    edges,
+    torsion,
+    s_max,
+    limits,
+    dtype,
+    method,
+    n_iter=None,
+    outputs=None,
+):
     """:func:`solve_safety_factor`'s work: validation, then :func:`solve` (its return value)."""
     if method not in METHOD_NAMES:
         raise ValueError(f"method must be 'structured' or 'simplex'; got {method!r}")
     if n_iter is None:
         n_iter = MAX_PIVOTS if method == "simplex" else N_ITERATIONS
     with jax.enable_x64(True):
-        prepared = validation.prepare_deferred(points, normals, wrench, mu, fmax, edges, torsion,
-                                               s_max, limits, dtype)
-        return solve(prepared.lp, jnp.asarray(s_max, prepared.dtype), n_iter=int(n_iter),
-                     method=method, outputs=outputs, check_values=prepared.check_values,
-                     **prepared.static)
+        prepared = validation.prepare_deferred(
+            points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, dtype
+        )
+        return solve(
+            prepared.lp,
+            jnp.asarray(s_max, prepared.dtype),
+            n_iter=int(n_iter),
+            method=method,
+            outputs=outputs,
+            check_values=prepared.check_values,
+            **prepared.static,
+        )
 
 
-def solve_safety_factor(points, normals, wrench, *, mu, fmax, edges=8, torsion=0.0, s_max=10.0,
-                        limits=None, dtype=None, n_iter=None, method="structured") -> SafetyFactorSolution:
+def solve_safety_factor(
+    points,
+    normals,
+    wrench,
+    *,
+    mu,
+    fmax,
+    edges=8,
+    torsion=0.0,
+    s_max=10.0,
+    limits=None,
+    dtype=None,
+    n_iter=None,
+    method="structured",
+) -> SafetyFactorSolution:
     """Solve safety-factor LPs, with diagnostics.
 
     Args:
@@ -285,8 +356,9 @@ def solve_safety_factor(points, normals, wrench, *, mu, fmax, edges=8, torsion=0
     Returns:
       :class:`SafetyFactorSolution` with leading axes the broadcast batch shape.
     """
-    out = solve_lps(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, dtype, method,
-                    n_iter)
+    out = solve_lps(
+        points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, dtype, method, n_iter
+    )
     return SafetyFactorSolution(out.s, out.status, out.residual, out.lam, out.dual)
 
 

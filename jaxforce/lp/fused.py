@@ -1,6 +1,7 @@
 """The safety-factor IPM fused into one kernel: one LP per lane, in contact-local coordinates.
 
-:mod:`jaxforce.lp.interior_point` writes the interior-point method with arrays ``(C, K, batch)``; XLA
+:mod:`jaxforce.lp.interior_point` writes the interior-point method with arrays ``(C, K, batch)``;
+XLA
 compiles each iteration into ~140 fused passes that read and write the iteration state in memory,
 so on a GPU it runs at the memory roof of that structure. Here
 the same Mehrotra predictor-corrector is written for *one LP whose every scalar is a lane vector*
@@ -21,10 +22,12 @@ scales). So ``A x``, ``A^T y`` and the normal matrix ``sum_c T_c (Phi diag(a) Ph
 data is its 21 nonzero entries of ``T_c`` instead of 6 K generator entries.
 
 The algorithm, scaling, starting point, freezing, best-iterate rule and status criteria are those
-of :func:`jaxforce.lp.interior_point.lp_kernel`; only the order of floating-point operations differs, and
+of :func:`jaxforce.lp.interior_point.lp_kernel`; only the order of floating-point operations
+differs, and
 step lengths use one division per step (``fraction / max(-dv / v)``) instead of one per entry.
 This path has no ``H`` rows and returns ``s``, status and residual (no multipliers): it serves the
-stability checks, the hot loop. LPs with limits or that need multipliers use the interior-point kernel.
+stability checks, the hot loop. LPs with limits or that need multipliers use the interior-point
+kernel.
 """
 
 from __future__ import annotations
@@ -43,8 +46,16 @@ from ..contacts import tangent_basis
 from . import pieces, scaling
 from .types import START_T, START_X, STEP_FRACTION, tolerances
 
-__all__ = ["CPU_LANES", "FusedOutputs", "GPU_LANES", "dual_in_original_rows", "lane_features", "n_features",
-           "solve_fused", "solve_lanes"]
+__all__ = [
+    "CPU_LANES",
+    "FusedOutputs",
+    "GPU_LANES",
+    "dual_in_original_rows",
+    "lane_features",
+    "n_features",
+    "solve_fused",
+    "solve_lanes",
+]
 
 
 class FusedOutputs(NamedTuple):
@@ -90,20 +101,26 @@ def _maximum_all(values):
     """Elementwise maximum of a list of lanes, as a balanced tree (short dependency chains)."""
     values = list(values)
     while len(values) > 1:
-        values = [jnp.maximum(values[i], values[i + 1]) if i + 1 < len(values) else values[i]
-                  for i in range(0, len(values), 2)]
+        values = [
+            jnp.maximum(values[i], values[i + 1]) if i + 1 < len(values) else values[i]
+            for i in range(0, len(values), 2)
+        ]
     return values[0]
 
 
 def _sum_all(values):
     values = list(values)
     while len(values) > 1:
-        values = [values[i] + values[i + 1] if i + 1 < len(values) else values[i] for i in range(0, len(values), 2)]
+        values = [
+            values[i] + values[i + 1] if i + 1 < len(values) else values[i]
+            for i in range(0, len(values), 2)
+        ]
     return values[0]
 
 
 def _phi(edges, soft):
     """Local coefficients ``phi_k`` (normal, t1, t2[, torsion]) of every generator column."""
+
     def clean(c):  # cos(pi / 2) is 6e-17, not 0: make structural zeros and units exact
         for exact in (0.0, 1.0, -1.0):
             if abs(c - exact) < 1e-15:
@@ -113,7 +130,9 @@ def _phi(edges, soft):
     cols = []
     for k in range(edges):
         angle = 2.0 * math.pi * k / edges
-        cols.append((1.0, clean(math.cos(angle)), clean(math.sin(angle))) + ((0.0,) if soft else ()))
+        cols.append(
+            (1.0, clean(math.cos(angle)), clean(math.sin(angle))) + ((0.0,) if soft else ())
+        )
     if soft:
         cols += [(1.0, 0.0, 0.0, 1.0), (1.0, 0.0, 0.0, -1.0)]
     return cols
@@ -138,12 +157,14 @@ def lane_features(points, normals, wrench, mu, fmax, torsion, s_max, *, edges, s
     residuals mean the same thing on both paths.
     """
     C = points.shape[-2]
-    lead = jnp.broadcast_shapes(points.shape[:-2], normals.shape[:-2], mu.shape[:-1], fmax.shape[:-1],
-                                torsion.shape[:-1])
+    lead = jnp.broadcast_shapes(
+        points.shape[:-2], normals.shape[:-2], mu.shape[:-1], fmax.shape[:-1], torsion.shape[:-1]
+    )
     points, normals = (jnp.broadcast_to(a, lead + (C, 3)) for a in (points, normals))
     mu, fmax, torsion = (jnp.broadcast_to(a, lead + (C,)) for a in (mu, fmax, torsion))
-    _, _, F, length, rho, v, bound = scaling.scale_lp(points, normals, wrench, mu, fmax, torsion, s_max, edges=edges,
-                                                     soft=soft)
+    _, _, F, length, rho, v, bound = scaling.scale_lp(
+        points, normals, wrench, mu, fmax, torsion, s_max, edges=edges, soft=soft
+    )
 
     t1, t2 = tangent_basis(normals)
     share = (fmax / F[..., None])[..., None]  # (.., C, 1)
@@ -153,16 +174,24 @@ def lane_features(points, normals, wrench, mu, fmax, torsion, s_max, *, edges, s
     for d in cols:  # force part, then torque part p x d / length
         rows.append(d)
         rows.append(jnp.cross(points, d) * inv_length)
-    per_contact = [jnp.concatenate(rows[2 * j:2 * j + 2], axis=-1) for j in range(3)]  # 3 x (.., C, 6)
+    per_contact = [
+        jnp.concatenate(rows[2 * j : 2 * j + 2], axis=-1) for j in range(3)
+    ]  # 3 x (.., C, 6)
     if soft:
         per_contact.append(share * torsion[..., None] * normals * inv_length)  # torque part only
     contact_rows = jnp.concatenate(per_contact, axis=-1)  # (.., C, 18 [+ 3])
 
     batch = rho.shape
     v_norm = jnp.linalg.norm(v, axis=-1)
-    contact_rows = jnp.broadcast_to(contact_rows.reshape(lead + (-1,)), batch + (contact_rows.shape[-2] * contact_rows.shape[-1],))
-    lp_rows = jnp.concatenate([jnp.broadcast_to(v, batch + (6,))] + [
-        jnp.broadcast_to(a, batch)[..., None] for a in (bound, rho, v_norm)], axis=-1)
+    contact_rows = jnp.broadcast_to(
+        contact_rows.reshape(lead + (-1,)),
+        batch + (contact_rows.shape[-2] * contact_rows.shape[-1],),
+    )
+    lp_rows = jnp.concatenate(
+        [jnp.broadcast_to(v, batch + (6,))]
+        + [jnp.broadcast_to(a, batch)[..., None] for a in (bound, rho, v_norm)],
+        axis=-1,
+    )
     feats = jnp.concatenate([contact_rows, lp_rows], axis=-1)
     return feats.reshape(-1, feats.shape[-1]).T, batch
 
@@ -173,13 +202,13 @@ def _unpack(rows, C, soft):
     per = 18 + (3 if soft else 0)
     T = []
     for c in range(C):
-        r = rows[c * per:(c + 1) * per]
-        cols = [list(r[6 * j:6 * j + 6]) for j in range(3)]
+        r = rows[c * per : (c + 1) * per]
+        cols = [list(r[6 * j : 6 * j + 6]) for j in range(3)]
         if soft:
             cols.append([None, None, None] + list(r[18:21]))
         T.append(cols[:J])
     base = C * per
-    v = list(rows[base:base + 6])
+    v = list(rows[base : base + 6])
     bound, rho, v_norm = rows[base + 6], rows[base + 7], rows[base + 8]
     return T, v, bound, rho, v_norm
 
@@ -190,7 +219,8 @@ def _unpack(rows, C, soft):
 
 
 def _cholesky(M, floor, huge):
-    """Lower Cholesky factor of the 6 x 6 lanes ``M[i][j]`` (i >= j), as :func:`jaxforce.lp.linalg.cholesky`:
+    """Lower Cholesky factor of the 6 x 6 lanes ``M[i][j]`` (i >= j), as
+    :func:`jaxforce.lp.linalg.cholesky`:
     a pivot at or below ``floor`` becomes ``huge`` (that direction is dropped from the step)."""
     R = len(M)
     L = [[None] * R for _ in range(R)]
@@ -250,7 +280,10 @@ def solve_lanes(load_rows, *, C, edges, soft, n_iter, s_max, dtype):
             return [_dot([(phi[k][j], xc[k]) for k in range(K)]) for j in range(J)]
 
         def wrench(ell):  # sum_c T_c ell_c
-            return [_dot([(T[c][j][i], ell[c][j]) for c in range(C) for j in range(J)]) for i in range(6)]
+            return [
+                _dot([(T[c][j][i], ell[c][j]) for c in range(C) for j in range(J)])
+                for i in range(6)
+            ]
 
         def transpose_cols(y):  # A^T y, per column: phi_k . (T_c^T y)
             out = []
@@ -278,7 +311,9 @@ def solve_lanes(load_rows, *, C, edges, soft, n_iter, s_max, dtype):
             gap = jnp.abs(_sum_all(pu) + bound * pq - t) / (1.0 + jnp.abs(t))
             err = jnp.maximum(jnp.maximum(primal, dual), gap)
             # the uncertainty the balance residual leaves in s (see interior_point.lp_kernel)
-            unc = _maximum_all([jnp.abs(r) for r in r_E]) / jnp.maximum(v_norm * jnp.maximum(t, rho), tiny)
+            unc = _maximum_all([jnp.abs(r) for r in r_E]) / jnp.maximum(
+                v_norm * jnp.maximum(t, rho), tiny
+            )
             return err, unc
 
         def max_step(inv_vals, steps, frac):
@@ -311,9 +346,15 @@ def solve_lanes(load_rows, *, C, edges, soft, n_iter, s_max, dtype):
                     for jj in range(j + 1):
                         w = [phi[k][j] * phi[k][jj] for k in range(K)]
                         diag = _dot(list(zip(w, a[c])))
-                        S[j][jj] = S[jj][j] = diag - alpha[c] * la[j] * la[jj] if diag is not None else \
-                            -(alpha[c] * la[j] * la[jj])
-                W = [[_dot([(T[c][j][i], S[j][jj]) for j in range(J)]) for jj in range(J)] for i in range(6)]
+                        S[j][jj] = S[jj][j] = (
+                            diag - alpha[c] * la[j] * la[jj]
+                            if diag is not None
+                            else -(alpha[c] * la[j] * la[jj])
+                        )
+                W = [
+                    [_dot([(T[c][j][i], S[j][jj]) for j in range(J)]) for jj in range(J)]
+                    for i in range(6)
+                ]
                 for i in range(6):
                     for ii in range(i + 1):
                         M[i][ii] = M[i][ii] + _dot([(W[i][jj], T[c][jj][ii]) for jj in range(J)])
@@ -351,10 +392,16 @@ def solve_lanes(load_rows, *, C, edges, soft, n_iter, s_max, dtype):
 
             def steps(d, frac):
                 dx, dzx, dt, dzt, du, dpu, dq, dpq, _ = d
-                ap = max_step([e for c in inv_x for e in c] + [inv_t] + inv_u + [inv_q],
-                              [e for c in dx for e in c] + [dt] + du + [dq], frac)
-                ad = max_step([e for c in inv_zx for e in c] + [inv_zt] + inv_pu + [inv_pq],
-                              [e for c in dzx for e in c] + [dzt] + dpu + [dpq], frac)
+                ap = max_step(
+                    [e for c in inv_x for e in c] + [inv_t] + inv_u + [inv_q],
+                    [e for c in dx for e in c] + [dt] + du + [dq],
+                    frac,
+                )
+                ad = max_step(
+                    [e for c in inv_zx for e in c] + [inv_zt] + inv_pu + [inv_pq],
+                    [e for c in dzx for e in c] + [dzt] + dpu + [dpq],
+                    frac,
+                )
                 return ap, ad
 
             def complementarity(P, Z):
@@ -364,7 +411,12 @@ def solve_lanes(load_rows, *, C, edges, soft, n_iter, s_max, dtype):
                 return [e for c in xs for e in c] + [t_] + list(us) + [q_]
 
             def unflat(vals):
-                return ([vals[c * K:(c + 1) * K] for c in range(C)], vals[C * K], vals[C * K + 1:C * K + 1 + C], vals[-1])
+                return (
+                    [vals[c * K : (c + 1) * K] for c in range(C)],
+                    vals[C * K],
+                    vals[C * K + 1 : C * K + 1 + C],
+                    vals[-1],
+                )
 
             P = flat(x, t, u, q)
             Z = flat(zx, zt, pu, pq)
@@ -380,25 +432,33 @@ def solve_lanes(load_rows, *, C, edges, soft, n_iter, s_max, dtype):
                 ap, ad = steps(d, 1.0 + (fraction - 1.0) * jax.lax.convert_element_type(p, dtype))
                 dP = flat(d[0], d[2], d[4], d[6])
                 dZ = flat(d[1], d[3], d[5], d[7])
-                mu_aff = complementarity([e + ap * de for e, de in zip(P, dP)],
-                                         [e + ad * de for e, de in zip(Z, dZ)]) * (1.0 / N)
+                mu_aff = complementarity(
+                    [e + ap * de for e, de in zip(P, dP)], [e + ad * de for e, de in zip(Z, dZ)]
+                ) * (1.0 / N)
                 ratio = jnp.clip(mu_aff / jnp.maximum(mu_c, tiny), 0.0, 1.0)
                 return dP, dZ, d[8], ratio * ratio * ratio * mu_c, ap, ad
 
             none = [zeros] * len(P)
-            dP, dZ, dy, _, ap, ad = jax.lax.fori_loop(0, 2, newton_pass, (none, none, [zeros] * 6, zeros, zeros, zeros))
+            dP, dZ, dy, _, ap, ad = jax.lax.fori_loop(
+                0, 2, newton_pass, (none, none, [zeros] * 6, zeros, zeros, zeros)
+            )
             dx, dt, du, dq = unflat(dP)
             dzx, dzt, dpu, dpq = unflat(dZ)
 
             def upd(val, step, alpha_):
                 return jnp.maximum(val + alpha_ * step, tiny)
 
-            return ([[upd(x[c][k], dx[c][k], ap) for k in range(K)] for c in range(C)],
-                    [[upd(zx[c][k], dzx[c][k], ad) for k in range(K)] for c in range(C)],
-                    upd(t, dt, ap), upd(zt, dzt, ad),
-                    [upd(u[c], du[c], ap) for c in range(C)], [upd(pu[c], dpu[c], ad) for c in range(C)],
-                    upd(q, dq, ap), upd(pq, dpq, ad),
-                    [y[i] + ad * dy[i] for i in range(6)])
+            return (
+                [[upd(x[c][k], dx[c][k], ap) for k in range(K)] for c in range(C)],
+                [[upd(zx[c][k], dzx[c][k], ad) for k in range(K)] for c in range(C)],
+                upd(t, dt, ap),
+                upd(zt, dzt, ad),
+                [upd(u[c], du[c], ap) for c in range(C)],
+                [upd(pu[c], dpu[c], ad) for c in range(C)],
+                upd(q, dq, ap),
+                upd(pq, dpq, ad),
+                [y[i] + ad * dy[i] for i in range(6)],
+            )
 
         return residuals, measure, iteration
 
@@ -409,10 +469,17 @@ def solve_lanes(load_rows, *, C, edges, soft, n_iter, s_max, dtype):
     zeros = rho * 0.0
     ones = zeros + 1.0
     t0 = start_t * bound
-    state0 = ([[ones * (start_x / K) for _ in range(K)] for _ in range(C)],
-              [[ones for _ in range(K)] for _ in range(C)],
-              t0, ones, [ones * (1.0 - start_x) for _ in range(C)], [ones for _ in range(C)],
-              bound - t0, ones, [zeros for _ in range(6)])
+    state0 = (
+        [[ones * (start_x / K) for _ in range(K)] for _ in range(C)],
+        [[ones for _ in range(K)] for _ in range(C)],
+        t0,
+        ones,
+        [ones * (1.0 - start_x) for _ in range(C)],
+        [ones for _ in range(C)],
+        bound - t0,
+        ones,
+        [zeros for _ in range(6)],
+    )
     inf = zeros + np.inf
     best0 = (t0, inf, inf)
 
@@ -465,8 +532,15 @@ def _pallas_solve(feats, *, C, edges, soft, n_iter, s_max, block, num_warps, int
     dtype = feats.dtype
 
     def kernel(f_ref, s_ref, status_ref, res_ref, it_ref, y_ref):
-        *out, y = solve_lanes(lambda: [f_ref[j, :] for j in range(F)], C=C, edges=edges, soft=soft, n_iter=n_iter,
-                              s_max=s_max, dtype=dtype)
+        *out, y = solve_lanes(
+            lambda: [f_ref[j, :] for j in range(F)],
+            C=C,
+            edges=edges,
+            soft=soft,
+            n_iter=n_iter,
+            s_max=s_max,
+            dtype=dtype,
+        )
         for ref, value in zip((s_ref, status_ref, res_ref, it_ref), out):
             ref[...] = value
         for j in range(6):
@@ -478,9 +552,13 @@ def _pallas_solve(feats, *, C, edges, soft, n_iter, s_max, block, num_warps, int
     lane = pl.BlockSpec((block,), lambda i: (i,))
     return pl.pallas_call(
         kernel,
-        out_shape=(jax.ShapeDtypeStruct((n,), dtype), jax.ShapeDtypeStruct((n,), jnp.int32),
-                   jax.ShapeDtypeStruct((n,), dtype), jax.ShapeDtypeStruct((n,), jnp.int32),
-                   jax.ShapeDtypeStruct((6, n), dtype)),
+        out_shape=(
+            jax.ShapeDtypeStruct((n,), dtype),
+            jax.ShapeDtypeStruct((n,), jnp.int32),
+            jax.ShapeDtypeStruct((n,), dtype),
+            jax.ShapeDtypeStruct((n,), jnp.int32),
+            jax.ShapeDtypeStruct((6, n), dtype),
+        ),
         grid=(n // block,),
         in_specs=[pl.BlockSpec((F, block), lambda i: (0, i))],
         out_specs=(lane,) * 4 + (pl.BlockSpec((6, block), lambda i: (0, i)),),
@@ -494,22 +572,49 @@ def _features_jit(points, normals, wrench, mu, fmax, torsion, *, edges, soft, s_
     return lane_features(points, normals, wrench, mu, fmax, torsion, s_max, edges=edges, soft=soft)
 
 
-@functools.partial(jax.jit, static_argnames=("C", "edges", "soft", "n_iter", "s_max", "backend", "block",
-                                             "num_warps"))
+@functools.partial(
+    jax.jit,
+    static_argnames=("C", "edges", "soft", "n_iter", "s_max", "backend", "block", "num_warps"),
+)
 def _solve_features_jit(feats, *, C, edges, soft, n_iter, s_max, backend, block, num_warps):
     if backend == "xla":
         rows = list(feats)
-        *out, y = solve_lanes(lambda: rows, C=C, edges=edges, soft=soft, n_iter=n_iter, s_max=s_max,
-                              dtype=feats.dtype)
+        *out, y = solve_lanes(
+            lambda: rows, C=C, edges=edges, soft=soft, n_iter=n_iter, s_max=s_max, dtype=feats.dtype
+        )
         out = (*out, jnp.stack(y))
     else:
-        out = _pallas_solve(feats, C=C, edges=edges, soft=soft, n_iter=n_iter, s_max=s_max, block=block,
-                            num_warps=num_warps, interpret=backend == "interpret")
+        out = _pallas_solve(
+            feats,
+            C=C,
+            edges=edges,
+            soft=soft,
+            n_iter=n_iter,
+            s_max=s_max,
+            block=block,
+            num_warps=num_warps,
+            interpret=backend == "interpret",
+        )
     return out
 
 
-def solve_fused(points, normals, wrench, mu, fmax, torsion, *, edges, soft, n_iter, s_max, backend=None,
-                block=BLOCK_LANES, num_warps=NUM_WARPS, piece_lanes=None):
+def solve_fused(
+    points,
+    normals,
+    wrench,
+    mu,
+    fmax,
+    torsion,
+    *,
+    edges,
+    soft,
+    n_iter,
+    s_max,
+    backend=None,
+    block=BLOCK_LANES,
+    num_warps=NUM_WARPS,
+    piece_lanes=None,
+):
     """``(s, status, residual, iterations, y)`` of the LPs: ``y`` with shape ``batch + (6,)`` (the
     equality multipliers in the scaled LP's rows, see :func:`dual_in_original_rows`), the others
     with the broadcast batch shape.
@@ -526,10 +631,18 @@ def solve_fused(points, normals, wrench, mu, fmax, torsion, *, edges, soft, n_it
     if backend not in ("pallas", "xla", "interpret"):
         raise ValueError(f"backend must be 'pallas', 'xla', 'interpret' or None; got {backend!r}")
     C = points.shape[-2]
-    feats, batch = _features_jit(points, normals, wrench, mu, fmax, torsion, edges=edges, soft=soft,
-                                 s_max=float(s_max))
-    kw = dict(C=C, edges=edges, soft=soft, n_iter=int(n_iter), s_max=float(s_max), backend=backend,
-              num_warps=num_warps)
+    feats, batch = _features_jit(
+        points, normals, wrench, mu, fmax, torsion, edges=edges, soft=soft, s_max=float(s_max)
+    )
+    kw = dict(
+        C=C,
+        edges=edges,
+        soft=soft,
+        n_iter=int(n_iter),
+        s_max=float(s_max),
+        backend=backend,
+        num_warps=num_warps,
+    )
     if backend == "xla":
         piece_lanes, block = piece_lanes or CPU_LANES, 1
     else:
@@ -540,19 +653,27 @@ def solve_fused(points, normals, wrench, mu, fmax, torsion, *, edges, soft, n_it
     if backend == "xla":  # host memory: NumPy slices, no dispatch per piece
         feats = np.asarray(feats)
         outs = [np.empty(n, dt) for dt in (feats.dtype, np.int32, feats.dtype, np.int32)] + [
-            np.empty((6, n), feats.dtype)]
+            np.empty((6, n), feats.dtype)
+        ]
         for idx, lanes in pieces.padded_pieces(np.arange(n), piece_lanes):
-            for o, r in zip(outs, _solve_features_jit(jnp.asarray(feats[:, lanes]), block=block, **kw)):
-                o[..., idx] = np.asarray(r)[..., :len(idx)]
+            for o, r in zip(
+                outs, _solve_features_jit(jnp.asarray(feats[:, lanes]), block=block, **kw)
+            ):
+                o[..., idx] = np.asarray(r)[..., : len(idx)]
         *outs, y = outs
-        return FusedOutputs(*(jnp.asarray(o.reshape(batch)) for o in outs),
-                            jnp.asarray(y.T.reshape(batch + (6,))))
+        return FusedOutputs(
+            *(jnp.asarray(o.reshape(batch)) for o in outs), jnp.asarray(y.T.reshape(batch + (6,)))
+        )
     # device memory: pad once, then fixed-size dynamic slices (one compiled shape for all)
     total = -(-n // piece_lanes) * piece_lanes
     if total != n:
-        feats = jnp.concatenate([feats, jnp.broadcast_to(feats[:, -1:], (feats.shape[0], total - n))], axis=1)
-    parts = [_solve_features_jit(_lane_slice(feats, jnp.int32(start), piece_lanes), block=block, **kw)
-              for start in range(0, total, piece_lanes)]
+        feats = jnp.concatenate(
+            [feats, jnp.broadcast_to(feats[:, -1:], (feats.shape[0], total - n))], axis=1
+        )
+    parts = [
+        _solve_features_jit(_lane_slice(feats, jnp.int32(start), piece_lanes), block=block, **kw)
+        for start in range(0, total, piece_lanes)
+    ]
     *outs, y = (jnp.concatenate(p, axis=-1)[..., :n] for p in zip(*parts))
     return FusedOutputs(*(o.reshape(batch) for o in outs), y.T.reshape(batch + (6,)))
 
@@ -560,8 +681,9 @@ def solve_fused(points, normals, wrench, mu, fmax, torsion, *, edges, soft, n_it
 def dual_in_original_rows(y, points, normals, wrench, mu, fmax, torsion, s_max, *, edges, soft):
     """The fused kernel's ``y`` (scaled rows) in the original rows' units, as the structured
     solver reports its dual: ``y * row_scale / rho`` (:func:`jaxforce.lp.scaling.scale_lp`)."""
-    _, row_scale, _, _, rho, _, _ = scaling.scale_lp(points, normals, wrench, mu, fmax, torsion, s_max, edges=edges,
-                                                    soft=soft)
+    _, row_scale, _, _, rho, _, _ = scaling.scale_lp(
+        points, normals, wrench, mu, fmax, torsion, s_max, edges=edges, soft=soft
+    )
     return y * row_scale / rho[..., None]
 
 

@@ -15,13 +15,14 @@ import numpy as np
 
 from ..contacts import contact_generators, generators_per_contact
 from . import certify, dispatch, validation
-from .types import MAX_PIVOTS, N_ITERATIONS, LPArrays, LPOutputs, Status
+from .types import MAX_PIVOTS, N_ITERATIONS, OUTPUT_NAMES, LPArrays, LPOutputs, Status
 
 __all__ = ["safety_factor"]
 
 
-def safety_factor(points, normals, wrench, *, mu, fmax, edges=8, torsion=0.0, s_max=10.0, limits=None,
-                  dtype=None):
+def safety_factor(
+    points, normals, wrench, *, mu, fmax, edges=8, torsion=0.0, s_max=10.0, limits=None, dtype=None
+):
     """Safety factors ``s* (...,)`` of contact sets against wrenches (``s* >= 1``: stable).
 
     Arguments as :func:`jaxforce.solve_safety_factor`.
@@ -45,54 +46,91 @@ def safety_factor(points, normals, wrench, *, mu, fmax, edges=8, torsion=0.0, s_
     multipliers: a valid subgradient-type element, not a unique gradient.
     """
     with jax.enable_x64(True):
-        prepared = validation.prepare(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, dtype)
-        return _differentiable_s(*prepared.lp, jnp.asarray(s_max, prepared.dtype), prepared.edges,
-                                 prepared.soft)
+        prepared = validation.prepare(
+            points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, dtype
+        )
+        return _differentiable_s(
+            *prepared.lp, jnp.asarray(s_max, prepared.dtype), prepared.edges, prepared.soft
+        )
 
 
-def _concrete(lp, s_max):
-    return all(validation.is_concrete(a) for a in (*lp, s_max))
+def _concrete(*arrays):
+    """Whether every one of ``arrays`` holds values (not a tracer)."""
+    return all(validation.is_concrete(a) for a in arrays)
+
+
+def _solve(lp, s_max, edges, soft, method, n_iter):
+    """:func:`jaxforce.lp.dispatch.solve`'s outputs: NumPy arrays for concrete inputs (so that
+    they stay values inside a trace of the JVP), else traced JAX arrays."""
+    kw = dict(edges=edges, soft=soft, n_iter=n_iter, method=method)
+    if _concrete(*lp, s_max):
+        return LPOutputs(*dispatch.solve(lp, s_max, outputs=OUTPUT_NAMES, **kw))
+    return dispatch.solve(lp, s_max, **kw)
 
 
 def _exact(lp, s_max, edges, soft):
     """The simplex's :class:`~jaxforce.lp.types.LPOutputs`, with the interior-point method's in
     place of those of LPs the simplex leaves INACCURATE."""
-    fast = dispatch.solve(lp, s_max, edges=edges, soft=soft, n_iter=MAX_PIVOTS, method="simplex")
+    fast = _solve(lp, s_max, edges, soft, "simplex", MAX_PIVOTS)
 
-    def with_interior_point(fast):
-        slow = dispatch.solve(lp, s_max, edges=edges, soft=soft, n_iter=N_ITERATIONS, method="structured")
+    def with_interior_point(fast, lp, s_max):
+        slow = _solve(lp, s_max, edges, soft, "structured", N_ITERATIONS)
         bad = fast.status != Status.CONVERGED
-        return LPOutputs(*(jnp.where(bad.reshape(bad.shape + (1,) * (f.ndim - bad.ndim)), i, f)
-                           for f, i in zip(fast, slow)))
+        return LPOutputs(
+            *(
+                jnp.where(bad.reshape(bad.shape + (1,) * (f.ndim - bad.ndim)), i, f)
+                for f, i in zip(fast, slow)
+            )
+        )
 
-    if _concrete(lp, s_max):
-        return fast if bool(np.all(np.asarray(fast.status) == Status.CONVERGED)) else with_interior_point(fast)
-    return jax.lax.cond(jnp.all(fast.status == Status.CONVERGED), lambda f: f, with_interior_point, fast)
+    if isinstance(fast.status, np.ndarray):
+        if np.all(fast.status == Status.CONVERGED):
+            return fast
+        return with_interior_point(fast, lp, s_max)
+    return jax.lax.cond(
+        jnp.all(fast.status == Status.CONVERGED),
+        lambda f, *_: f,
+        with_interior_point,
+        fast,
+        lp,
+        s_max,
+    )
 
 
 def _certified_s(out, lp, s_max, edges, soft):
     """``out.s``, where concrete with its INACCURATE LPs solved again as
     :func:`jaxforce.certified_safety_factor` does."""
-    if not _concrete(lp, s_max):
+    if not isinstance(out.status, np.ndarray):
         return out.s
-    status = np.asarray(out.status)
+    status = out.status
     idx = np.flatnonzero(status.ravel() != Status.CONVERGED)
     if not idx.size:
         return out.s
     s = np.array(out.s)
     limits = (lp.H, lp.h) if lp.H.shape[-2] else None
     torsion = lp.torsion if soft else 0.0
-    s.reshape(-1)[idx] = certify.resolve_float64(idx, s.shape, lp.points, lp.normals, lp.wrench, lp.mu, lp.fmax,
-                                                 edges, torsion, float(s_max), limits)
-    return jnp.asarray(s, out.s.dtype)
+    s.reshape(-1)[idx] = certify.resolve_float64(
+        idx,
+        s.shape,
+        lp.points,
+        lp.normals,
+        lp.wrench,
+        lp.mu,
+        lp.fmax,
+        edges,
+        torsion,
+        float(s_max),
+        limits,
+    )
+    return s
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(9, 10))
 def _differentiable_s(points, normals, wrench, mu, fmax, torsion, H, h, s_max, edges, soft):
     lp = LPArrays(points, normals, wrench, mu, fmax, torsion, H, h)
-    fast = dispatch.solve(lp, s_max, edges=edges, soft=soft, n_iter=MAX_PIVOTS, method="simplex")
-    if _concrete(lp, s_max):
-        return _certified_s(fast, lp, s_max, edges, soft)
+    fast = _solve(lp, s_max, edges, soft, "simplex", MAX_PIVOTS)
+    if isinstance(fast.status, np.ndarray):
+        return jnp.asarray(_certified_s(fast, lp, s_max, edges, soft))
     return _exact(lp, s_max, edges, soft).s
 
 
@@ -108,11 +146,15 @@ def _differentiable_s_jvp(edges, soft, primals, tangents):
     K = generators_per_contact(edges, soft)
 
     def lagrangian(points, normals, wrench, mu, fmax, torsion, H, h):
-        G = contact_generators(points, normals, mu, edges=edges, torsion=torsion if soft else None)  # (.., C, K, 6)
+        G = contact_generators(
+            points, normals, mu, edges=edges, torsion=torsion if soft else None
+        )  # (.., C, K, 6)
         G = G.reshape(G.shape[:-3] + (C * K, 6))
         balance = jnp.sum(G * lam[..., :, None], axis=-2) + s[..., None] * wrench
         value = jnp.sum(y * balance, axis=-1)
-        value = value + jnp.sum(pu * (fmax - jnp.sum(lam.reshape(lam.shape[:-1] + (C, K)), axis=-1)), axis=-1)
+        value = value + jnp.sum(
+            pu * (fmax - jnp.sum(lam.reshape(lam.shape[:-1] + (C, K)), axis=-1)), axis=-1
+        )
         if H.shape[-2]:
             value = value + jnp.sum(pr * (h - jnp.sum(H * lam[..., None, :], axis=-1)), axis=-1)
         return value
@@ -121,5 +163,3 @@ def _differentiable_s_jvp(edges, soft, primals, tangents):
     saturated = s >= s_max * (1.0 - 1e-9)
     ds = jnp.where(saturated, 0.0, jnp.broadcast_to(ds, s.shape))
     return s, ds
-
-

@@ -16,8 +16,8 @@ How it is solved (written for one LP, batched at the edge):
   iterations cannot divide by its zeros, and a batch stops once all of its problems are frozen.
 * Structure. The per-contact budget rows are block-diagonal: they are eliminated with
   Sherman-Morrison, so the normal equations shrink to a ``(6 + m) x (6 + m)`` Schur complement
-  (6 equilibrium rows plus the ``m`` rows of ``H``), factorized by :func:`jaxforce.lp.linalg.
-  cholesky`. A pivot that vanishes (a rank-deficient grasp, e.g. one contact cannot span six
+  (6 equilibrium rows plus the ``m`` rows of ``H``), factorized by
+  :func:`jaxforce.lp.linalg.cholesky`. A pivot that vanishes (a rank-deficient grasp, e.g. one contact cannot span six
   wrench directions) is replaced by a huge one, which drops that direction from the step
   instead of dividing by zero.
 * No NaN inside jit: divisions are guarded, iterates are clipped to stay positive, and every
@@ -37,6 +37,8 @@ from . import linalg, scaling
 from .types import START_T, START_X, STEP_FRACTION, LPOutputs, Status, tolerances
 
 __all__ = ["lp_kernel", "solve_batched"]
+
+
 def _combine(c, A):
     """``sum_i c_i A_i``: ``c (R, ...)``, ``A (R, C, K, ...)`` -> ``(C, K, ...)``."""
     return jnp.sum(c[:, None, None] * A, axis=0)
@@ -61,7 +63,6 @@ def _to_trailing(x, n_core):
 
 
 def _to_leading(x, n_core):
-    n_lead = x.ndim - n_core
     return jnp.transpose(x, tuple(range(n_core, x.ndim)) + tuple(range(n_core)))
 
 
@@ -88,18 +89,28 @@ def lp_kernel(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges,
     tiny = jnp.asarray(np.sqrt(np.finfo(dtype).tiny), dtype)
 
     # ---- scaling (batch leading) ----------------------------------------------------------
-    lead_cfg = jnp.broadcast_shapes(points.shape[:-2], normals.shape[:-2], mu.shape[:-1], fmax.shape[:-1],
-                                    torsion.shape[:-1], H.shape[:-2], h.shape[:-1])
+    lead_cfg = jnp.broadcast_shapes(
+        points.shape[:-2],
+        normals.shape[:-2],
+        mu.shape[:-1],
+        fmax.shape[:-1],
+        torsion.shape[:-1],
+        H.shape[:-2],
+        h.shape[:-1],
+    )
     points = jnp.broadcast_to(points, lead_cfg + (C, 3))
     normals = jnp.broadcast_to(normals, lead_cfg + (C, 3))
     mu = jnp.broadcast_to(mu, lead_cfg + (C,))
     fmax = jnp.broadcast_to(fmax, lead_cfg + (C,))
     torsion = jnp.broadcast_to(torsion, lead_cfg + (C,))
-    A, row_scale, _, _, rho, v, T = scaling.scale_lp(points, normals, wrench, mu, fmax, torsion, s_max, edges=edges,
-                                             soft=soft)
+    A, row_scale, _, _, rho, v, T = scaling.scale_lp(
+        points, normals, wrench, mu, fmax, torsion, s_max, edges=edges, soft=soft
+    )
     if m:
         Hs, hs, hnorm = scaling.scaled_limits(H, h, fmax, C, K)
-        A = jnp.concatenate([A, jnp.broadcast_to(Hs, lead_cfg + Hs.shape[-3:])], axis=-3)  # (.., 6 + m, C, K)
+        A = jnp.concatenate(
+            [A, jnp.broadcast_to(Hs, lead_cfg + Hs.shape[-3:])], axis=-3
+        )  # (.., 6 + m, C, K)
     else:
         hs = jnp.zeros(lead_cfg + (0,), dtype)
     R = 6 + m
@@ -120,8 +131,13 @@ def lp_kernel(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges,
     N = CK + 1 + C + m + 1
 
     def split(vec):
-        return (vec[:CK].reshape((C, K) + vec.shape[1:]), vec[CK], vec[CK + 1:CK + 1 + C],
-                vec[CK + 1 + C:N - 1], vec[N - 1])
+        return (
+            vec[:CK].reshape((C, K) + vec.shape[1:]),
+            vec[CK],
+            vec[CK + 1 : CK + 1 + C],
+            vec[CK + 1 + C : N - 1],
+            vec[N - 1],
+        )
 
     def join(x, t, u, r, q):
         return jnp.concatenate([x.reshape((CK,) + x.shape[2:]), t[None], u, r, q[None]], axis=0)
@@ -214,7 +230,9 @@ def lp_kernel(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges,
         vpad = jnp.concatenate([v, jnp.zeros((m,) + v.shape[1:], dtype)], axis=0)
         # Entry by entry over the lower triangle: one product tensor (R, R, C, K, ...) would be
         # materialized by XLA instead of fused into its reduction.
-        if R > linalg.UNROLL_MAX_ROWS:  # a contraction: R (R + 1) / 2 unrolled reductions compile slowly
+        if (
+            R > linalg.UNROLL_MAX_ROWS
+        ):  # a contraction: R (R + 1) / 2 unrolled reductions compile slowly
             M = jnp.einsum("ick...,jck...->ij...", A, B)
         else:
             entries = {}
@@ -252,7 +270,13 @@ def lp_kernel(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges,
 
     xf, tf = START_X, START_T
     t0 = tf * T_full
-    P0 = join(const(xf / K, CK).reshape((C, K) + batch), t0, const(1.0 - xf, C), const(1.0, m), T_full - t0)
+    P0 = join(
+        const(xf / K, CK).reshape((C, K) + batch),
+        t0,
+        const(1.0 - xf, C),
+        const(1.0, m),
+        T_full - t0,
+    )
     Z0 = const(1.0, N)
     y0 = const(0.0, 6)
     inf = jnp.full(batch, np.inf, dtype)
@@ -272,7 +296,9 @@ def lp_kernel(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges,
     _, (P, Z, y, best) = jax.lax.while_loop(running, step, (0, (P0, Z0, y0, (P0, Z0, y0, inf))))
     err = measure(P, Z, residuals(P, Z, y))
     better = err < best[3]
-    P, Z, y, residual = jax.tree_util.tree_map(lambda b, c: jnp.where(better, c, b), best, (P, Z, y, err))
+    P, Z, y, residual = jax.tree_util.tree_map(
+        lambda b, c: jnp.where(better, c, b), best, (P, Z, y, err)
+    )
     # The balance residual r_E = A x + v t is absolute; what it leaves uncertain in s is
     # |r_E| / |w_hat| (v t = w_hat s). Where the load is tiny next to the grasp's capacity (rho =
     # cap / s_max, so |v| << 1), a small r_E can hide any s: a load no grasp resists once ended
@@ -282,7 +308,9 @@ def lp_kernel(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges,
     r_E = residuals(P, Z, y)[2]
     v_norm = jnp.sqrt(jnp.sum(v * v, axis=0))
     rho_t = jnp.broadcast_to(rho, batch)
-    s_uncertainty = jnp.max(jnp.abs(r_E), axis=0) / jnp.maximum(v_norm * jnp.maximum(t, rho_t), tiny)
+    s_uncertainty = jnp.max(jnp.abs(r_E), axis=0) / jnp.maximum(
+        v_norm * jnp.maximum(t, rho_t), tiny
+    )
 
     ok = jnp.isfinite(residual) & (residual < tolerances(dtype).converged)
     ok = ok & (s_uncertainty < tolerances(dtype).s_uncertainty)
@@ -295,7 +323,9 @@ def lp_kernel(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges,
     # the scaled Lagrangian is rho * (s + dual^T (G lam + s w) + pu_o (fmax - S lam) + ...).
     _, _, pu, pr, _ = split(Z)
     budget_dual = _to_leading(pu, 1) / (rho[..., None] * fmax)
-    limit_dual = (_to_leading(pr, 1) / (rho[..., None] * hnorm)) if m else jnp.zeros(batch + (0,), dtype)
+    limit_dual = (
+        (_to_leading(pr, 1) / (rho[..., None] * hnorm)) if m else jnp.zeros(batch + (0,), dtype)
+    )
     residual = jnp.where(jnp.isfinite(residual), residual, inf)
     return LPOutputs(s, status, residual, lam, dual, budget_dual, limit_dual)
 

@@ -33,6 +33,7 @@ def cholesky(M, floor):
         return jnp.where(rows == j, ljj, col)
 
     if R > UNROLL_MAX_ROWS:
+
         def column(j, L):
             # L's columns j.. are still zero, so the full sum subtracts exactly columns < j.
             col = M[:, j] - jnp.sum(L * L[j][None], axis=1)
@@ -53,6 +54,7 @@ def cholesky_solve(L, b):
     """Solve ``L L^T x = b`` (``L (R, R, ...)``, ``b (R, ...)``) by column-oriented substitution."""
     R = L.shape[0]
     if R > UNROLL_MAX_ROWS:
+
         def forward(i, zx):
             z, x = zx
             xi = z[i] / L[i, i]

@@ -20,7 +20,8 @@ __all__ = ["CPU_WORKERS", "fetcher", "in_pieces", "map_on_cpu_workers", "padded_
 
 
 def fetcher(out, to_host):
-    """``out`` itself, or with ``to_host`` (field names of the NamedTuple ``out``) a function that returns those of its
+    """``out`` itself, or with ``to_host`` (field names of the NamedTuple ``out``) a function that
+    returns those of its
     arrays as NumPy arrays: the batched solvers' contract, so that a caller dispatches the solve,
     does other host work, and only then waits. One ``jax.device_get`` starts every copy to the
     host before it waits on the first: fetched one by one, each array's host-side copy left the
@@ -28,7 +29,9 @@ def fetcher(out, to_host):
     call)."""
     if to_host is None:
         return out
-    return lambda: tuple(np.asarray(o) for o in jax.device_get(tuple(getattr(out, k) for k in to_host)))
+    return lambda: tuple(
+        np.asarray(o) for o in jax.device_get(tuple(getattr(out, k) for k in to_host))
+    )
 
 
 def padded_pieces(indices, size):
@@ -36,7 +39,7 @@ def padded_pieces(indices, size):
     entries, the piece followed by copies of its last index, so every piece has one shape (one
     compilation) and a padded slot solves a real LP (no degenerate filler)."""
     for start in range(0, len(indices), size):
-        idx = indices[start:start + size]
+        idx = indices[start : start + size]
         yield idx, np.concatenate([idx, np.full(size - len(idx), idx[-1])])
 
 
@@ -44,7 +47,9 @@ def padded_pieces(indices, size):
 # intra-op parallelism has little to split in it), so pieces run side by side, one per core, plus
 # one whose Python side (gathers, dispatch) overlaps the others' arithmetic. Measured on 2 cores,
 # 8,192 LPs: 1.0-1.2e4 LP/s with 1 thread, 2.0-2.3e4 with 2, 2.3-2.5e4 with 3, 2.2-2.3e4 with 4.
-CPU_WORKERS = (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)) + 1
+CPU_WORKERS = (
+    len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+) + 1
 _POOL = None
 
 
@@ -127,7 +132,7 @@ def _on_host(flat, lead, piece, solve_piece, to_host):
         host = [np.empty((len(parts) * piece,) + a.shape[1:], a.dtype) for a in parts[0]]
         for i, part in enumerate(parts):  # in order: each piece's copy has likely arrived
             for joined, array in zip(host, part):
-                joined[i * piece:(i + 1) * piece] = np.asarray(array)
+                joined[i * piece : (i + 1) * piece] = np.asarray(array)
         return tuple(joined[:n_lps].reshape(lead + joined.shape[1:]) for joined in host)
 
     return fetch
@@ -136,7 +141,10 @@ def _on_host(flat, lead, piece, solve_piece, to_host):
 @functools.partial(jax.jit, static_argnames="n")
 def _padded_to(flat, n):
     """The flat arrays padded to ``n`` LPs with copies of their last LP."""
-    return [jnp.concatenate([a, jnp.broadcast_to(a[-1:], (n - a.shape[0],) + a.shape[1:])]) for a in flat]
+    return [
+        jnp.concatenate([a, jnp.broadcast_to(a[-1:], (n - a.shape[0],) + a.shape[1:])])
+        for a in flat
+    ]
 
 
 @functools.partial(jax.jit, static_argnames=("n_pieces", "piece"))
@@ -156,5 +164,3 @@ def _join_pieces(parts, lead):
     """The pieces' outputs (per piece a tuple) joined, cut to the batch and reshaped to ``lead``."""
     n_lps = math.prod(lead)
     return tuple(jnp.concatenate(p)[:n_lps].reshape(lead + p[0].shape[1:]) for p in zip(*parts))
-
-

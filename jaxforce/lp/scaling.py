@@ -49,20 +49,30 @@ def scale_lp(points, normals, wrench, mu, fmax, torsion, s_max, *, edges, soft):
     ``rho``, ``v = w_hat / rho (.., 6)`` and the bound ``T`` on ``t = s rho``. Shared by every
     kernel, so that all solve the same scaled LP.
     """
-    G = generator_components(points, normals, mu, edges=edges, torsion=torsion if soft else None)  # 6 x (.., C, K)
+    G = generator_components(
+        points, normals, mu, edges=edges, torsion=torsion if soft else None
+    )  # 6 x (.., C, K)
     F = jnp.mean(fmax, axis=-1)
     length = jnp.max(jnp.linalg.norm(points, axis=-1), axis=-1)
     if soft:
         length = jnp.maximum(length, jnp.max(torsion, axis=-1))
     length = jnp.where(length > 0, length, 1.0)
     ones3 = jnp.ones((3,), points.dtype)
-    row_scale = jnp.concatenate([ones3 / F[..., None], ones3 / (F * length)[..., None]], axis=-1)  # (.., 6)
-    A = jnp.stack([g * row_scale[..., i, None, None] * fmax[..., :, None] for i, g in enumerate(G)], axis=-3)
+    row_scale = jnp.concatenate(
+        [ones3 / F[..., None], ones3 / (F * length)[..., None]], axis=-1
+    )  # (.., 6)
+    A = jnp.stack(
+        [g * row_scale[..., i, None, None] * fmax[..., :, None] for i, g in enumerate(G)], axis=-3
+    )
     w_hat = wrench * row_scale
     # |G' x|_2 <= cap for every feasible x, so t* <= cap: an upper bound on t above 2 cap never
     # binds, and replacing it keeps every variable O(1).
-    cap = jnp.sum(largest_generator_norm(points, normals, mu, fmax, torsion, row_scale, edges=edges, soft=soft),
-                  axis=-1)
+    cap = jnp.sum(
+        largest_generator_norm(
+            points, normals, mu, fmax, torsion, row_scale, edges=edges, soft=soft
+        ),
+        axis=-1,
+    )
     rho = jnp.maximum(jnp.linalg.norm(w_hat, axis=-1), cap / s_max)
     v = w_hat / rho[..., None]
     T = jnp.minimum(s_max * rho, 2.0 * cap)
@@ -87,10 +97,14 @@ def largest_generator_norm(points, normals, mu, fmax, torsion, row_scale, *, edg
     mu2 = (mu * mu)[..., None]
     force_scale, torque_scale = row_scale[..., None, 0:1], row_scale[..., None, 3:4]  # (.., 1, 1)
     pd = pn + mu[..., None] * (cos_l * p1 + sin_l * p2)
-    edge2 = (force_scale ** 2) * (1.0 + mu2) + (torque_scale ** 2) * jnp.maximum(pp * (1.0 + mu2) - pd * pd, 0.0)
+    edge2 = (force_scale**2) * (1.0 + mu2) + (torque_scale**2) * jnp.maximum(
+        pp * (1.0 + mu2) - pd * pd, 0.0
+    )
     largest2 = jnp.max(edge2, axis=-1)
     if soft:
-        spin2 = (torque_scale[..., 0] ** 2) * (jnp.maximum(pp[..., 0] - pn[..., 0] ** 2, 0.0) + torsion ** 2)
+        spin2 = (torque_scale[..., 0] ** 2) * (
+            jnp.maximum(pp[..., 0] - pn[..., 0] ** 2, 0.0) + torsion**2
+        )
         largest2 = jnp.maximum(largest2, force_scale[..., 0] ** 2 + spin2)
     return fmax * jnp.sqrt(largest2)
 
@@ -106,4 +120,3 @@ def scaled_limits(H, h, fmax, C, K):
     # |H' x| <= |x|_2 <= sqrt(C) on the feasible set: larger h never binds.
     hs = jnp.minimum(h / hnorm, 2.0 * math.sqrt(C))
     return Hs, hs, hnorm
-

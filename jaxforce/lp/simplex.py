@@ -19,7 +19,8 @@ until the group's slowest is done, with masked pivots, see :func:`_solve_group`)
   row stays satisfied). An artificial never re-enters.
 * Dantzig pricing (most negative reduced cost); ratio test with ties (degenerate vertices, which
   this homogeneous LP has many of) broken toward artificials, then the largest pivot. After
-  ``types.STALL_PIVOTS`` degenerate pivots in a row, Bland's rule until one makes progress (it cannot
+  ``types.STALL_PIVOTS`` degenerate pivots in a row, Bland's rule until one makes progress (it
+  cannot
   cycle; Dantzig's alone cycled on 2 of the 1,000 hard test LPs).
 * An LP stops when no reduced cost is below ``-tol``, or after ``max_pivots``.
 * One step of iterative refinement with ``B^-1`` (the columns that started as the identity).
@@ -45,11 +46,25 @@ import numpy as np
 
 from ..contacts import generators_per_contact
 from . import scaling
-from .types import CORE_NDIM, STALL_PIVOTS, LPArrays, LPOutputs, Status, tolerances
+from .types import CORE_NDIM, STALL_PIVOTS, LPOutputs, Status, tolerances
 
-__all__ = ["Layout", "ScaledData", "SimplexOutputs", "batch_shape", "certificate", "entering",
-           "first_argmin", "flat_lps", "folded_min", "layout_and_tolerances", "pivot", "solve_batched",
-           "start_tableau", "start_tableaus"]
+__all__ = [
+    "Layout",
+    "ScaledData",
+    "SimplexOutputs",
+    "batch_shape",
+    "certificate",
+    "entering",
+    "first_argmin",
+    "flat_lps",
+    "folded_min",
+    "layout_and_tolerances",
+    "pivot",
+    "solve_batched",
+    "solve_with_pivots",
+    "start_tableau",
+    "start_tableaus",
+]
 
 
 class SimplexOutputs(NamedTuple):
@@ -107,8 +122,12 @@ class Layout(NamedTuple):
 
     def identity_columns(self):
         """The columns that start as the identity, in row order: they hold ``B^-1`` later."""
-        return np.r_[np.arange(self.a, self.a + 6), np.arange(self.u, self.u + self.C),
-                     np.arange(self.r, self.r + self.m), [self.q]]
+        return np.r_[
+            np.arange(self.a, self.a + 6),
+            np.arange(self.u, self.u + self.C),
+            np.arange(self.r, self.r + self.m),
+            [self.q],
+        ]
 
 
 class ScaledData(NamedTuple):
@@ -125,7 +144,9 @@ class ScaledData(NamedTuple):
     hnorm: jax.Array  # (m,)
 
 
-def start_tableau(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, shape=None):
+def start_tableau(
+    points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, shape=None
+):
     """One LP's starting tableau ``(rows + 1, n_cols + 1)`` (artificials and slacks basic) and its
     scaled data. ``shape``: a larger ``(rows, columns)`` to write the tableau into, zeros around it
     (the block kernel's padding, written once instead of padded after)."""
@@ -134,8 +155,9 @@ def start_tableau(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, ed
     K = generators_per_contact(edges, soft)
     m = H.shape[0]
     L = Layout(C, K, m)
-    A, row_scale, _, _, rho, v, T = scaling.scale_lp(points, normals, wrench, mu, fmax, torsion, s_max, edges=edges,
-                                                    soft=soft)
+    A, row_scale, _, _, rho, v, T = scaling.scale_lp(
+        points, normals, wrench, mu, fmax, torsion, s_max, edges=edges, soft=soft
+    )
     A_eq = A.reshape(6, C * K)  # contact-major columns
     if m:
         Hs, hs, hnorm = scaling.scaled_limits(H, h, fmax, C, K)
@@ -146,15 +168,31 @@ def start_tableau(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, ed
     # rows (assembling it from many small pieces cost more than the scaling, under vmap).
     template = _template(L, dtype, shape or (L.rows + 1, L.n_cols + 1))
     rhs = L.n_cols
-    tableau = jnp.concatenate([
-        jnp.concatenate([A_eq, v[:, None], template[:6, L.t + 1:]], axis=1),
-        template[6:6 + C],
-        jnp.concatenate([Hs, template[6 + C:6 + C + m, L.t:rhs], hs[:, None], template[6 + C:6 + C + m, rhs + 1:]],
-                        axis=1),
-        jnp.concatenate([template[L.rows - 1:L.rows, :rhs], T[None, None], template[L.rows - 1:L.rows, rhs + 1:]],
-                        axis=1),
-        template[L.rows:],
-    ], axis=0)
+    tableau = jnp.concatenate(
+        [
+            jnp.concatenate([A_eq, v[:, None], template[:6, L.t + 1 :]], axis=1),
+            template[6 : 6 + C],
+            jnp.concatenate(
+                [
+                    Hs,
+                    template[6 + C : 6 + C + m, L.t : rhs],
+                    hs[:, None],
+                    template[6 + C : 6 + C + m, rhs + 1 :],
+                ],
+                axis=1,
+            ),
+            jnp.concatenate(
+                [
+                    template[L.rows - 1 : L.rows, :rhs],
+                    T[None, None],
+                    template[L.rows - 1 : L.rows, rhs + 1 :],
+                ],
+                axis=1,
+            ),
+            template[L.rows :],
+        ],
+        axis=0,
+    )
     return tableau, ScaledData(A_eq, v, T, rho, row_scale, fmax, Hs, hs, hnorm)
 
 
@@ -165,7 +203,7 @@ def _template(L, dtype, shape):
     the t-bound row and the objective (minimize -t)."""
     table = np.zeros(shape, dtype)
     for c in range(L.C):
-        table[6 + c, c * L.K:(c + 1) * L.K] = 1.0
+        table[6 + c, c * L.K : (c + 1) * L.K] = 1.0
         table[6 + c, L.n_cols] = 1.0
     table[np.arange(L.rows), L.identity_columns()] = 1.0
     table[L.rows - 1, L.t] = 1.0
@@ -178,7 +216,7 @@ def folded_min(values):
     wider reduction into two kernels, and kernels, not arithmetic, bound the pivot loop."""
     while values.shape[0] > 32:
         half = (values.shape[0] + 1) // 2
-        values = jnp.minimum(values[:half], values[values.shape[0] - half:])  # overlapping halves
+        values = jnp.minimum(values[:half], values[values.shape[0] - half :])  # overlapping halves
     return jnp.min(values)
 
 
@@ -204,7 +242,9 @@ def first_argmin(values):
     index = (packed & low).astype(jnp.int32)
     value = packed & ~low
     # back to the float's bits, with the low bits cleared there too (toward zero: -inf stays -inf)
-    value = jax.lax.bitcast_convert_type(jnp.where(value < 0, value ^ ones, value) & ~low, values.dtype)
+    value = jax.lax.bitcast_convert_type(
+        jnp.where(value < 0, value ^ ones, value) & ~low, values.dtype
+    )
     return jnp.minimum(index, n - 1), value
 
 
@@ -212,9 +252,11 @@ def entering(tableau, bland, L, optimal_tol):
     """``(j, improvable)``: the entering column, by Dantzig's rule (most negative reduced cost)
     or Bland's (the first negative one), and whether any reduced cost is negative."""
     index = jnp.arange(L.n_cols)
-    reduced = jnp.where(index < L.a, tableau[L.rows, :L.n_cols], jnp.inf)
+    reduced = jnp.where(index < L.a, tableau[L.rows, : L.n_cols], jnp.inf)
     # One reduction for both rules (each reduction is a kernel of its own in the pivot loop).
-    key = jnp.where(bland, jnp.where(reduced < -optimal_tol, index.astype(reduced.dtype), jnp.inf), reduced)
+    key = jnp.where(
+        bland, jnp.where(reduced < -optimal_tol, index.astype(reduced.dtype), jnp.inf), reduced
+    )
     j, smallest = first_argmin(key)
     return j, jnp.where(bland, smallest < jnp.inf, smallest < -optimal_tol)
 
@@ -233,7 +275,9 @@ def pivot(state, max_pivots, L, tols):
     rhs = jnp.maximum(tableau[:R, -1], 0.0)
     artificial = basis >= L.a
     blocks = jnp.where(artificial, jnp.abs(column) > pivot_tol, column > pivot_tol)
-    ratio = jnp.where(blocks, jnp.where(artificial, 0.0, rhs) / jnp.where(blocks, column, 1.0), jnp.inf)
+    ratio = jnp.where(
+        blocks, jnp.where(artificial, 0.0, rhs) / jnp.where(blocks, column, 1.0), jnp.inf
+    )
     best = jnp.min(ratio)
     tied = ratio <= best + tie * (1.0 + best)
     # Among tied rows: artificials first, then the largest pivot (stable), or under Bland's rule
@@ -253,8 +297,15 @@ def pivot(state, max_pivots, L, tols):
     basis = jnp.where(go & (jnp.arange(R) == i), j, basis)
     stalled = jnp.where(go, jnp.where(best * jnp.abs(column[i]) <= tie, stalled + 1, 0), stalled)
     j_next, improvable_next = entering(tableau, stalled >= STALL_PIVOTS, L, optimal_tol)
-    return (tableau, basis, jnp.where(go, j_next, j), jnp.where(go, improvable_next, improvable), blocked, stalled,
-            k + active)
+    return (
+        tableau,
+        basis,
+        jnp.where(go, j_next, j),
+        jnp.where(go, improvable_next, improvable),
+        blocked,
+        stalled,
+        k + active,
+    )
 
 
 def certificate(start, tableau, basis, improvable, blocked, data, s_max, L):
@@ -266,89 +317,116 @@ def certificate(start, tableau, basis, improvable, blocked, data, s_max, L):
     R, CK = L.rows, L.C * L.K
     # The columns that started as the identity now hold B^-1, row for row: one refinement step
     # with it corrects the pivots' round-off (~1e-9 after 30 pivots on ill-conditioned LPs).
-    constraints, rhs, cost = start[:R, :L.n_cols], start[:R, -1], start[R, :L.n_cols]
+    constraints, rhs, cost = start[:R, : L.n_cols], start[:R, -1], start[R, : L.n_cols]
     B_inv = _identity_block(tableau[:R], L)
     B = constraints[:, basis]
     values = tableau[:R, -1]
     values = values + B_inv @ (rhs - B @ values)
-    prices = -_identity_block(tableau[R], L)  # simplex multipliers: reduced costs = cost - constraints^T prices
+    prices = -_identity_block(
+        tableau[R], L
+    )  # simplex multipliers: reduced costs = cost - constraints^T prices
     prices = prices + B_inv.T @ (cost[basis] - B.T @ prices)
     primal = jnp.zeros((L.n_cols,), dtype).at[basis].set(values)
     x, t = primal[:CK], primal[L.t]
     # In the interior-point method's sign convention (solver._lp_kernel's residuals).
     y = prices[:6]
-    pu, pr, pq = -prices[6:6 + L.C], -prices[6 + L.C:6 + L.C + L.m], -prices[R - 1]
+    pu, pr, pq = -prices[6 : 6 + L.C], -prices[6 + L.C : 6 + L.C + L.m], -prices[R - 1]
     A_eq, v, T, rho = data.A_eq, data.v, data.T, data.rho
     r_E = A_eq @ x + v * t
     # The budget rows are ones over each contact's columns: as sums and repeats, not read from the
     # start (on a GPU the reads of the start's budget rows were a pass of their own).
     budget_use = jnp.sum(x.reshape(L.C, L.K), axis=1)
-    primal_infeasibility = _largest(jnp.abs(r_E), budget_use - 1.0, data.Hs @ x - data.hs, -x, t - T, -t)
+    primal_infeasibility = _largest(
+        jnp.abs(r_E), budget_use - 1.0, data.Hs @ x - data.hs, -x, t - T, -t
+    )
     zx = jnp.repeat(pu, L.K) + pr @ data.Hs - y @ A_eq
     zt = -1.0 - v @ y + pq
     dual_infeasibility = _largest(-zx, -zt, -pu, -pr, -pq)
     gap = jnp.abs(jnp.sum(pu) + data.hs @ pr + T * pq - t) / (1.0 + jnp.abs(t))
     residual = jnp.maximum(jnp.maximum(primal_infeasibility, dual_infeasibility), gap)
     tiny = jnp.asarray(np.sqrt(np.finfo(d).tiny), dtype)
-    s_uncertainty = jnp.max(jnp.abs(r_E)) / jnp.maximum(jnp.linalg.norm(v) * jnp.maximum(t, rho), tiny)
+    s_uncertainty = jnp.max(jnp.abs(r_E)) / jnp.maximum(
+        jnp.linalg.norm(v) * jnp.maximum(t, rho), tiny
+    )
     ok = ~improvable & ~blocked & jnp.isfinite(residual) & (residual < tolerances(d).converged)
     ok = ok & (s_uncertainty < tolerances(d).s_uncertainty)
     status = jnp.where(ok, Status.CONVERGED, Status.INACCURATE).astype(jnp.int32)
     residual = jnp.where(jnp.isfinite(residual), residual, jnp.inf)
     s = jnp.clip(t / rho, 0.0, s_max)
     lam = jnp.maximum(x, 0.0) * jnp.repeat(data.fmax, L.K)
-    return LPOutputs(s, status, residual, lam, y * data.row_scale / rho, pu / (rho * data.fmax),
-                     pr / (rho * data.hnorm))
+    return LPOutputs(
+        s,
+        status,
+        residual,
+        lam,
+        y * data.row_scale / rho,
+        pu / (rho * data.fmax),
+        pr / (rho * data.hnorm),
+    )
 
 
 def _identity_block(rows, L):
     """``rows[..., L.identity_columns()]`` as two static slices: the identity columns are the
     artificials ``[a, a + 6)`` then the slacks ``[u, a)``, both contiguous. (An index array is a
     gather, which on a GPU reads a memory sector per entry of the final tableaus.)"""
-    assert np.array_equal(L.identity_columns(), np.r_[L.a:L.a + 6, L.u:L.a])
-    return jnp.concatenate([rows[..., L.a:L.a + 6], rows[..., L.u:L.a]], axis=-1)
+    assert np.array_equal(L.identity_columns(), np.r_[L.a : L.a + 6, L.u : L.a])
+    return jnp.concatenate([rows[..., L.a : L.a + 6], rows[..., L.u : L.a]], axis=-1)
 
 
 def _largest(*values):
     """The largest entry of all ``values`` (scalars and vectors, the empty ones skipped), and at
     least 0: as a maximum of maxima, with no concatenation for XLA to write out (on a GPU the
     certificate's two concatenations were kernels of their own)."""
-    return functools.reduce(jnp.maximum, [jnp.max(v) for v in values if v.size], jnp.zeros((), values[0].dtype))
+    return functools.reduce(
+        jnp.maximum, [jnp.max(v) for v in values if v.size], jnp.zeros((), values[0].dtype)
+    )
 
 
 def layout_and_tolerances(points, H, edges, soft):
     """The tableau's layout and the tolerances ``(optimal, pivot, tie)`` for these LPs."""
     d = np.dtype(points.dtype)
-    return (Layout(points.shape[-2], generators_per_contact(edges, soft), H.shape[-2]),
-            (tolerances(d).optimal, tolerances(d).pivot, tolerances(d).ratio_tie))
+    return (
+        Layout(points.shape[-2], generators_per_contact(edges, soft), H.shape[-2]),
+        (tolerances(d).optimal, tolerances(d).pivot, tolerances(d).ratio_tie),
+    )
 
 
 def batch_shape(arrays):
     """The broadcast batch shape of the kernel's arrays."""
-    return tuple(np.broadcast_shapes(*(a.shape[:a.ndim - n] for a, n in zip(arrays, CORE_NDIM))))
+    return tuple(np.broadcast_shapes(*(a.shape[: a.ndim - n] for a, n in zip(arrays, CORE_NDIM))))
 
 
 def flat_lps(arrays):
     """The kernel's arrays broadcast and flattened to one leading axis, and the batch shape."""
     lead = batch_shape(arrays)
     n_lps = math.prod(lead)
-    return [jnp.broadcast_to(a, lead + a.shape[a.ndim - n:]).reshape((n_lps,) + a.shape[a.ndim - n:])
-            for a, n in zip(arrays, CORE_NDIM)], lead
+    return [
+        jnp.broadcast_to(a, lead + a.shape[a.ndim - n :]).reshape((n_lps,) + a.shape[a.ndim - n :])
+        for a, n in zip(arrays, CORE_NDIM)
+    ], lead
 
 
-def start_tableaus(points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, shape=None):
+def start_tableaus(
+    points, normals, wrench, mu, fmax, torsion, H, h, s_max, *, edges, soft, shape=None
+):
     """:func:`start_tableau` for each LP of a flat batch (one leading axis)."""
-    return jax.vmap(functools.partial(start_tableau, edges=edges, soft=soft, shape=shape), in_axes=(0,) * 8 + (None,))(
-        points, normals, wrench, mu, fmax, torsion, H, h, s_max)
+    return jax.vmap(
+        functools.partial(start_tableau, edges=edges, soft=soft, shape=shape),
+        in_axes=(0,) * 8 + (None,),
+    )(points, normals, wrench, mu, fmax, torsion, H, h, s_max)
 
 
-def _solve_group(points, normals, wrench, mu, fmax, torsion, H, h, s_max, max_pivots, *, edges, soft):
+def _solve_group(
+    points, normals, wrench, mu, fmax, torsion, H, h, s_max, max_pivots, *, edges, soft
+):
     """A group of LPs (one leading axis): set-up and certificate vmapped per LP, the pivots in one
     loop over the group that stops with its slowest LP. Returns the certificate's outputs and
     the pivots each LP took."""
     n = points.shape[0]
     L, tols = layout_and_tolerances(points, H, edges, soft)
-    start, data = start_tableaus(points, normals, wrench, mu, fmax, torsion, H, h, s_max, edges=edges, soft=soft)
+    start, data = start_tableaus(
+        points, normals, wrench, mu, fmax, torsion, H, h, s_max, edges=edges, soft=soft
+    )
     basis = jnp.broadcast_to(jnp.asarray(L.identity_columns(), jnp.int32), (n, L.rows))
     j, improvable = jax.vmap(lambda tab: entering(tab, False, L, tols[0]))(start)
     zero = jnp.zeros((n,), jnp.int32)
@@ -360,13 +438,30 @@ def _solve_group(points, normals, wrench, mu, fmax, torsion, H, h, s_max, max_pi
         return jnp.any(improvable & ~blocked & (k < max_pivots))
 
     tableau, basis, _, improvable, blocked, _, pivots = jax.lax.while_loop(running, step, state)
-    out = jax.vmap(lambda *a: certificate(*a, s_max, L))(start, tableau, basis, improvable, blocked, data)
+    out = jax.vmap(lambda *a: certificate(*a, s_max, L))(
+        start, tableau, basis, improvable, blocked, data
+    )
     return SimplexOutputs(*out, pivots)
 
 
 @functools.partial(jax.jit, static_argnames=("edges", "soft", "group"))
-def _solve_batched_jit(points, normals, wrench, mu, fmax, torsion, H, h, s_max, max_pivots, n_real=None, *, edges,
-                       soft, group=None):
+def _solve_batched_jit(
+    points,
+    normals,
+    wrench,
+    mu,
+    fmax,
+    torsion,
+    H,
+    h,
+    s_max,
+    max_pivots,
+    n_real=None,
+    *,
+    edges,
+    soft,
+    group=None,
+):
     """:func:`_solve_group` over broadcasting leading axes (``solver._lp_kernel``'s arguments).
 
     ``group``: solve the flattened batch in consecutive groups of this many LPs, one after
@@ -383,7 +478,9 @@ def _solve_batched_jit(points, normals, wrench, mu, fmax, torsion, H, h, s_max, 
     n_lps = math.prod(lead)
     if group is None or n_lps % group or n_lps <= group:
         group = n_lps
-    solve = functools.partial(_solve_group, s_max=s_max, max_pivots=max_pivots, edges=edges, soft=soft)
+    solve = functools.partial(
+        _solve_group, s_max=s_max, max_pivots=max_pivots, edges=edges, soft=soft
+    )
     groups = [a.reshape((n_lps // group, group) + a.shape[1:]) for a in flat]
     if n_real is None:
         out = jax.lax.map(lambda a: solve(*a), groups)
@@ -392,18 +489,30 @@ def _solve_batched_jit(points, normals, wrench, mu, fmax, torsion, H, h, s_max, 
 
         def live_group(args):
             first, arrays = args
-            return jax.lax.cond(first < n_real, lambda a: solve(*a),
-                                lambda a: type(shapes)(*(jnp.zeros(o.shape, o.dtype) for o in shapes)), arrays)
+            return jax.lax.cond(
+                first < n_real,
+                lambda a: solve(*a),
+                lambda a: type(shapes)(*(jnp.zeros(o.shape, o.dtype) for o in shapes)),
+                arrays,
+            )
 
         out = jax.lax.map(live_group, (jnp.arange(0, n_lps, group, dtype=jnp.int32), groups))
     return SimplexOutputs(*(o.reshape(lead + o.shape[2:]) for o in out))
 
 
-def solve_batched(lp, s_max, *, edges, soft, n_iter, group=None, n_real=None) -> LPOutputs:
+def solve_with_pivots(lp, s_max, *, edges, soft, n_iter, group=None, n_real=None) -> SimplexOutputs:
     """The simplex's outputs for the :class:`~jaxforce.lp.types.LPArrays` ``lp`` (``n_iter`` is
     the pivot budget), by the XLA pivot loop in groups of ``group`` LPs (see
     :func:`_solve_batched_jit`); with ``n_real``, only the first ``n_real`` flat LPs are solved
     (the CPU pieces' padding)."""
     n_real = None if n_real is None else np.int32(n_real)
-    return _solve_batched_jit(*lp, s_max, np.int32(n_iter), n_real, edges=edges, soft=soft,
-                              group=group).lp_outputs()
+    return _solve_batched_jit(
+        *lp, s_max, np.int32(n_iter), n_real, edges=edges, soft=soft, group=group
+    )
+
+
+def solve_batched(lp, s_max, *, edges, soft, n_iter, group=None, n_real=None) -> LPOutputs:
+    """:func:`solve_with_pivots`' :class:`~jaxforce.lp.types.LPOutputs`."""
+    return solve_with_pivots(
+        lp, s_max, edges=edges, soft=soft, n_iter=n_iter, group=group, n_real=n_real
+    ).lp_outputs()

@@ -85,10 +85,12 @@ class Tolerances(NamedTuple):
 
 
 _TOLERANCES = {
-    np.dtype(np.float64): Tolerances(freeze=1e-12, converged=1e-9, s_uncertainty=1e-7,
-                                     optimal=1e-11, pivot=1e-9, ratio_tie=1e-12),
-    np.dtype(np.float32): Tolerances(freeze=1e-6, converged=1e-5, s_uncertainty=1e-4,
-                                     optimal=1e-6, pivot=1e-5, ratio_tie=1e-6),
+    np.dtype(np.float64): Tolerances(
+        freeze=1e-12, converged=1e-9, s_uncertainty=1e-7, optimal=1e-11, pivot=1e-9, ratio_tie=1e-12
+    ),
+    np.dtype(np.float32): Tolerances(
+        freeze=1e-6, converged=1e-5, s_uncertainty=1e-4, optimal=1e-6, pivot=1e-5, ratio_tie=1e-6
+    ),
 }
 
 

@@ -15,9 +15,19 @@ import numpy as np
 from ..contacts import generators_per_contact
 from .types import UNIT_TOL, LPArrays
 
-__all__ = ["DEVICE_CHECK_MIN_SIZE", "Prepared", "arrays_to_check_on_device", "device_facts",
-           "dispatch_facts", "facts_on_device", "fetch_facts", "is_concrete", "is_point_contact",
-           "prepare", "prepare_deferred"]
+__all__ = [
+    "DEVICE_CHECK_MIN_SIZE",
+    "Prepared",
+    "arrays_to_check_on_device",
+    "device_facts",
+    "dispatch_facts",
+    "facts_on_device",
+    "fetch_facts",
+    "is_concrete",
+    "is_point_contact",
+    "prepare",
+    "prepare_deferred",
+]
 
 
 class Prepared(NamedTuple):
@@ -70,9 +80,14 @@ DEVICE_CHECK_MIN_SIZE = 1 << 18
 def arrays_to_check_on_device(named):
     """The concrete, non-empty accelerator arrays among ``named`` (name -> array), if one of them
     holds at least :data:`DEVICE_CHECK_MIN_SIZE` entries; else none."""
-    on_device = {k: v for k, v in named.items()
-                 if isinstance(v, jax.Array) and is_concrete(v) and v.size
-                 and any(d.platform != "cpu" for d in v.devices())}
+    on_device = {
+        k: v
+        for k, v in named.items()
+        if isinstance(v, jax.Array)
+        and is_concrete(v)
+        and v.size
+        and any(d.platform != "cpu" for d in v.devices())
+    }
     if not on_device or max(v.size for v in on_device.values()) < DEVICE_CHECK_MIN_SIZE:
         return {}
     return on_device
@@ -81,7 +96,11 @@ def arrays_to_check_on_device(named):
 def _fact_layout(names, unit):
     """The ``(name, fact)`` pairs that :func:`facts_on_device` stacks, in its order."""
     norms = ("smallest squared norm", "largest squared norm")
-    return tuple((name, fact) for name in names for fact in ("finite", "min") + (norms if name in unit else ()))
+    return tuple(
+        (name, fact)
+        for name in names
+        for fact in ("finite", "min") + (norms if name in unit else ())
+    )
 
 
 @functools.partial(jax.jit, static_argnames="unit")
@@ -90,6 +109,7 @@ def facts_on_device(arrays, unit):
     all entries are finite (1 or 0) and its smallest entry, and for the names in ``unit`` the
     smallest and largest squared norm over the last axis. One vector, so that fetching it is one
     transfer (a tree of scalars was one transfer each, 17 on the benchmark's calls)."""
+
     def facts(name, a):
         out = [jnp.all(jnp.isfinite(a)), jnp.min(a)]
         if name in unit:
@@ -141,7 +161,9 @@ def _check_finite(name, value, facts=None):
     if not ok:
         arr = np.asarray(value)
         bad = np.argwhere(~np.isfinite(arr))[0]
-        raise ValueError(f"{name} contains NaN or inf (first at index {tuple(int(i) for i in bad)})")
+        raise ValueError(
+            f"{name} contains NaN or inf (first at index {tuple(int(i) for i in bad)})"
+        )
 
 
 def _check_unit(name, vectors, facts=None):
@@ -164,8 +186,10 @@ def _check_unit(name, vectors, facts=None):
     if not len(bad):  # within the bounds but for the squares' rounding
         return
     bad = bad[0]
-    raise ValueError(f"{name} must be unit vectors; {name}{tuple(int(i) for i in bad)} has norm "
-                     f"{norms[tuple(bad)]:.6g}")
+    raise ValueError(
+        f"{name} must be unit vectors; {name}{tuple(int(i) for i in bad)} has norm "
+        f"{norms[tuple(bad)]:.6g}"
+    )
 
 
 def _as_per_contact(name, value, C):
@@ -197,7 +221,9 @@ def is_point_contact(torsion):
 
 def prepare(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, dtype):
     """Validate on the host and bring every argument to (batch..., per-problem...) form."""
-    prepared = prepare_deferred(points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, dtype)
+    prepared = prepare_deferred(
+        points, normals, wrench, mu, fmax, edges, torsion, s_max, limits, dtype
+    )
     prepared.check_values()
     return prepared._replace(check_values=_checked)
 
@@ -233,7 +259,9 @@ def prepare_deferred(points, normals, wrench, mu, fmax, edges, torsion, s_max, l
     if limits is not None:
         named["limits H"], named["limits h"] = limits
     named = {k: as_array(v) for k, v in named.items()}
-    pending = dispatch_facts(named)  # every accelerator array's checks in one reduction and transfer
+    pending = dispatch_facts(
+        named
+    )  # every accelerator array's checks in one reduction and transfer
 
     points, normals, wrench = named["points"], named["normals"], named["wrench"]
     if points.ndim < 2 or points.shape[-1] != 3 or points.shape[-2] < 1:
@@ -268,33 +296,58 @@ def prepare_deferred(points, normals, wrench, mu, fmax, edges, torsion, s_max, l
         if limits is not None:
             _check_finite("limits H", H, facts)
             _check_finite("limits h", h, facts)
-            smallest_h = facts["limits h"]["min"] if "limits h" in facts else (
-                float(np.min(np.asarray(h))) if is_concrete(h) and np.size(h) else 0.0)
+            smallest_h = (
+                facts["limits h"]["min"]
+                if "limits h" in facts
+                else (float(np.min(np.asarray(h))) if is_concrete(h) and np.size(h) else 0.0)
+            )
             if smallest_h < 0:
                 raise ValueError("limits h must be >= 0, so that lam = 0 (no load) stays feasible")
 
-    core = {"points": 2, "normals": 2, "wrench": 1, "mu": 1, "fmax": 1, "torsion": 1, "H": 2, "h": 1}
-    arrays = {"points": points, "normals": normals, "wrench": wrench, "mu": mu, "fmax": fmax,
-              "torsion": torsion, "H": H, "h": h}
+    core = {
+        "points": 2,
+        "normals": 2,
+        "wrench": 1,
+        "mu": 1,
+        "fmax": 1,
+        "torsion": 1,
+        "H": 2,
+        "h": 1,
+    }
+    arrays = {
+        "points": points,
+        "normals": normals,
+        "wrench": wrench,
+        "mu": mu,
+        "fmax": fmax,
+        "torsion": torsion,
+        "H": H,
+        "h": h,
+    }
     leads = {k: arrays[k].shape[: arrays[k].ndim - core[k]] for k in arrays}
     try:
         batch = np.broadcast_shapes(*leads.values())
     except ValueError:
         raise ValueError(
-            "leading (batch) axes do not broadcast: " + ", ".join(f"{k} {v}" for k, v in leads.items())
+            "leading (batch) axes do not broadcast: "
+            + ", ".join(f"{k} {v}" for k, v in leads.items())
         ) from None
     n_lead = len(batch)
     shapes = []  # per array: its shape with the batch's rank, and that with C contacts per contact
     for k, a in arrays.items():
         lead = leads[k]
-        shape = (1,) * (n_lead - len(lead)) + tuple(lead) + tuple(a.shape[a.ndim - core[k]:])
+        shape = (1,) * (n_lead - len(lead)) + tuple(lead) + tuple(a.shape[a.ndim - core[k] :])
         shapes.append((shape, shape[:-1] + (C,) if k in ("mu", "fmax", "torsion") else shape))
     values = [a if isinstance(a, jax.Array) else np.asarray(a, dtype) for a in arrays.values()]
-    if pending is not None:  # a large call on an accelerator: its casts, reshapes and broadcasts as one program
+    if (
+        pending is not None
+    ):  # a large call on an accelerator: its casts, reshapes and broadcasts as one program
         out = list(_cast_and_shape(values, shapes=tuple(shapes), dtype=dtype))
     else:  # one small op each, compiled once per shape and shared across calls
-        out = [jnp.broadcast_to(jnp.reshape(jnp.asarray(a, dtype), shape), final)
-               for a, (shape, final) in zip(values, shapes)]
+        out = [
+            jnp.broadcast_to(jnp.reshape(jnp.asarray(a, dtype), shape), final)
+            for a, (shape, final) in zip(values, shapes)
+        ]
     return Prepared(LPArrays(*out), edges, soft, batch, dtype, check_values)
 
 
@@ -302,7 +355,7 @@ def prepare_deferred(points, normals, wrench, mu, fmax, edges, torsion, s_max, l
 def _cast_and_shape(arrays, shapes, dtype):
     """``arrays`` cast to ``dtype``, reshaped and broadcast: ``shapes`` holds (reshape, broadcast)
     pairs. One dispatch for what were ~20 eager ops on accelerator inputs."""
-    return [jnp.broadcast_to(jnp.reshape(jnp.asarray(a, dtype), shape), final) for a, (shape, final) in
-            zip(arrays, shapes)]
-
-
+    return [
+        jnp.broadcast_to(jnp.reshape(jnp.asarray(a, dtype), shape), final)
+        for a, (shape, final) in zip(arrays, shapes)
+    ]
