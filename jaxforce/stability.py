@@ -1,9 +1,9 @@
 """Stability of grasp configurations against operations: margins and stable masks.
 
 A configuration is stable for an operation iff ``s*(w_g) >= 1`` and ``s*(w_g + w_j) >= 1`` for
-every force ``j`` of the force model (the README's model section). By convexity of the LP's feasible set this covers
-the whole load ramp from zero to full force and every force in the hull of the primitives; the
-margin is the smallest of those safety factors.
+every force ``j`` of the force model (the README's model section). By convexity of the LP's
+feasible set this covers the whole load ramp from zero to full force and every force in the hull of
+the primitives; the margin is the smallest of those safety factors.
 """
 
 from __future__ import annotations

@@ -1,10 +1,9 @@
 """The safety-factor solver against an independent HiGHS reference, plus properties and input
 checks.
 
-The reference LP is built here from the README's model conventions with NumPy alone (tangent basis, pyramid
-edges, soft-finger columns, per-contact budgets, H rows), not through jaxforce's internals, and
-solved
-one problem at a time by ``scipy.optimize.linprog(method="highs")``.
+The reference LP is built here from the README's model conventions with NumPy alone (tangent
+basis, pyramid edges, soft-finger columns, per-contact budgets, H rows), not through jaxforce's
+internals, and solved one problem at a time by ``scipy.optimize.linprog(method="highs")``.
 """
 
 from __future__ import annotations
@@ -984,8 +983,6 @@ def test_gradient_is_zero_when_saturated():
 SHARDED_SCRIPT = textwrap.dedent("""
     import numpy as np, jax
     from jaxforce import solver
-from jaxforce.lp import certify, dispatch, interior_point, linalg, pieces, validation
-from jaxforce.lp import types as lp_types
     assert len(jax.devices()) == 4, jax.devices()
     rng = np.random.default_rng(0)
     n = 37
@@ -1049,24 +1046,23 @@ def test_selected_outputs_equal_the_full_solution(method):
 def test_safety_factor_takes_the_certified_simplex_route():
     """``safety_factor``'s values are ``certified_safety_factor``'s with the simplex, bit for bit
     (the tiny loads included, which the simplex may leave to the fallbacks), and under ``jit``
-    they agree with HiGHS as well."""
+    (where an LP the simplex leaves INACCURATE takes the interior point's ``s``) they agree with
+    HiGHS as closely as the certified ones."""
     points, normals, wrench, expected = tiny_loads()
     kw = dict(mu=0.5, fmax=100.0, torsion=0.003, s_max=S_MAX)
     with jax.enable_x64(True):
         s = np.asarray(solver.safety_factor(points, normals, wrench, **kw))
-        jitted = jax.jit(lambda w: solver.safety_factor(points, normals, w, **kw))(wrench)
     certified = solver.certified_safety_factor(points, normals, wrench, method="simplex", **kw)
     np.testing.assert_array_equal(s, certified)
     np.testing.assert_allclose(s, expected, atol=1e-9)
     P, ref = hard_problems(30, 4, True, 0, 40)
+    args = (P["points"], P["normals"], P["wrench"])
+    kw = dict(mu=P["mu"], fmax=P["fmax"], torsion=P["torsion"], s_max=S_MAX)
     with jax.enable_x64(True):
-        fast = np.asarray(solver.safety_factor(P["points"], P["normals"], P["wrench"], mu=P["mu"],
-                                               fmax=P["fmax"], torsion=P["torsion"], s_max=S_MAX))
-    certified = solver.certified_safety_factor(P["points"], P["normals"], P["wrench"], mu=P["mu"],
-                                               fmax=P["fmax"], torsion=P["torsion"], s_max=S_MAX,
-                                               method="simplex")
+        fast = np.asarray(solver.safety_factor(*args, **kw))
+        jit_solve = jax.jit(lambda w: solver.safety_factor(args[0], args[1], w, **kw))
+        jitted = np.asarray(jit_solve(args[2]))
+    certified = solver.certified_safety_factor(*args, **kw, method="simplex")
     np.testing.assert_array_equal(fast, certified)
     assert relative_error(fast, ref).max() <= F64_REL_TOL
-    # under jit an LP the simplex leaves INACCURATE takes the interior point's s
-    assert relative_error(np.asarray(jitted), expected).max() <= 1e-6 or np.all(
-        np.abs(np.asarray(jitted) - expected) <= 1e-6 * S_MAX)
+    assert relative_error(jitted, ref).max() <= F64_REL_TOL

@@ -17,9 +17,9 @@ How it is solved (written for one LP, batched at the edge):
 * Structure. The per-contact budget rows are block-diagonal: they are eliminated with
   Sherman-Morrison, so the normal equations shrink to a ``(6 + m) x (6 + m)`` Schur complement
   (6 equilibrium rows plus the ``m`` rows of ``H``), factorized by
-  :func:`jaxforce.lp.linalg.cholesky`. A pivot that vanishes (a rank-deficient grasp, e.g. one contact cannot span six
-  wrench directions) is replaced by a huge one, which drops that direction from the step
-  instead of dividing by zero.
+  :func:`jaxforce.lp.linalg.cholesky`. A pivot that vanishes (a rank-deficient grasp, e.g.
+  one contact cannot span six wrench directions) is replaced by a huge one, which drops that
+  direction from the step instead of dividing by zero.
 * No NaN inside jit: divisions are guarded, iterates are clipped to stay positive, and every
   problem gets a status code and a relative residual.
 """

@@ -204,9 +204,10 @@ def _block_pivot(state, max_pivots, L, tols, fused=False):
     ``basis (B, RP)`` (the padding rows' entries unused), the rest ``(B,)``.
 
     Written for the instructions a warp issues, which bound the loop (ncu on an H200, of a form
-    without these choices: 76% of cycles issue, 126 registers, 25% occupancy, ~775 warp instructions per
-    LP and pivot; this form issues 20% fewer): a vector over the rows is held 8 times per thread and
-    replicated over 16 lanes, so each operation on one costs as much as a quarter of the tile's
+    without these choices: 76% of cycles issue, 126 registers, 25% occupancy, ~775 warp
+    instructions per LP and pivot; this form issues 20% fewer): a vector over the rows is held 8
+    times per thread and replicated over 16 lanes, so each operation on one costs as much as a
+    quarter of the tile's
     update. Hence one integer reduction per arg-min, no division in the tie-break, and ``go``
     applied to the pivot row (64 entries) rather than to the factors. ``fused``: the updates as
     fused multiply-adds (Triton only), the same rounding for the tile and the two vectors carried
