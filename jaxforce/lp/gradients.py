@@ -59,12 +59,14 @@ def _concrete(*arrays):
     return all(validation.is_concrete(a) for a in arrays)
 
 
-def _solve(lp, s_max, edges, soft, method, n_iter):
-    """:func:`jaxforce.lp.dispatch.solve`'s outputs: NumPy arrays for concrete inputs (so that
-    they stay values inside a trace of the JVP), else traced JAX arrays."""
+def _solve(lp, s_max, edges, soft, method, n_iter, names=OUTPUT_NAMES):
+    """:func:`jaxforce.lp.dispatch.solve`'s outputs: for concrete inputs the fields ``names`` as
+    NumPy arrays (so that they stay values inside a trace of the JVP; the others ``None``), else
+    all of them as traced JAX arrays."""
     kw = dict(edges=edges, soft=soft, n_iter=n_iter, method=method)
     if _concrete(*lp, s_max):
-        return LPOutputs(*dispatch.solve(lp, s_max, outputs=OUTPUT_NAMES, **kw))
+        fetched = dict(zip(names, dispatch.solve(lp, s_max, outputs=names, **kw)))
+        return LPOutputs(*(fetched.get(k) for k in OUTPUT_NAMES))
     return dispatch.solve(lp, s_max, **kw)
 
 
@@ -128,7 +130,7 @@ def _certified_s(out, lp, s_max, edges, soft):
 @functools.partial(jax.custom_jvp, nondiff_argnums=(9, 10))
 def _differentiable_s(points, normals, wrench, mu, fmax, torsion, H, h, s_max, edges, soft):
     lp = LPArrays(points, normals, wrench, mu, fmax, torsion, H, h)
-    fast = _solve(lp, s_max, edges, soft, "simplex", MAX_PIVOTS)
+    fast = _solve(lp, s_max, edges, soft, "simplex", MAX_PIVOTS, names=("s", "status"))
     if isinstance(fast.status, np.ndarray):
         return jnp.asarray(_certified_s(fast, lp, s_max, edges, soft))
     return _exact(lp, s_max, edges, soft).s
