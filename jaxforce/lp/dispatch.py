@@ -151,7 +151,9 @@ def solve_whole(lp, s_max, *, edges, soft, n_iter, method, to_host=None):
                 return kernel(lp, s_max, edges=edges, soft=soft, n_iter=n_iter, to_host=to_host)
             out = kernel(lp, s_max, edges=edges, soft=soft, n_iter=n_iter).lp_outputs()
             return pieces.fetcher(out, to_host)
-    out = batched_solver(method)(lp, s_max, edges=edges, soft=soft, n_iter=n_iter)
+    # on a CPU (traced arrays) the simplex pivots in groups, each loop as long as its slowest LP
+    group = SIMPLEX_GROUP_LPS if jax.default_backend() == "cpu" else None
+    out = batched_solver(method, group=group)(lp, s_max, edges=edges, soft=soft, n_iter=n_iter)
     return pieces.fetcher(out, to_host)
 
 
