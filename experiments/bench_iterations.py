@@ -9,6 +9,7 @@ the 40-iteration float64 answer. The data behind compacting a batch between iter
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path

@@ -38,7 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from jaxforce import physics  # noqa: E402
-from jaxforce.objects import GRAVITY, Object  # noqa: E402
+from jaxforce.objects import GRAVITY, Object, make_pose  # noqa: E402
 
 BOUNDARY = 0.2  # |s* - 1| above this counts as "away from the boundary"
 BINS = np.array([0.0, 0.5, 0.8, 0.9, 0.95, 1.0, 1.05, 1.1, 1.2, 1.5, 2.0, 10.01])
