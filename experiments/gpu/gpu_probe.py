@@ -38,12 +38,10 @@ def _kernel(form, dtype):
     )[0]
 
 
-def _library(dtype=None, method=None):
+def _library(dtype=None, method="structured"):
     def solve(P, idx, piece=None):  # piece: the kernels' option only
         args, kw = bench.jax_inputs(P, idx)
-        if method is not None:
-            return np.asarray(solver.solve_safety_factor(*args, **kw, method=method, dtype=dtype).s)
-        return np.asarray(solver.safety_factor(*args, **kw, dtype=dtype))
+        return np.asarray(solver.solve_safety_factor(*args, **kw, method=method, dtype=dtype).s)
 
     return solve
 
@@ -53,11 +51,11 @@ def _mixed(P, idx, piece=None):
     return np.asarray(solver.safety_factor_mixed(*args, **kw))
 
 
-# In the order they run, the headline first. A "-device" method is timed on LPs already on the
-# device (bench_solver.on_device), the others on LPs in host memory, copied in each call. A
-# kernel's timed call ends with s and the certificate's status of every LP on the host: what a
-# certified decision needs (fetching the pivot counts as well cost 3.9 ms of a 4,194,304-LP call
-# of ~89 ms on an H100).
+# In the order they run: the issue's target first. A "-device" method is timed on LPs already
+# on the device (bench_solver.on_device), the others on LPs in host memory, copied in each call.
+# A kernel's timed call ends with s and the certificate's status of every LP on the host (the
+# pivot counts, a diagnostic, are not fetched: 3.9 ms more of a 4,194,304-LP call of ~89 ms on
+# an H100, 4.70e7 against 4.91e7 LP/s).
 METHODS = {
     "blocks-f32-device": _kernel("blocks", "float32"),
     "blocks-f32": _kernel("blocks", "float32"),
@@ -84,7 +82,7 @@ def main(argv=None):
         "--piece",
         type=int,
         default=None,
-        help="LPs per kernel program (default: the kernels' own, simplex.BLOCK_PIECE at most)",
+        help="LPs per kernel program (default: the kernels' own, kernels.BLOCK_PIECE at most)",
     )
     ap.add_argument(
         "--out", type=Path, default=None, help="JSON of the rows (default: none written)"
