@@ -523,6 +523,11 @@ def task_from_dict(d: dict, base: Path | None = None) -> Task:
         for key in ("srdf", "left_link", "right_link", "root_link"):
             if key in robot:
                 raise ValueError(f"[robot] {key}: only applies with a urdf (add urdf = \"...\")")
+    given = [f"{arm}_base_{part}" for arm in ("left", "right") for part in ("xyz", "rpy")
+             if f"{arm}_base_{part}" in robot]
+    if given and "urdf" in robot:
+        raise ValueError(f"[robot] {given[0]}: base poses place the built-in Panda station's "
+                         "arms; a user URDF places its own")
     for key in ("urdf", "srdf"):
         if key in robot:
             robot[key] = str(_resolve(robot[key], base))
@@ -542,13 +547,8 @@ def task_from_dict(d: dict, base: Path | None = None) -> Task:
     except ValueError as e:
         raise ValueError(f"[gripper]: {e}") from None
     planner = tables["planner"]
-    given = [f"{arm}_base_{part}" for arm in ("left", "right") for part in ("xyz", "rpy")
-             if f"{arm}_base_{part}" in robot]
     bases = None
     if given:
-        if "urdf" in robot:
-            raise ValueError(f"[robot] {given[0]}: base poses place the built-in Panda station's "
-                             "arms; a user URDF places its own")
         from .kinematics import DEFAULT_BASES
 
         bases = {arm: tuple(tuple(robot[f"{arm}_base_{part}"].tolist())
