@@ -60,8 +60,16 @@ DEFAULT_N_AXES = 14
 _MIN_BATCH = 16
 # Intermediate poses per candidate group whose motions are checked (``motion_filter``).
 _MOTION_CHECKS = 4
-_PER_GRASP_FIELDS = ("reachable_left", "reachable_right", "q_left", "q_right", "jacobian_left",
-                     "jacobian_right", "flipped_left", "flipped_right")
+_PER_GRASP_FIELDS = (
+    "reachable_left",
+    "reachable_right",
+    "q_left",
+    "q_right",
+    "jacobian_left",
+    "jacobian_right",
+    "flipped_left",
+    "flipped_right",
+)
 
 
 class Transition(NamedTuple):
@@ -148,25 +156,53 @@ class TransitionPlanner:
         Candidates it rejects are skipped (``None``: every candidate is accepted).
     """
 
-    def __init__(self, obj, gripper, grasps: Grasps, robot, reach, valid, *, edges: int = 8,
-                 soft: bool = True, joint_limits: bool = True, n_axes: int = DEFAULT_N_AXES,
-                 angles_deg=DEFAULT_ANGLES_DEG, ik_settings: IKSettings = IKSettings(),
-                 cache_dir=None, use_cache: bool = True, optimize_poses: bool = True,
-                 motion_filter=None):
+    def __init__(
+        self,
+        obj,
+        gripper,
+        grasps: Grasps,
+        robot,
+        reach,
+        valid,
+        *,
+        edges: int = 8,
+        soft: bool = True,
+        joint_limits: bool = True,
+        n_axes: int = DEFAULT_N_AXES,
+        angles_deg=DEFAULT_ANGLES_DEG,
+        ik_settings: IKSettings = IKSettings(),
+        cache_dir=None,
+        use_cache: bool = True,
+        optimize_poses: bool = True,
+        motion_filter=None,
+    ):
         valid = np.asarray(valid, dtype=bool)
         n_poses, n_grasps = reach.reachable_left.shape
         if valid.shape != (n_poses, n_grasps, n_grasps):
-            raise ValueError(f"valid must be (n_poses, n_grasps, n_grasps) = {(n_poses, n_grasps, n_grasps)}, got {valid.shape}")
+            raise ValueError(
+                f"valid must be (n_poses, n_grasps, n_grasps) = {(n_poses, n_grasps, n_grasps)}, "
+                f"got {valid.shape}"
+            )
         if len(grasps) != n_grasps:
             raise ValueError(f"reach has {n_grasps} grasps but grasps has {len(grasps)}")
-        self.obj, self.gripper, self.grasps, self.robot, self.reach = obj, gripper, grasps, robot, reach
+        self.obj, self.gripper, self.grasps, self.robot, self.reach = (
+            obj,
+            gripper,
+            grasps,
+            robot,
+            reach,
+        )
         self.valid = valid
         self.contact_kw = dict(edges=edges, soft=soft, joint_limits=joint_limits)
         self.edges = edges
         self.axes = fibonacci_axes(n_axes)
         self.angles = np.deg2rad(np.asarray(angles_deg, dtype=float))
-        self.ik_kw = dict(settings=ik_settings, cache_dir=cache_dir, use_cache=use_cache, progress=False)
-        self.poses = [p for p in np.asarray(reach.object_poses)]  # task poses, then intermediate ones
+        self.ik_kw = dict(
+            settings=ik_settings, cache_dir=cache_dir, use_cache=use_cache, progress=False
+        )
+        self.poses = [
+            p for p in np.asarray(reach.object_poses)
+        ]  # task poses, then intermediate ones
         self.n_task_poses = n_poses
         # Joint solutions at intermediate poses, for the plan's record: {(pose, arm, grasp): q}.
         self.joints = {}
@@ -186,20 +222,25 @@ class TransitionPlanner:
         """Gravity safety factor of ``arm`` alone holding ``grasp`` at task pose ``pose``."""
         key = (pose, arm, grasp)
         if key not in self._hold_cache:
-            cs = single_arm_contact_set(self.gripper, self.grasps, self.reach, [pose], [grasp], arm=arm,
-                                        **self.contact_kw)
-            self._hold_cache[key] = float(hold_margins(cs, self.obj, self.poses[pose][None, :3, :3],
-                                                       edges=self.edges)[0])
+            cs = single_arm_contact_set(
+                self.gripper, self.grasps, self.reach, [pose], [grasp], arm=arm, **self.contact_kw
+            )
+            self._hold_cache[key] = float(
+                hold_margins(cs, self.obj, self.poses[pose][None, :3, :3], edges=self.edges)[0]
+            )
         return self._hold_cache[key]
 
     def task_dual_margin(self, pose: int, left: int, right: int) -> float:
-        """Gravity safety factor of both grippers holding ``(left, right)`` at task pose ``pose``."""
+        """Gravity safety factor of both grippers holding ``(left, right)`` at task pose
+        ``pose``."""
         key = (pose, left, right)
         if key not in self._dual_cache:
-            cs = Configurations([pose], [left], [right]).contact_set(self.gripper, self.grasps, self.reach,
-                                                                    **self.contact_kw)
-            self._dual_cache[key] = float(hold_margins(cs, self.obj, self.poses[pose][None, :3, :3],
-                                                       edges=self.edges)[0])
+            cs = Configurations([pose], [left], [right]).contact_set(
+                self.gripper, self.grasps, self.reach, **self.contact_kw
+            )
+            self._dual_cache[key] = float(
+                hold_margins(cs, self.obj, self.poses[pose][None, :3, :3], edges=self.edges)[0]
+            )
         return self._dual_cache[key]
 
     def grippers_free(self, left: int, right: int) -> bool:
@@ -208,7 +249,8 @@ class TransitionPlanner:
         if key not in self._collide_cache:
             g = self.grasps
             self._collide_cache[key] = left != right and not grippers_collide(
-                self.gripper, g.poses[left], g.widths[left], g.poses[right], g.widths[right])
+                self.gripper, g.poses[left], g.widths[left], g.poses[right], g.widths[right]
+            )
         return self._collide_cache[key]
 
     def path_hold_margins(self, left, right, object_poses, q_left, q_right) -> np.ndarray:
@@ -218,8 +260,11 @@ class TransitionPlanner:
         joint-torque limits; an open arm's are ignored)."""
         poses = np.asarray(object_poses, dtype=float).reshape(-1, 4, 4)
         n = len(poses)
-        held = [(arm, g, q) for arm, g, q in (("left", left, q_left), ("right", right, q_right))
-                if g is not None]
+        held = [
+            (arm, g, q)
+            for arm, g, q in (("left", left, q_left), ("right", right, q_right))
+            if g is not None
+        ]
         if not held:
             raise ValueError("path_hold_margins needs at least one holding gripper")
         fields = {}
@@ -230,17 +275,29 @@ class TransitionPlanner:
             fields[f"q_{arm}"] = np.stack([q, q], axis=1)
             fields[f"jacobian_{arm}"] = np.stack([J, J], axis=1)
             fields[f"flipped_{arm}"] = np.zeros((n, 2), dtype=bool)
-        along = Reachability(object_poses=poses, tau_max_left=self.reach.tau_max_left,
-                             tau_max_right=self.reach.tau_max_right, **fields)
+        along = Reachability(
+            object_poses=poses,
+            tau_max_left=self.reach.tau_max_left,
+            tau_max_right=self.reach.tau_max_right,
+            **fields,
+        )
         index = np.arange(n)
         if len(held) == 2:
             sub = self.grasps.subset(np.array([left, right]))
             cs = Configurations(index, np.zeros(n, dtype=int), np.ones(n, dtype=int)).contact_set(
-                self.gripper, sub, along, **self.contact_kw)
+                self.gripper, sub, along, **self.contact_kw
+            )
         else:
             arm, g, _ = held[0]
-            cs = single_arm_contact_set(self.gripper, self.grasps.subset(np.array([g, g])), along,
-                                        index, np.zeros(n, dtype=int), arm=arm, **self.contact_kw)
+            cs = single_arm_contact_set(
+                self.gripper,
+                self.grasps.subset(np.array([g, g])),
+                along,
+                index,
+                np.zeros(n, dtype=int),
+                arm=arm,
+                **self.contact_kw,
+            )
         return hold_margins(cs, self.obj, poses[:, :3, :3], edges=self.edges)
 
     def joints_at(self, pose: int, arm: str, grasp: int) -> np.ndarray:
@@ -307,7 +364,9 @@ class TransitionPlanner:
         r = self.reach
         reach_of = {"left": r.reachable_left, "right": r.reachable_right}
         for x in candidates:
-            if not (reach_of[hold_arm][x, hold] and reach_of[arm][x, old] and reach_of[arm][x, new]):
+            if not (
+                reach_of[hold_arm][x, hold] and reach_of[arm][x, old] and reach_of[arm][x, new]
+            ):
                 continue
             if x != p and self.task_dual_margin(x, *_config(arm, old, hold)) < 1.0:
                 continue
@@ -315,8 +374,9 @@ class TransitionPlanner:
                 continue
             m = self.task_hold_margin(x, hold_arm, hold)
             steps = self._steps(p, x, q, arm, new)
-            if m >= 1.0 and (self.motion_filter is None
-                             or self.motion_filter(source, target, steps, (m,), None)):
+            if m >= 1.0 and (
+                self.motion_filter is None or self.motion_filter(source, target, steps, (m,), None)
+            ):
                 return steps, (m,)
 
         # 2. intermediate poses about the COM, ring by ring (nearest first)
@@ -332,8 +392,11 @@ class TransitionPlanner:
             if len(k) == 0:
                 continue
             rc = self._ring_reach(key, sub)
-            ok = (getattr(rc, f"reachable_{arm}")[k, 0] & getattr(rc, f"reachable_{arm}")[k, 1]
-                  & getattr(rc, f"reachable_{hold_arm}")[k, 2])
+            ok = (
+                getattr(rc, f"reachable_{arm}")[k, 0]
+                & getattr(rc, f"reachable_{arm}")[k, 1]
+                & getattr(rc, f"reachable_{hold_arm}")[k, 2]
+            )
             k = k[ok]
             if len(k) == 0:
                 continue
@@ -342,10 +405,12 @@ class TransitionPlanner:
             for moving_sub in (0, 1):
                 left, right = _config(arm, moving_sub, 2)
                 cs = Configurations(k, np.full(len(k), left), np.full(len(k), right)).contact_set(
-                    self.gripper, sub_grasps, rc, **self.contact_kw)
+                    self.gripper, sub_grasps, rc, **self.contact_kw
+                )
                 checks.append(hold_margins(cs, self.obj, ring[k, :3, :3], edges=self.edges))
-            cs = single_arm_contact_set(self.gripper, sub_grasps, rc, k, np.full(len(k), 2), arm=hold_arm,
-                                        **self.contact_kw)
+            cs = single_arm_contact_set(
+                self.gripper, sub_grasps, rc, k, np.full(len(k), 2), arm=hold_arm, **self.contact_kw
+            )
             single = hold_margins(cs, self.obj, ring[k, :3, :3], edges=self.edges)
             good = (checks[0] >= 1.0) & (checks[1] >= 1.0) & (single >= 1.0)
             if not good.any():
@@ -358,7 +423,8 @@ class TransitionPlanner:
             order = order[: min(int(good.sum()), _MOTION_CHECKS)]
             for j in order:
                 if self.motion_filter is None or self.motion_filter(
-                        source, target, steps, (float(single[j]),), ring[k[j]]):
+                    source, target, steps, (float(single[j]),), ring[k[j]]
+                ):
                     best = int(j)
                     break
             if best is None:
@@ -404,13 +470,24 @@ class TransitionPlanner:
             from .refine import optimize_hold_pose
 
             g = self.grasps
-            cs = ContactSet.create(g.points[hold][None], g.normals[hold][None], mu=self.gripper.mu,
-                                   fmax=self.gripper.fmax,
-                                   torsion=self.gripper.torsion() if self.contact_kw["soft"] else None)
+            cs = ContactSet.create(
+                g.points[hold][None],
+                g.normals[hold][None],
+                mu=self.gripper.mu,
+                fmax=self.gripper.fmax,
+                torsion=self.gripper.torsion() if self.contact_kw["soft"] else None,
+            )
             # the verification gets the inactive rows of _friction_hold: one compilation fewer
-            hp = optimize_hold_pose(cs, self.obj, self.poses[p][None], edges=self.edges,
-                                    inactive_limit_rows=self._inactive_limit_rows())
-            self._optax_poses[key] = (np.asarray(hp.poses), float(hp.angle[0])) if bool(hp.found[0]) else None
+            hp = optimize_hold_pose(
+                cs,
+                self.obj,
+                self.poses[p][None],
+                edges=self.edges,
+                inactive_limit_rows=self._inactive_limit_rows(),
+            )
+            self._optax_poses[key] = (
+                (np.asarray(hp.poses), float(hp.angle[0])) if bool(hp.found[0]) else None
+            )
         return self._optax_poses[key]
 
     def _ring_poses(self, key):
@@ -436,7 +513,11 @@ class TransitionPlanner:
                 down = np.array([0.0, 0.0, -1.0])
                 axis = np.cross(v, down)
                 if np.linalg.norm(axis) < 1e-9:  # COM straight above: any horizontal axis
-                    axis = np.cross(v, [1.0, 0.0, 0.0]) if abs(v[0]) < 0.9 else np.cross(v, [0.0, 1.0, 0.0])
+                    axis = (
+                        np.cross(v, [1.0, 0.0, 0.0])
+                        if abs(v[0]) < 0.9
+                        else np.cross(v, [0.0, 1.0, 0.0])
+                    )
                 phi = float(np.arccos(np.clip(v @ down, -1.0, 1.0)))
                 R_hang = rotation_matrix(axis, f * phi)
                 yaws = (0.0, 0.5 * np.pi, np.pi, 1.5 * np.pi) if f == 1.0 else (0.0,)
@@ -444,7 +525,11 @@ class TransitionPlanner:
                 for pivot in (self.obj.com, grasp_centre):
                     world_pivot = T_p[:3, :3] @ pivot + T_p[:3, 3]
                     for yaw in yaws:
-                        R = (rotation_matrix((0.0, 0.0, 1.0), yaw) if yaw else np.eye(3)) @ R_hang @ T_p[:3, :3]
+                        R = (
+                            (rotation_matrix((0.0, 0.0, 1.0), yaw) if yaw else np.eye(3))
+                            @ R_hang
+                            @ T_p[:3, :3]
+                        )
                         T = np.eye(4)
                         T[:3, :3], T[:3, 3] = R, world_pivot - R @ pivot
                         ring.append(T)
@@ -458,7 +543,8 @@ class TransitionPlanner:
         return self._rings[key]
 
     def _ring_reach(self, key, sub):
-        """Reachability of grasps ``sub`` at candidate group ``key``; IK runs once per (group, grasp)."""
+        """Reachability of grasps ``sub`` at candidate group ``key``; IK runs once per (group,
+        grasp)."""
         ring = self._ring_poses(key)
         cache = self._ring_ik.setdefault(key, {})
         missing = [int(g) for g in dict.fromkeys(sub.tolist()) if int(g) not in cache]
@@ -467,8 +553,12 @@ class TransitionPlanner:
             for c, g in enumerate(missing):
                 cache[g] = {f: getattr(rc, f)[:, c] for f in _PER_GRASP_FIELDS}
         fields = {f: np.stack([cache[int(g)][f] for g in sub], axis=1) for f in _PER_GRASP_FIELDS}
-        return Reachability(object_poses=ring, tau_max_left=self.reach.tau_max_left,
-                            tau_max_right=self.reach.tau_max_right, **fields)
+        return Reachability(
+            object_poses=ring,
+            tau_max_left=self.reach.tau_max_left,
+            tau_max_right=self.reach.tau_max_right,
+            **fields,
+        )
 
     def _inactive_limit_rows(self):
         """How many rows that never bind (0 <= 1) the checks without arm limits get: as many as
@@ -485,9 +575,14 @@ class TransitionPlanner:
         if rows:
             K = generators_per_contact(self.edges, self.contact_kw["soft"])
             limits = (np.zeros((n, rows, 2 * K)), np.ones((n, rows)))
-        cs = ContactSet.create(np.broadcast_to(g.points[grasp], (n, 2, 3)), np.broadcast_to(g.normals[grasp], (n, 2, 3)),
-                               mu=self.gripper.mu, fmax=self.gripper.fmax,
-                               torsion=self.gripper.torsion() if self.contact_kw["soft"] else None, limits=limits)
+        cs = ContactSet.create(
+            np.broadcast_to(g.points[grasp], (n, 2, 3)),
+            np.broadcast_to(g.normals[grasp], (n, 2, 3)),
+            mu=self.gripper.mu,
+            fmax=self.gripper.fmax,
+            torsion=self.gripper.torsion() if self.contact_kw["soft"] else None,
+            limits=limits,
+        )
         return hold_margins(cs, self.obj, rotations, edges=self.edges)
 
     @staticmethod
@@ -540,4 +635,6 @@ def replay_transition(transition: Transition):
         else:
             raise ValueError(f"unknown step {step!r}")
     if (pose, holding["left"], holding["right"]) != tuple(transition.target):
-        raise ValueError(f"steps end at {(pose, holding['left'], holding['right'])}, not {transition.target}")
+        raise ValueError(
+            f"steps end at {(pose, holding['left'], holding['right'])}, not {transition.target}"
+        )

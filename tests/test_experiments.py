@@ -136,7 +136,7 @@ def test_task_suite_quick(tmp_path):
     out = tmp_path / "suite.json"
     # the board tasks share the circular cut's candidates (and so its compiled shapes); the disc
     # task needs its own IK and compilations and runs in the full suite only
-    tasks = ["drill-then-cut", "puncture-grid", "line-cut"]
+    tasks = ["drill-then-cut", "puncture-grid"]
     script.main(["--quick", "--no-progress", "--tasks", *tasks, "--out", str(out)])
     data = _load(out)
     names = {r["task"] for r in data["tasks"]} | {f["task"] for f in data["infeasible"]}

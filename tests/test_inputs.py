@@ -451,7 +451,7 @@ def _run_cli(cache_dir, out, *extra, task, check=True):
     env = {**os.environ, "PYTHONPATH": str(ROOT), "JAXFORCE_CACHE": str(cache_dir)}
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     argv = [sys.executable, "-m", "jaxforce.cli", "plan", str(task), "--out", str(out),
-            "--no-figure", *extra]
+            "--no-figure", "--no-motions", *extra]  # the caches are the subject, not motions
     return subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
 

@@ -167,7 +167,10 @@ def test_infeasible_operations_are_named():
         (dict(stable=np.ones((2, 3, 3, 3, 3), bool)), "stable must have shape"),
         (dict(stable=np.full((2, 3), 0.5)), "boolean"),
         (dict(stable=np.ones((2, 3), bool), margin=np.ones((2, 4))), "margin has shape"),
-        (dict(stable=np.ones((2, 3), bool), margin=np.array([[1, np.nan, 1], [1, 1, 1]])), r"NaN or inf at operations \[0\]"),
+        (
+            dict(stable=np.ones((2, 3), bool), margin=np.array([[1, np.nan, 1], [1, 1, 1]])),
+            r"NaN or inf at operations \[0\]",
+        ),
         (dict(stable=np.ones((2, 3, 2), bool), initial=(0, 5)), "initial right index 5"),
         (dict(stable=np.ones((2, 3, 2), bool), initial=(0,)), "initial must hold 2"),
     ],
@@ -183,7 +186,9 @@ def test_baselines_never_beat_the_dp():
         for with_initial in (False, True):
             for _ in range(15):
                 stable, margin = _random_problem(rng, shape, density=0.4)
-                initial = tuple(int(rng.integers(0, n)) for n in shape[1:]) if with_initial else None
+                initial = (
+                    tuple(int(rng.integers(0, n)) for n in shape[1:]) if with_initial else None
+                )
                 dp = min_regrasp_sequence(stable, margin, initial, poses=poses)
                 for baseline in (greedy_sequence, naive_sequence):
                     seq = baseline(stable, margin, initial, poses=poses)
@@ -231,8 +236,15 @@ def test_feasibility_tensor_scatters_valid_configurations_only():
     every = np.array(list(itertools.product(range(n_poses), range(n_left), range(n_right))))
     chosen = every[rng.choice(len(every), size=12, replace=False)]
     margin = rng.uniform(0.0, 2.0, size=(n_ops, 12)).astype(np.float32)
-    stable, dense = feasibility_tensor(margin, chosen[:, 0], chosen[:, 1], chosen[:, 2],
-                                       n_poses=n_poses, n_left=n_left, n_right=n_right)
+    stable, dense = feasibility_tensor(
+        margin,
+        chosen[:, 0],
+        chosen[:, 1],
+        chosen[:, 2],
+        n_poses=n_poses,
+        n_left=n_left,
+        n_right=n_right,
+    )
     assert stable.shape == dense.shape == (n_ops, n_poses, n_left, n_right)
     assert stable.sum() == (margin >= 1).sum()
     listed = np.zeros((n_poses, n_left, n_right), bool)
@@ -242,11 +254,25 @@ def test_feasibility_tensor_scatters_valid_configurations_only():
         np.testing.assert_array_equal(stable[:, p, a, b], margin[:, j] >= 1)
     assert not stable[:, ~listed].any() and not dense[:, ~listed].any()
     with pytest.raises(ValueError, match="duplicate"):
-        feasibility_tensor(margin[:, :2], np.array([0, 0]), np.array([1, 1]), np.array([2, 2]),
-                           n_poses=1, n_left=4, n_right=5)
+        feasibility_tensor(
+            margin[:, :2],
+            np.array([0, 0]),
+            np.array([1, 1]),
+            np.array([2, 2]),
+            n_poses=1,
+            n_left=4,
+            n_right=5,
+        )
     with pytest.raises(ValueError, match="left indices"):
-        feasibility_tensor(margin[:, :1], np.array([0]), np.array([9]), np.array([0]),
-                           n_poses=1, n_left=4, n_right=5)
+        feasibility_tensor(
+            margin[:, :1],
+            np.array([0]),
+            np.array([9]),
+            np.array([0]),
+            n_poses=1,
+            n_left=4,
+            n_right=5,
+        )
 
 
 def test_lazy_replanning_finds_the_best_executable_sequence():
@@ -264,8 +290,10 @@ def test_lazy_replanning_finds_the_best_executable_sequence():
             return None if bad(src, dst) else ("ok", before_op)
 
         states = [list(map(tuple, np.argwhere(stable[i]))) for i in range(shape[0])]
-        forbidden = {s: [(a, b) for a in states[s - 1] for b in states[s] if a != b and bad(a, b)]
-                     for s in range(1, shape[0])}
+        forbidden = {
+            s: [(a, b) for a in states[s - 1] for b in states[s] if a != b and bad(a, b)]
+            for s in range(1, shape[0])
+        }
         best = _brute_force(stable, margin, None, True, forbidden)
         if best is None:
             with pytest.raises(InfeasibleTaskError):
@@ -273,7 +301,9 @@ def test_lazy_replanning_finds_the_best_executable_sequence():
             continue
         seq, found, replans = executable_sequence(stable, margin, transition_of, poses=True)
         assert (seq.cost, seq.pose_changes, -seq.min_margin) == best
-        changes = [i for i in range(1, shape[0]) if tuple(seq.configs[i - 1]) != tuple(seq.configs[i])]
+        changes = [
+            i for i in range(1, shape[0]) if tuple(seq.configs[i - 1]) != tuple(seq.configs[i])
+        ]
         assert [t[1] for t in found] == changes
         # a rejected change is forbidden, so never proposed again
         rejected = [c for c in calls if bad(*c)]

@@ -31,9 +31,19 @@ def test_fibonacci_axes_cover_the_sphere():
 
 
 def test_replay_checks_step_consistency():
-    good = Transition(1, (0, 3, 4), (2, 5, 4), (
-        ("move_object", 1), ("release", "left"), ("move_gripper", "left", 5), ("close", "left"),
-        ("move_object", 2)), (1.5,))
+    good = Transition(
+        1,
+        (0, 3, 4),
+        (2, 5, 4),
+        (
+            ("move_object", 1),
+            ("release", "left"),
+            ("move_gripper", "left", 5),
+            ("close", "left"),
+            ("move_object", 2),
+        ),
+        (1.5,),
+    )
     seen = list(replay_transition(good))
     assert seen[1] == (("release", "left"), 1, {"left": 3, "right": 4})
     assert seen[-1][1] == 1 and seen[-1][2] == {"left": 5, "right": 4}
@@ -61,7 +71,9 @@ def _recheck(transition, poses, obj, gripper, grasps, robot, cache_dir):
         new = transition.steps[k + 1][2]
         sub = grasps.subset(np.array([holding[stay], holding[moving], new]))
         reach = K.reachability(robot, pose[None], sub, cache_dir=cache_dir, progress=False)
-        assert getattr(reach, f"reachable_{stay}")[0, 0], f"{transition}: {stay} does not reach its grasp"
+        assert getattr(reach, f"reachable_{stay}")[0, 0], (
+            f"{transition}: {stay} does not reach its grasp"
+        )
         assert getattr(reach, f"reachable_{moving}")[0, 1], f"{transition}: {moving} cannot release"
         assert getattr(reach, f"reachable_{moving}")[0, 2], f"{transition}: {moving} cannot close"
         cs = G.single_arm_contact_set(gripper, sub, reach, [0], [0], arm=stay)
@@ -83,10 +95,27 @@ def scene(tmp_path_factory):
     configs = G.dual_arm_configurations(obj, gripper, grasps, reach)
     valid = np.zeros((1, len(grasps), len(grasps)), dtype=bool)
     valid[configs.pose_index, configs.left, configs.right] = True
-    planner = TransitionPlanner(obj, gripper, grasps, robot, reach, valid, cache_dir=cache,
-                                n_axes=8, angles_deg=(30.0, 90.0))
-    return dict(obj=obj, gripper=gripper, grasps=grasps, robot=robot, reach=reach, valid=valid,
-                planner=planner, cache=cache)
+    planner = TransitionPlanner(
+        obj,
+        gripper,
+        grasps,
+        robot,
+        reach,
+        valid,
+        cache_dir=cache,
+        n_axes=8,
+        angles_deg=(30.0, 90.0),
+    )
+    return dict(
+        obj=obj,
+        gripper=gripper,
+        grasps=grasps,
+        robot=robot,
+        reach=reach,
+        valid=valid,
+        planner=planner,
+        cache=cache,
+    )
 
 
 def test_planned_transitions_recheck(scene):
@@ -99,8 +128,12 @@ def test_planned_transitions_recheck(scene):
     for j in order:
         a, b = pairs[j]
         # a single move (left) and a double move, to other valid configurations
-        others = [tuple(pairs[k]) for k in range(len(pairs)) if pairs[k][1] == b and pairs[k][0] != a][:1]
-        others += [tuple(pairs[k]) for k in range(len(pairs)) if pairs[k][0] != a and pairs[k][1] != b][:1]
+        others = [
+            tuple(pairs[k]) for k in range(len(pairs)) if pairs[k][1] == b and pairs[k][0] != a
+        ][:1]
+        others += [
+            tuple(pairs[k]) for k in range(len(pairs)) if pairs[k][0] != a and pairs[k][1] != b
+        ][:1]
         for a2, b2 in others:
             t = planner.transition(1, (0, a, b), (0, a2, b2))
             checked += 1
@@ -108,8 +141,18 @@ def test_planned_transitions_recheck(scene):
                 continue
             found += 1
             n_moves = int(a != a2) + int(b != b2)
-            assert _recheck(t, planner.poses, scene["obj"], scene["gripper"], scene["grasps"], scene["robot"],
-                            scene["cache"]) == n_moves
+            assert (
+                _recheck(
+                    t,
+                    planner.poses,
+                    scene["obj"],
+                    scene["gripper"],
+                    scene["grasps"],
+                    scene["robot"],
+                    scene["cache"],
+                )
+                == n_moves
+            )
             assert len(t.hold_margins) == n_moves and min(t.hold_margins) >= 1.0
     assert checked > 0
     print(f"{found} of {checked} transitions executable")
@@ -120,8 +163,17 @@ def test_unreachable_intermediate_returns_none(scene):
     # while a pose-only change needs no regrasp.
     weak = G.Gripper(fmax=0.5)
     s = scene
-    planner = TransitionPlanner(s["obj"], weak, s["grasps"], s["robot"], s["reach"], s["valid"],
-                                cache_dir=s["cache"], n_axes=4, angles_deg=(90.0,))
+    planner = TransitionPlanner(
+        s["obj"],
+        weak,
+        s["grasps"],
+        s["robot"],
+        s["reach"],
+        s["valid"],
+        cache_dir=s["cache"],
+        n_axes=4,
+        angles_deg=(90.0,),
+    )
     a, b = np.argwhere(s["valid"][0])[0]
     others = [tuple(p) for p in np.argwhere(s["valid"][0]) if p[1] == b and p[0] != a]
     if others:
@@ -134,11 +186,13 @@ def test_unreachable_intermediate_returns_none(scene):
 def test_plan_task_end_to_end(scene):
     """A tiny task: every transition of the returned plan re-checks; DP <= both baselines."""
     obj = Object.box((0.30, 0.20, 0.02), mass=0.6, name="board")
-    ops = Operations.concatenate([
-        drilling([[-0.12, -0.08, 0.01]], [[0.0, 0.0, -1.0]]),
-        puncturing([[0.12, 0.08, 0.01]], [[0.0, 0.0, -1.0]]),
-        drilling([[0.12, -0.08, 0.01]], [[0.0, 0.0, -1.0]]),
-    ])
+    ops = Operations.concatenate(
+        [
+            drilling([[-0.12, -0.08, 0.01]], [[0.0, 0.0, -1.0]]),
+            puncturing([[0.12, 0.08, 0.01]], [[0.0, 0.0, -1.0]]),
+            drilling([[0.12, -0.08, 0.01]], [[0.0, 0.0, -1.0]]),
+        ]
+    )
     # 30 grasps: with the arms' collision checks 10 leave some operation without a configuration
     task = Task(name="tiny", object=obj, operations=ops, n_grasps=30, n_poses=1, seed=1)
     plan = plan_task(task, progress=False, cache_dir=scene["cache"], motions=False)
@@ -154,8 +208,14 @@ def test_plan_task_end_to_end(scene):
     robot = K.default_robot()
     for t in plan.transitions:
         n_moves = int(t.source[1] != t.target[1]) + int(t.source[2] != t.target[2])
-        assert _recheck(t, plan.object_poses, obj, task.gripper, plan.grasps, robot, scene["cache"]) == n_moves
-    print(f"plan: {plan.gripper_moves} moves, {len(plan.transitions)} transitions, baselines {plan.baselines}")
+        assert (
+            _recheck(t, plan.object_poses, obj, task.gripper, plan.grasps, robot, scene["cache"])
+            == n_moves
+        )
+    print(
+        f"plan: {plan.gripper_moves} moves, {len(plan.transitions)} transitions, "
+        f"baselines {plan.baselines}"
+    )
     d = plan.to_dict()
     for key in ("gripper_moves", "configurations", "transitions", "timings", "baselines"):
         assert key in d
