@@ -33,6 +33,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import itertools
+import os
 from typing import NamedTuple
 
 import numpy as np
@@ -51,6 +52,11 @@ CATEGORIES = ("arm_object", "arm_arm", "self_collision", "table", "tool",
 
 TABLE_THICKNESS = 0.04  # m, the table top's slab below its surface
 _THROUGH = 0.01  # m, how far the keep-out cylinder reaches beyond the object's far side
+# m: bounding spheres and capsules prune a pair only this far apart, so that no pair fcl's GJK
+# tolerance would find touching is dropped by rounding
+_PRUNE_MARGIN = 1e-4
+CHUNK_STATES = 4096  # states whose candidate pairs are gathered at once (memory ~ chunk x pairs)
+PARALLEL_MIN_STATES = 32768  # fewer states than this are checked in one process
 
 
 class Table(NamedTuple):
@@ -87,6 +93,8 @@ class _Geom(NamedTuple):
     local: np.ndarray  # (4, 4) element pose in its link frame
     centre: np.ndarray  # (3,) bounding-sphere centre in the element's own frame
     radius: float
+    segment: np.ndarray  # (2, 3) bounding-capsule axis ends in the element's own frame
+    capsule_radius: float
 
 
 class _Joint(NamedTuple):
@@ -223,6 +231,18 @@ def _sphere_of(points):
     return centre, float(np.max(np.linalg.norm(points - centre, axis=1)))
 
 
+def capsule_of(points):
+    """A capsule ``(segment (2, 3), radius)`` around ``points (p, 3)`` along their principal
+    axis; it holds their convex hull, since a capsule is convex."""
+    points = np.asarray(points, dtype=float)
+    mean = points.mean(axis=0)
+    axis = np.linalg.svd(points - mean, full_matrices=False)[2][0]
+    t = (points - mean) @ axis
+    segment = mean + np.array([t.min(), t.max()])[:, None] * axis
+    radius = _segment_distance(points, segment[0], segment[1]).max()
+    return segment, float(radius)
+
+
 def _robot_geoms(spec, source):
     """Every collision element of the URDF (parsed by MuJoCo) as a :class:`_Geom`."""
     import fcl
@@ -239,20 +259,25 @@ def _robot_geoms(spec, source):
                 mesh.apply_scale(np.asarray(spec_mesh.scale, dtype=float))
                 shape, vertices = _mesh_geometry(mesh)
                 centre, radius = _sphere_of(vertices)
+                capsule = capsule_of(vertices)
             elif kind == "mjGEOM_BOX":
                 size = 2 * np.asarray(g.size, dtype=float)
                 shape, centre, radius = fcl.Box(*size), np.zeros(3), float(np.linalg.norm(size) / 2)
+                corners = np.array(list(itertools.product((-0.5, 0.5), repeat=3))) * size
+                capsule = capsule_of(corners)
             elif kind == "mjGEOM_CYLINDER":
                 r, half = float(g.size[0]), float(g.size[1])
                 shape, centre = fcl.Cylinder(r, 2 * half), np.zeros(3)
                 radius = float(np.hypot(r, half))
+                capsule = (np.array([[0.0, 0.0, -half], [0.0, 0.0, half]]), r)
             elif kind == "mjGEOM_SPHERE":
                 r = float(g.size[0])
                 shape, centre, radius = fcl.Sphere(r), np.zeros(3), r
+                capsule = (np.zeros((2, 3)), r)
             else:
                 raise ValueError(f"URDF {source!r}: link {body.name!r} has an unsupported "
                                  f"collision geometry {kind}")
-            geoms.append(_Geom(body.name, shape, local, centre, radius))
+            geoms.append(_Geom(body.name, shape, local, centre, radius, *capsule))
     return geoms
 
 
@@ -272,6 +297,8 @@ class _Arm(NamedTuple):
     geoms: np.ndarray  # (G,) indices into the scene's geoms
     centres: np.ndarray  # (G, 3) bounding-sphere centres in the geoms' frames
     radii: np.ndarray  # (G,)
+    segments: np.ndarray  # (G, 2, 3) bounding-capsule axes in the geoms' frames
+    capsule_radii: np.ndarray  # (G,)
     is_finger: np.ndarray  # (G,) bool
     joint_names: tuple  # the arm chain's movable joints
     fingers: tuple  # (name, lower, upper) of its prismatic finger joints
@@ -286,6 +313,9 @@ class _PairSet(NamedTuple):
     ka: np.ndarray  # (m,) positions in the arm arrays (or in ``static``)
     kb: np.ndarray
     reach: np.ndarray  # (m,) sum of the two bounding radii
+    capsule_reach: np.ndarray | None  # (m,) sum of the two capsule radii; None for static ``a``
+    segments_a: np.ndarray | None  # (Ga, 2, 3) capsule axes of arm a's geoms, their frames
+    segments_b: np.ndarray | None  # (Gb, 2, 3)
     static: tuple | None  # ((m, 4, 4) world poses, (m, 3) sphere centres) of static ``a``
 
 
@@ -381,6 +411,8 @@ class CollisionScene:
                 geoms=idx,
                 centres=np.array([geoms[i].centre for i in idx]).reshape(-1, 3),
                 radii=np.array([geoms[i].radius for i in idx]),
+                segments=np.array([geoms[i].segment for i in idx]).reshape(-1, 2, 3),
+                capsule_radii=np.array([geoms[i].capsule_radius for i in idx]),
                 is_finger=np.array([geoms[i].link in finger_links for i in idx], dtype=bool),
                 joint_names=robot.arm_joint_names(arm),
                 fingers=tuple(fingers),
@@ -452,7 +484,12 @@ class CollisionScene:
             ra = np.array([self._geoms[i].radius for i in a])
         else:
             a, static, ra = arm_a.geoms[ka], None, arm_a.radii[ka]
-        return _PairSet(a, b, ka, kb, ra + arm_b.radii[kb], static)
+        if arm_a is None:
+            capsules = (None, None, None)
+        else:
+            capsules = (arm_a.capsule_radii[ka] + arm_b.capsule_radii[kb] + _PRUNE_MARGIN,
+                        arm_a.segments, arm_b.segments)
+        return _PairSet(a, b, ka, kb, ra + arm_b.radii[kb], *capsules, static)
 
     def _excluded_link_pairs(self):
         """Link pairs never checked: joined by one joint, rigidly attached, or SRDF-disabled."""
@@ -511,31 +548,60 @@ class CollisionScene:
             other.setTransform(fcl.Transform(To[:3, :3], To[:3, 3]))
         return fcl.collide(a, other, self._request, fcl.CollisionResult()) > 0
 
-    def _pair_hits(self, pairs: _PairSet, placed_a, placed_b, found=None, category=""):
+    def _collide_many(self, ia, Ta, ib, Tb) -> np.ndarray:
+        """``(k,)`` bool: fcl tests of geoms ``ia`` at ``Ta (k, 4, 4)`` against geoms ``ib`` at
+        ``Tb (k, 4, 4)``."""
+        import fcl
+
+        objects, request = self._objects, self._request
+        out = np.zeros(len(ia), dtype=bool)
+        for k, (i, j, A, B) in enumerate(zip(ia.tolist(), ib.tolist(), Ta, Tb)):
+            a, b = objects[i], objects[j]
+            a.setTransform(fcl.Transform(A[:3, :3], A[:3, 3]))
+            b.setTransform(fcl.Transform(B[:3, :3], B[:3, 3]))
+            out[k] = fcl.collide(a, b, request, fcl.CollisionResult()) > 0
+        return out
+
+    def _pair_hits(self, pairs: _PairSet, placed_a, placed_b, found=None, category="",
+                   rows=None):
         """``(n,)`` bool: some pair of ``pairs`` collides. ``placed_*``: :meth:`_place` results
-        (``placed_a`` None for static ``a``). ``found``: a list that collects every colliding
-        pair as ``(category, link_a, link_b)`` (then no state stops at its first hit)."""
-        poses_b, centres_b = placed_b
-        n = len(poses_b)
-        hit = np.zeros(n, dtype=bool)
-        if len(pairs.a) == 0:
-            return hit
+        (``placed_a`` None for static ``a``); state ``s`` is row ``rows[0][s]`` of ``placed_a``
+        and ``rows[1][s]`` of ``placed_b`` (default: row ``s`` of both). ``found``: a list that
+        collects every colliding pair as ``(category, link_a, link_b)``, then every candidate pair
+        is tested; else a state stops at its first hit."""
+        n = len(placed_b[0]) if rows is None else len(rows[1])
+        rows_a, rows_b = (np.arange(n), np.arange(n)) if rows is None else rows
         if placed_a is None:
-            poses_a, centres_a = (v[None] for v in pairs.static)
-            ka = np.arange(len(pairs.a))
-        else:
-            poses_a, centres_a = placed_a
-            ka = pairs.ka
-        gap = np.linalg.norm(centres_a[:, ka] - centres_b[:, pairs.kb], axis=2) - pairs.reach
-        for s, p in zip(*np.nonzero(gap <= 0)):
-            if hit[s] and found is None:
-                continue
-            Ti = poses_a[0 if placed_a is None else s, ka[p]]
-            j = pairs.b[p]
-            if self._collide(pairs.a[p], Ti, self._objects[j], poses_b[s, pairs.kb[p]]):
-                hit[s] = True
-                if found is not None:
-                    found.append((category, self._geoms[pairs.a[p]].link, self._geoms[j].link))
+            placed_a, rows_a = tuple(v[None] for v in pairs.static), np.zeros(n, dtype=int)
+            pairs = pairs._replace(ka=np.arange(len(pairs.a)))
+        if len(pairs.a) == 0:
+            return np.zeros(n, dtype=bool)
+        if found is None:
+            job = (self, pairs, placed_a, placed_b, rows_a, rows_b)
+            return np.concatenate(_map_chunks(job, n))
+        hit = np.zeros(n, dtype=bool)
+        s, p, Ta, Tb, _ = _candidates(pairs, placed_a, placed_b, rows_a, rows_b, prune=False)
+        for k in np.nonzero(self._collide_many(pairs.a[p], Ta, pairs.b[p], Tb))[0]:
+            hit[s[k]] = True
+            found.append((category, self._geoms[pairs.a[p[k]]].link,
+                          self._geoms[pairs.b[p[k]]].link))
+        return hit
+
+    def _first_hits(self, pairs, placed_a, placed_b, rows_a, rows_b) -> np.ndarray:
+        """``(len(rows_b),)`` bool: some pair of ``pairs`` collides (arguments as
+        :func:`_candidates`'). fcl tests each state's nearest untested candidate in rounds, until
+        the state hits or has none left, so a colliding state mostly costs one test."""
+        hit = np.zeros(len(rows_b), dtype=bool)
+        s, p, Ta, Tb, gap = _candidates(pairs, placed_a, placed_b, rows_a, rows_b)
+        order = np.lexsort((gap, s))
+        s, p, Ta, Tb = s[order], p[order], Ta[order], Tb[order]
+        while len(s):
+            first = np.ones(len(s), dtype=bool)
+            first[1:] = s[1:] != s[:-1]
+            k = np.nonzero(first)[0]
+            hit[s[k]] |= self._collide_many(pairs.a[p[k]], Ta[k], pairs.b[p[k]], Tb[k])
+            keep = ~first & ~hit[s]
+            s, p, Ta, Tb = s[keep], p[keep], Ta[keep], Tb[keep]
         return hit
 
     def _arm_checks(self, arm, placed, object_poses, found=None, operations=None):
@@ -639,19 +705,18 @@ class CollisionScene:
                                                                    widths)
         ops = self._check_holding_and_operations(holding, operations)
         n = len(q_left)
-        per_arm, placed = {}, {}
+        per_arm, placed, rows = {}, {}, {}
         for a, (arm, q) in enumerate((("left", q_left), ("right", q_right))):
             key = np.concatenate([q, object_poses.reshape(n, 16), widths[:, a:a + 1]], axis=1)
-            _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
-            inverse = inverse.reshape(-1)
+            first, inverse = _unique_rows(key)
             unique = self._place(arm, q[first], widths[first, a], arm in holding)
             checks = self._arm_checks(arm, unique, object_poses[first], operations=ops)
             per_arm[arm] = {k: v[inverse] for k, v in checks.items()}
-            placed[arm] = tuple(v[inverse] for v in unique)
-        _, first, inverse = np.unique(object_poses.reshape(n, 16), axis=0, return_index=True,
-                                      return_inverse=True)
-        object_static = self._object_static_hits(object_poses[first])[inverse.reshape(-1)]
-        arm_arm = self._pair_hits(self._arm_arm_pairs, placed["left"], placed["right"])
+            placed[arm], rows[arm] = unique, inverse
+        first, inverse = _unique_rows(object_poses.reshape(n, 16))
+        object_static = self._object_static_hits(object_poses[first])[inverse]
+        arm_arm = self._pair_hits(self._arm_arm_pairs, placed["left"], placed["right"],
+                                  rows=(rows["left"], rows["right"]))
         left, right = per_arm["left"], per_arm["right"]
         blocked = left["tool_ops"] | right["tool_ops"]
         cover = left["cover_ops"] | right["cover_ops"]
@@ -851,6 +916,127 @@ def _segment_distance(p, a, b):
     ab = b - a
     t = np.clip(np.sum((p - a) * ab, axis=-1) / np.sum(ab * ab, axis=-1), 0.0, 1.0)
     return np.linalg.norm(p - (a + t[..., None] * ab), axis=-1)
+
+
+def segment_segment_distance(p0, p1, q0, q1):
+    """Distances ``(...)`` between segments ``p0 p1`` and ``q0 q1 (..., 3)`` (either may be a
+    point), by minimising over the segment parameters (Ericson, Real-Time Collision Detection,
+    5.1.9)."""
+    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
+    a = np.sum(d1 * d1, axis=-1)
+    e = np.sum(d2 * d2, axis=-1)
+    f = np.sum(d2 * r, axis=-1)
+    c = np.sum(d1 * r, axis=-1)
+    b = np.sum(d1 * d2, axis=-1)
+    tiny = 1e-12
+    a_ok, e_ok = a > tiny, e > tiny
+    denom = a * e - b * b
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where(denom > tiny * np.maximum(a * e, tiny),
+                     np.clip((b * f - c * e) / denom, 0.0, 1.0), 0.0)
+        s = np.where(e_ok, s, np.clip(-c / np.where(a_ok, a, 1.0), 0.0, 1.0))
+        t = np.where(e_ok, (b * s + f) / np.where(e_ok, e, 1.0), 0.0)
+        # t outside [0, 1]: clamp it and recompute s for the clamped t
+        t_clamped = np.clip(t, 0.0, 1.0)
+        s = np.where(e_ok & (t != t_clamped),
+                     np.clip((t_clamped * b - c) / np.where(a_ok, a, 1.0), 0.0, 1.0), s)
+    s = np.where(a_ok, s, 0.0)
+    t = t_clamped
+    return np.linalg.norm(p0 + s[..., None] * d1 - q0 - t[..., None] * d2, axis=-1)
+
+
+def _unique_rows(key):
+    """``(first, inverse)``: row ``i`` of ``key (n, d)`` equals row ``first[inverse[i]]``, and
+    the rows ``first`` differ. Rows are grouped by a projection (one sort of ``n`` numbers, not a
+    lexicographic sort of ``n x d``); should two different rows share it, by a full row sort."""
+    weights = np.random.default_rng(0).normal(size=key.shape[1])
+    _, first, inverse = np.unique(key @ weights, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    if not np.array_equal(key[first][inverse], key):
+        _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+        inverse = inverse.reshape(-1)
+    return first, inverse
+
+
+_FORKED_JOB = None  # what forked workers of _map_chunks read: inherited, never pickled
+
+
+def workers_for(n_states: int) -> int:
+    """Processes that check ``n_states`` states: one below ``PARALLEL_MIN_STATES`` (a pool's
+    start-up would dominate) or where processes cannot be forked, else every usable core."""
+    import multiprocessing
+
+    if n_states < PARALLEL_MIN_STATES or "fork" not in multiprocessing.get_all_start_methods():
+        return 1
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return max(1, min(cores or 1, -(-n_states // CHUNK_STATES)))
+
+
+def _chunk_hits(lo):
+    scene, pairs, placed_a, placed_b, rows_a, rows_b = _FORKED_JOB
+    chunk = slice(lo, lo + CHUNK_STATES)
+    return scene._first_hits(pairs, placed_a, placed_b, rows_a[chunk], rows_b[chunk])
+
+
+def _map_chunks(job, n):
+    """:meth:`CollisionScene._first_hits` of ``job = (scene, pairs, placed_a, placed_b, rows_a,
+    rows_b)`` in chunks of ``CHUNK_STATES`` states, on :func:`workers_for` forked processes: a
+    list of ``(chunk,)`` bool arrays in state order."""
+    global _FORKED_JOB
+    import multiprocessing
+
+    starts = range(0, n, CHUNK_STATES)
+    _FORKED_JOB = job
+    try:
+        workers = workers_for(n)
+        if workers == 1:
+            return [_chunk_hits(lo) for lo in starts]
+        with multiprocessing.get_context("fork").Pool(workers) as pool:
+            return pool.map(_chunk_hits, starts, chunksize=1)
+    finally:
+        _FORKED_JOB = None
+
+
+def _candidates(pairs, placed_a, placed_b, rows_a, rows_b, prune=True):
+    """The pairs of ``pairs`` that may touch in states whose geoms are rows ``rows_a`` of
+    ``placed_a`` and ``rows_b`` of ``placed_b`` (``(poses, centres)`` of :meth:`_place`):
+    bounding spheres overlap, and with ``prune`` (when ``pairs`` has capsules) the bounding
+    capsules too. Returns ``(s, p, Ta, Tb, gap)``: state positions in ``rows_*`` ``(k,)``, pair
+    indices ``(k,)``, the two geoms' world poses ``(k, 4, 4)`` and a lower bound of their
+    distance ``(k,)`` [m]."""
+    (poses_a, centres_a), (poses_b, centres_b) = placed_a, placed_b
+    # one coordinate at a time, gathered by flat index into reused buffers: the (chunk, m) pass
+    # over every pair is what this check's time goes to
+    ia = rows_a[:, None] * centres_a.shape[1] + pairs.ka
+    ib = rows_b[:, None] * centres_b.shape[1] + pairs.kb
+    d2, dx = np.zeros(ia.shape), np.empty(ia.shape)
+    for x in range(3):
+        np.take(np.ascontiguousarray(centres_a[..., x]), ia, out=dx)
+        dx -= np.take(np.ascontiguousarray(centres_b[..., x]), ib)
+        dx *= dx
+        d2 += dx
+    s, p = np.nonzero(d2 <= (pairs.reach + _PRUNE_MARGIN) ** 2)
+    gap = np.sqrt(d2[s, p]) - pairs.reach[p]
+    if prune and pairs.capsule_reach is not None and len(s):
+        used_a, used_b = np.unique(rows_a), np.unique(rows_b)
+        ends_a = _capsule_ends(poses_a, used_a, pairs.segments_a)
+        ends_b = _capsule_ends(poses_b, used_b, pairs.segments_b)
+        ea = ends_a[np.searchsorted(used_a, rows_a[s]), pairs.ka[p]]  # (k, 2, 3)
+        eb = ends_b[np.searchsorted(used_b, rows_b[s]), pairs.kb[p]]
+        gap = segment_segment_distance(ea[:, 0], ea[:, 1], eb[:, 0], eb[:, 1]) \
+            - pairs.capsule_reach[p]
+        near = gap <= 0
+        s, p, gap = s[near], p[near], gap[near]
+    Ta = poses_a[rows_a[s], pairs.ka[p]]
+    Tb = poses_b[rows_b[s], pairs.kb[p]]
+    return s, p, Ta, Tb, gap
+
+
+def _capsule_ends(poses, rows, segments):
+    """World ends ``(len(rows), G, 2, 3)`` of capsule axes ``segments (G, 2, 3)`` of geoms at
+    ``poses[rows] (len(rows), G, 4, 4)``."""
+    T = poses[rows]
+    return np.einsum("ngij,gej->ngei", T[..., :3, :3], segments) + T[:, :, None, :3, 3]
 
 
 def collision_scene(robot, obj, operations, *, table=None, tool_radius: float = 0.03,

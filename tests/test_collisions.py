@@ -1,5 +1,7 @@
 """Collision checks (jaxforce.collisions) against MuJoCo's collision pipeline on the same meshes."""
 
+import os
+
 import numpy as np
 import pytest
 
@@ -237,3 +239,82 @@ def test_scene_keys_of_task_files():
         task_from_dict({**d, "scene": {"table_size": [1.0, 1.0]}})
     with pytest.raises(ValueError, match="tool_length"):
         task_from_dict({**d, "scene": {"tool_length": -1.0}})
+
+
+def _plain_report(scene, states):
+    """Each state's categories and blocked operations from ``state_collisions``, which tests
+    every pair whose bounding spheres overlap with fcl (no capsules, no early exit, no
+    processes)."""
+    n = len(states[0])
+    categories = {c: np.zeros(n, dtype=bool) for c in CATEGORIES}
+    blocked = np.zeros((n, scene.n_ops), dtype=bool)
+    for i in range(n):
+        for category, _, name in scene.state_collisions(*(s[i] for s in states)):
+            categories[category][i] = True
+            if name.startswith("tool zone of operation "):
+                blocked[i, int(name.rsplit(" ", 1)[1])] = True
+    return categories, blocked
+
+
+def _near_misses(scene, states, n_pairs):
+    """States on both sides of the border of collision, within 1e-5 of the way along a blend
+    from a colliding state to a free one (bisected with ``state_collisions``)."""
+    report = scene.configuration_collisions(*states)
+    hits, free = np.flatnonzero(report.arm_arm | report.self_collision),\
+        np.flatnonzero(~report.in_collision)
+    out = []
+    for i, j in zip(hits[:n_pairs], free[:n_pairs]):
+        inside, outside = ([s[k] for s in states] for k in (i, j))
+        lo, hi = 0.0, 1.0
+        for _ in range(17):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if scene.state_collisions(*_blend(inside, outside, mid)) else \
+                (lo, mid)
+        out += [_blend(inside, outside, lo), _blend(inside, outside, hi)]
+    return [np.array(column) for column in zip(*out)]
+
+
+def test_fast_batch_equals_plain_fcl_checks(setup, monkeypatch):
+    _, robot, scene, _ = setup
+    states = _random_states(robot, 150, seed=5)
+    near = _near_misses(scene, states, 12)
+    states = [np.concatenate([s, m]) for s, m in zip(states, near)]
+    serial = scene.configuration_collisions(*states)
+    categories, blocked = _plain_report(scene, states)
+    for c in CATEGORIES:
+        assert np.array_equal(getattr(serial, c), categories[c]), c
+    assert np.array_equal(serial.blocked_operations, blocked)
+    flips = serial.in_collision[-len(near[0]):]
+    assert flips[0::2].all() and not flips[1::2].any()  # the near misses sit on both sides
+    # the same states in chunks of 16, on forked worker processes
+    monkeypatch.setattr(C, "CHUNK_STATES", 16)
+    monkeypatch.setattr(C, "PARALLEL_MIN_STATES", 1)
+    assert C.workers_for(len(states[0])) == min(len(os.sched_getaffinity(0)), 22)
+    forked = scene.configuration_collisions(*states)
+    for field, value in serial._asdict().items():
+        assert np.array_equal(getattr(forked, field), value), field
+
+
+def test_segment_distances_and_capsules_against_brute_force():
+    rng = np.random.default_rng(6)
+    grid = np.linspace(0.0, 1.0, 401)
+    cases = [rng.normal(size=(4, 3)) for _ in range(40)]
+    p0, p1 = rng.normal(size=(2, 3))
+    cases += [np.array([p0, p0, *rng.normal(size=(2, 3))]),  # a point and a segment
+              np.array([*rng.normal(size=(2, 3)), p1, p1]),
+              np.array([p0, p0, p1, p1]),  # two points
+              np.array([p0, p1, p0 + [0, 0, 0.3], p1 + [0, 0, 0.3]]),  # parallel
+              np.array([p0, p1, p1 + 0.5 * (p1 - p0), p1 + 2 * (p1 - p0)])]  # collinear
+    for a0, a1, b0, b1 in cases:
+        got = C.segment_segment_distance(a0, a1, b0, b1)
+        on_a = a0 + grid[:, None] * (a1 - a0)
+        on_b = b0 + grid[:, None] * (b1 - b0)
+        brute = np.min(np.linalg.norm(on_a[:, None] - on_b[None], axis=2))
+        step = (np.linalg.norm(a1 - a0) + np.linalg.norm(b1 - b0)) / 400
+        assert brute - step - 1e-12 <= got <= brute + 1e-12
+    for shape in ((50, 3), (8, 3), (3, 3)):
+        points = rng.normal(size=shape) * [0.2, 0.05, 0.03] + rng.normal(size=3)
+        segment, radius = C.capsule_of(points)
+        inside = C.segment_segment_distance(points, points, segment[0], segment[1])
+        assert np.all(inside <= radius + 1e-12)
+        assert radius <= np.max(np.linalg.norm(points - points.mean(0), axis=1)) + 1e-12
