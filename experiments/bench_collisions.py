@@ -6,10 +6,16 @@ once by the library (python-fcl) and once by MuJoCo's collision pipeline on a mo
 meshes (its URDF import, ``mj_kinematics`` + ``mj_collision`` per configuration; the model of
 tests/collision_reference.py). Prints the setup and check times of both, their ratio, how many
 configurations each category removes and whether both agree; also the time of one
-``state_in_collision`` call (both arms moved since the last call, or only one). Target
-(issue 72): all configurations in at most 2 s on the 2-core CPU.
+``state_in_collision`` call (both arms moved since the last call, or only one). Batches of at
+least ``collisions.PARALLEL_MIN_STATES`` states are split over forked processes, one per core:
+such a batch is also timed in one process, and both reports must be equal. Target (issue 72): all
+configurations in at most 2 s on the 2-core CPU.
 
     python experiments/bench_collisions.py [--quick] [--grasps 100] [--repeat 3] [--table]
+        [--no-mujoco]
+
+``--grasps 1000 --no-mujoco --out experiments/results/bench_collisions_1000.json``: the
+1,000-grasp plan's collision stage (MuJoCo would take minutes there).
 """
 
 from __future__ import annotations
@@ -40,6 +46,8 @@ def main(argv=None):
     parser.add_argument("--grasps", type=int, default=None,
                         help="grasps per arm (default: the task's 100; quick 30)")
     parser.add_argument("--repeat", type=int, default=None, help="timed runs (default 3, quick 1)")
+    parser.add_argument("--no-mujoco", action="store_true",
+                        help="skip the MuJoCo reference (python-fcl timings only)")
     parser.add_argument("--table", action="store_true",
                         help="a table under the board (the [scene] default: top at z = 0.70 m)")
     args = parser.parse_args(argv)
@@ -72,6 +80,20 @@ def main(argv=None):
         t = time.perf_counter()
         report = scene.configuration_collisions(*states)
         fcl_times.append(time.perf_counter() - t)
+    workers = C.workers_for(n)
+    one_process_times = []
+    if workers > 1:  # the same batch in this process alone
+        saved, C.PARALLEL_MIN_STATES = C.PARALLEL_MIN_STATES, n + 1
+        try:
+            for _ in range(repeat):
+                t = time.perf_counter()
+                alone = scene.configuration_collisions(*states)
+                one_process_times.append(time.perf_counter() - t)
+        finally:
+            C.PARALLEL_MIN_STATES = saved
+        for field, value in report._asdict().items():
+            if not np.array_equal(getattr(alone, field), value):
+                raise AssertionError(f"{field}: one process and {workers} processes disagree")
     # one state at a time: both arms new in every call (shuffled), then the right arm held still
     k = min(n, 200)
     order = np.random.default_rng(args.seed).permutation(n)[:k]
@@ -85,6 +107,9 @@ def main(argv=None):
                                  [states[3][i, 0], states[3][0, 1]], holding=("left",))
     one_arm = (time.perf_counter() - t) / k
 
+    if args.no_mujoco:
+        return _report_fcl_only(args, out, n_grasps, n, repeat, report, fcl_setup, fcl_times,
+                                workers, one_process_times, single, one_arm)
     with tempfile.TemporaryDirectory() as folder:
         t = time.perf_counter()
         reference = MujocoScene(robot, obj, scene, Path(folder))
@@ -113,7 +138,9 @@ def main(argv=None):
     print(f"device: {device}")
     print(f"default task, {n_grasps} grasps per arm: {n} configurations to check\n")
     print(format_table(["library", "setup [s]", "check all [s]", "per config [us]", "vs fcl"], [
-        ["python-fcl (jaxforce.collisions)", fcl_setup, fcl_best, 1e6 * fcl_best / n, 1.0],
+        [f"python-fcl (jaxforce.collisions), {workers} process(es)", fcl_setup, fcl_best,
+         1e6 * fcl_best / n, 1.0],
+        *_one_process_rows(one_process_times, n, fcl_best),
         ["MuJoCo mj_kinematics + mj_collision", mj_setup, mj_best, 1e6 * mj_best / n,
          mj_best / fcl_best],
         ["  of which MuJoCo itself (contacts not sorted)", "", raw_best, 1e6 * raw_best / n,
@@ -128,12 +155,46 @@ def main(argv=None):
         "n_configurations": n,
         "repeat": repeat,
         "fcl": {"setup_s": fcl_setup, "check_s": fcl_times, "best_s": fcl_best,
+                "workers": workers, "one_process_check_s": one_process_times,
                 "state_in_collision_s": single, "state_in_collision_one_arm_s": one_arm},
         "mujoco": {"setup_s": mj_setup, "check_s": mj_times, "best_s": mj_best,
                    "kinematics_and_collision_only_s": raw_best},
         "mujoco_over_fcl": mj_best / fcl_best,
         "counts": counts,
         "target_s": 2.0,
+    })
+    print(f"\nwrote {out.json}")
+
+
+def _one_process_rows(times, n, best):
+    if not times:
+        return []
+    alone = min(times)
+    return [["  the same batch in one process", "", alone, 1e6 * alone / n, alone / best]]
+
+
+def _report_fcl_only(args, out, n_grasps, n, repeat, report, setup, times, workers,
+                     one_process_times, single, one_arm):
+    device = device_string()
+    best = min(times)
+    print(f"device: {device}")
+    print(f"default task, {n_grasps} grasps per arm: {n} configurations to check\n")
+    print(format_table(["library", "setup [s]", "check all [s]", "per config [us]", "vs fcl"], [
+        [f"python-fcl (jaxforce.collisions), {workers} process(es)", setup, best,
+         1e6 * best / n, 1.0],
+        *_one_process_rows(one_process_times, n, best)]))
+    print(f"\nstate_in_collision, one state: {1e6 * single:.0f} us with both arms moved, "
+          f"{1e6 * one_arm:.0f} us with one")
+    counts = {c: {"fcl": int(getattr(report, c).sum())} for c in CATEGORIES + ("in_collision",)}
+    print("\nconfigurations in collision, by category:")
+    print(format_table(["category", "fcl"], [[c, v["fcl"]] for c, v in counts.items()]))
+    write_json(out.json, {
+        "device": device, "quick": args.quick, "table": args.table, "n_grasps": n_grasps,
+        "n_configurations": n, "repeat": repeat,
+        "fcl": {"setup_s": setup, "check_s": times, "best_s": best, "workers": workers,
+                "one_process_check_s": one_process_times, "state_in_collision_s": single,
+                "state_in_collision_one_arm_s": one_arm},
+        "counts": counts,
     })
     print(f"\nwrote {out.json}")
 

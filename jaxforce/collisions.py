@@ -57,6 +57,7 @@ _THROUGH = 0.01  # m, how far the keep-out cylinder reaches beyond the object's 
 _PRUNE_MARGIN = 1e-4
 CHUNK_STATES = 4096  # states whose candidate pairs are gathered at once (memory ~ chunk x pairs)
 PARALLEL_MIN_STATES = 32768  # fewer states than this are checked in one process
+_FEW_STATES = 4  # batches this small test their candidate pairs in turn
 
 
 class Table(NamedTuple):
@@ -570,21 +571,38 @@ class CollisionScene:
         collects every colliding pair as ``(category, link_a, link_b)``, then every candidate pair
         is tested; else a state stops at its first hit."""
         n = len(placed_b[0]) if rows is None else len(rows[1])
-        rows_a, rows_b = (np.arange(n), np.arange(n)) if rows is None else rows
-        if placed_a is None:
-            placed_a, rows_a = tuple(v[None] for v in pairs.static), np.zeros(n, dtype=int)
-            pairs = pairs._replace(ka=np.arange(len(pairs.a)))
         if len(pairs.a) == 0:
             return np.zeros(n, dtype=bool)
-        if found is None:
+        if found is None and n > _FEW_STATES:
+            rows_a, rows_b = (np.arange(n), np.arange(n)) if rows is None else rows
+            if placed_a is None:
+                placed_a, rows_a = tuple(v[None] for v in pairs.static), np.zeros(n, dtype=int)
+                pairs = pairs._replace(ka=np.arange(len(pairs.a)))
             job = (self, pairs, placed_a, placed_b, rows_a, rows_b)
             return np.concatenate(_map_chunks(job, n))
+        # pairs in turn (a motion planner's single states: numpy's per-call cost would dominate
+        # the capsules and rounds); every candidate when collecting them
+        if rows is not None:
+            placed_a = None if placed_a is None else tuple(v[rows[0]] for v in placed_a)
+            placed_b = tuple(v[rows[1]] for v in placed_b)
+        poses_b, centres_b = placed_b
         hit = np.zeros(n, dtype=bool)
-        s, p, Ta, Tb, _ = _candidates(pairs, placed_a, placed_b, rows_a, rows_b, prune=False)
-        for k in np.nonzero(self._collide_many(pairs.a[p], Ta, pairs.b[p], Tb))[0]:
-            hit[s[k]] = True
-            found.append((category, self._geoms[pairs.a[p[k]]].link,
-                          self._geoms[pairs.b[p[k]]].link))
+        if placed_a is None:
+            poses_a, centres_a = (v[None] for v in pairs.static)
+            ka = np.arange(len(pairs.a))
+        else:
+            poses_a, centres_a = placed_a
+            ka = pairs.ka
+        gap = np.linalg.norm(centres_a[:, ka] - centres_b[:, pairs.kb], axis=2) - pairs.reach
+        for s, p in zip(*np.nonzero(gap <= _PRUNE_MARGIN)):
+            if hit[s] and found is None:
+                continue
+            Ti = poses_a[0 if placed_a is None else s, ka[p]]
+            j = pairs.b[p]
+            if self._collide(pairs.a[p], Ti, self._objects[j], poses_b[s, pairs.kb[p]]):
+                hit[s] = True
+                if found is not None:
+                    found.append((category, self._geoms[pairs.a[p]].link, self._geoms[j].link))
         return hit
 
     def _first_hits(self, pairs, placed_a, placed_b, rows_a, rows_b) -> np.ndarray:
@@ -997,13 +1015,12 @@ def _map_chunks(job, n):
         _FORKED_JOB = None
 
 
-def _candidates(pairs, placed_a, placed_b, rows_a, rows_b, prune=True):
+def _candidates(pairs, placed_a, placed_b, rows_a, rows_b):
     """The pairs of ``pairs`` that may touch in states whose geoms are rows ``rows_a`` of
     ``placed_a`` and ``rows_b`` of ``placed_b`` (``(poses, centres)`` of :meth:`_place`):
-    bounding spheres overlap, and with ``prune`` (when ``pairs`` has capsules) the bounding
-    capsules too. Returns ``(s, p, Ta, Tb, gap)``: state positions in ``rows_*`` ``(k,)``, pair
-    indices ``(k,)``, the two geoms' world poses ``(k, 4, 4)`` and a lower bound of their
-    distance ``(k,)`` [m]."""
+    bounding spheres overlap, and bounding capsules too where ``pairs`` has them. Returns
+    ``(s, p, Ta, Tb, gap)``: state positions in ``rows_*`` ``(k,)``, pair indices ``(k,)``, the
+    two geoms' world poses ``(k, 4, 4)`` and a lower bound of their distance ``(k,)`` [m]."""
     (poses_a, centres_a), (poses_b, centres_b) = placed_a, placed_b
     # one coordinate at a time, gathered by flat index into reused buffers: the (chunk, m) pass
     # over every pair is what this check's time goes to
@@ -1017,7 +1034,7 @@ def _candidates(pairs, placed_a, placed_b, rows_a, rows_b, prune=True):
         d2 += dx
     s, p = np.nonzero(d2 <= (pairs.reach + _PRUNE_MARGIN) ** 2)
     gap = np.sqrt(d2[s, p]) - pairs.reach[p]
-    if prune and pairs.capsule_reach is not None and len(s):
+    if pairs.capsule_reach is not None and len(s):
         used_a, used_b = np.unique(rows_a), np.unique(rows_b)
         ends_a = _capsule_ends(poses_a, used_a, pairs.segments_a)
         ends_b = _capsule_ends(poses_b, used_b, pairs.segments_b)
