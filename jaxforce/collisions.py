@@ -5,7 +5,12 @@ URDF (convex hulls of the meshes, boxes, cylinders, spheres), the object, an opt
 keep-out cylinder per operation for the person's tool. States are checked in batches: a NumPy
 forward kinematics of the whole URDF tree places every element, bounding spheres (capsules for
 the tool cylinders, boxes for the table and the object) pick the candidate pairs, and fcl decides
-them, so only near pairs cost a call into fcl.
+them, so only near pairs cost a call into fcl. Each arm is placed and checked against itself, the
+object, the table and the tool zones once per distinct arm state. Link pairs of two arm states
+must also have overlapping bounding capsules (the principal axis of each element's vertices),
+and fcl tests each state's nearest candidate first, so a colliding state mostly costs one call.
+A batch of at least ``PARALLEL_MIN_STATES`` states is split over forked processes, one per core
+(python-fcl holds the GIL); the answers are those of testing every candidate in one process.
 
 Categories of a state (each a ``CollisionReport`` field):
   * ``arm_object``: an arm's links (hand and fingers included) penetrate the object;
@@ -34,6 +39,7 @@ import dataclasses
 import functools
 import itertools
 import os
+import warnings
 from typing import NamedTuple
 
 import numpy as np
@@ -1009,8 +1015,13 @@ def _map_chunks(job, n):
         workers = workers_for(n)
         if workers == 1:
             return [_chunk_hits(lo) for lo in starts]
-        with multiprocessing.get_context("fork").Pool(workers) as pool:
-            return pool.map(_chunk_hits, starts, chunksize=1)
+        with warnings.catch_warnings():
+            # JAX warns on every fork of a process that imported it; these workers run NumPy
+            # and fcl only, never JAX, and exit with the pool
+            warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called",
+                                    category=RuntimeWarning)
+            with multiprocessing.get_context("fork").Pool(workers) as pool:
+                return pool.map(_chunk_hits, starts, chunksize=1)
     finally:
         _FORKED_JOB = None
 
