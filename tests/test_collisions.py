@@ -289,7 +289,8 @@ def test_fast_batch_equals_plain_fcl_checks(setup, monkeypatch):
     # the same states in chunks of 16, on forked worker processes
     monkeypatch.setattr(C, "CHUNK_STATES", 16)
     monkeypatch.setattr(C, "PARALLEL_MIN_STATES", 1)
-    assert C.workers_for(len(states[0])) == min(len(os.sched_getaffinity(0)), 22)
+    chunks = -(-len(states[0]) // 16)
+    assert C.workers_for(len(states[0])) == min(len(os.sched_getaffinity(0)), chunks)
     forked = scene.configuration_collisions(*states)
     for field, value in serial._asdict().items():
         assert np.array_equal(getattr(forked, field), value), field
