@@ -52,7 +52,9 @@ _INF = 1 << 30
 _MAX_OPS = 20_000
 # Transition kinds: bit 0 = left gripper moves, bit 1 = right gripper moves, bit 2 = pose changes.
 # The axes of the (pose, left, right) table each kind minimizes over.
-_KIND_AXES = tuple(tuple(ax for bit, ax in ((2, 0), (0, 1), (1, 2)) if k >> bit & 1) for k in range(8))
+_KIND_AXES = tuple(
+    tuple(ax for bit, ax in ((2, 0), (0, 1), (1, 2)) if k >> bit & 1) for k in range(8)
+)
 _EXPLICIT = 8  # a state whose best predecessor was recomputed because of a forbidden edge
 
 
@@ -103,7 +105,11 @@ def _normalize(stable, margin, initial, poses, forbidden=None):
         stable = stable.astype(bool)
     expected = (3, 4) if poses else (2, 3)
     if stable.ndim not in expected:
-        layout = "(n_ops, n_poses, n_a) or (n_ops, n_poses, n_a, n_b)" if poses else "(n_ops, n_a) or (n_ops, n_a, n_b)"
+        layout = (
+            "(n_ops, n_poses, n_a) or (n_ops, n_poses, n_a, n_b)"
+            if poses
+            else "(n_ops, n_a) or (n_ops, n_a, n_b)"
+        )
         raise ValueError(f"stable must have shape {layout}, got {stable.shape}")
     n_arms = stable.ndim - (2 if poses else 1)
     if min(stable.shape) == 0:
@@ -130,8 +136,10 @@ def _normalize(stable, margin, initial, poses, forbidden=None):
         initial = np.asarray(initial)
         n_init = n_arms + (1 if poses else 0)
         if initial.size != n_init or initial.ndim > 1:
-            raise ValueError(f"initial must hold {n_init} indices ({'pose, ' if poses else ''}"
-                             f"{'left, right' if n_arms == 2 else 'grasp'}), got shape {initial.shape}")
+            raise ValueError(
+                f"initial must hold {n_init} indices ({'pose, ' if poses else ''}"
+                f"{'left, right' if n_arms == 2 else 'grasp'}), got shape {initial.shape}"
+            )
         initial = initial.reshape(-1).astype(np.int64)
         full = ([] if poses else [0]) + list(initial) + ([0] if n_arms == 1 else [])
         for name, value, size in zip(("pose", "left", "right"), full, shape4[1:]):
@@ -222,13 +230,19 @@ def _dp_step(carry, xs, W):
     # no vector instruction on a CPU, and this ran over every state for every forbidden edge.
     n = K.size
     P, A, B = shape
-    p, a, b = jnp.arange(P)[:, None, None], jnp.arange(A)[None, :, None], jnp.arange(B)[None, None, :]
+    p, a, b = (
+        jnp.arange(P)[:, None, None],
+        jnp.arange(A)[None, :, None],
+        jnp.arange(B)[None, None, :],
+    )
     Mf = M.reshape(-1)
 
     def explicit(dst):
         dp, da, db = dst // (A * B), dst // B % A, dst % B
         key = (K + W * ((a != da).astype(jnp.int32) + (b != db)) + (p != dp)).reshape(-1)
-        key = key.at[jnp.where((fdst == dst) & (fsrc >= 0), fsrc, n)].set(_INF, mode="drop")  # its banned sources
+        key = key.at[jnp.where((fdst == dst) & (fsrc >= 0), fsrc, n)].set(
+            _INF, mode="drop"
+        )  # its banned sources
         kb, mb, src = _lex_best(key, Mf, (0,))
         return jnp.minimum(kb[0], _INF), mb[0], src[0]
 
@@ -287,7 +301,9 @@ def _dp(stable, margin, init, W, fsrc, fdst):
     a = jnp.arange(A)[None, :, None]
     b = jnp.arange(B)[None, None, :]
     has_init = init[0] >= 0
-    K0 = jnp.where(has_init, W * ((a != init[1]).astype(jnp.int32) + (b != init[2])) + (p != init[0]), 0)
+    K0 = jnp.where(
+        has_init, W * ((a != init[1]).astype(jnp.int32) + (b != init[2])) + (p != init[0]), 0
+    )
     K0 = jnp.where(stable[0], K0, _INF).astype(jnp.int32)
     M0 = jnp.where(stable[0], margin[0], -jnp.inf)
     step = functools.partial(_dp_step, W=W)
@@ -298,7 +314,9 @@ def _dp(stable, margin, init, W, fsrc, fdst):
     flat = flat.reshape(())
     last = (flat // (A * B), flat // B % A, flat % B)
     first, states = jax.lax.scan(
-        functools.partial(_backtrack_step, shape=shape), last, (kinds, pointers, esrc, fdst[1:]),
+        functools.partial(_backtrack_step, shape=shape),
+        last,
+        (kinds, pointers, esrc, fdst[1:]),
         reverse=True,
     )
     states = jnp.concatenate([jnp.stack(first).astype(jnp.int32)[None], states], axis=0)
@@ -321,18 +339,24 @@ def _forbidden_arrays(forbidden, n_ops, shape):
     fdst = np.full((n_ops, F), -1, dtype=np.int32)
     for step, pairs in edges.items():
         if not 1 <= step < n_ops:
-            raise ValueError(f"forbidden edges must enter an operation in [1, {n_ops}), got step {step}")
+            raise ValueError(
+                f"forbidden edges must enter an operation in [1, {n_ops}), got step {step}"
+            )
         for j, (src, dst) in enumerate(pairs):
             for name, st in (("source", src), ("destination", dst)):
                 if len(st) != 3 or not all(0 <= int(v) < n for v, n in zip(st, shape)):
-                    raise ValueError(f"forbidden edge {name} {tuple(st)} into step {step} is out of range {shape}")
+                    raise ValueError(
+                        f"forbidden edge {name} {tuple(st)} into step {step} is out of range "
+                        f"{shape}"
+                    )
             fsrc[step, j] = (int(src[0]) * A + int(src[1])) * B + int(src[2])
             fdst[step, j] = (int(dst[0]) * A + int(dst[1])) * B + int(dst[2])
     return fsrc, fdst
 
 
-def min_regrasp_sequence(stable, margin=None, initial=None, *, poses: bool = False,
-                         forbidden=None) -> RegraspSequence:
+def min_regrasp_sequence(
+    stable, margin=None, initial=None, *, poses: bool = False, forbidden=None
+) -> RegraspSequence:
     """The regrasp-minimal grasp sequence (exact DP).
 
     Args:
@@ -364,8 +388,12 @@ def min_regrasp_sequence(stable, margin=None, initial=None, *, poses: bool = Fal
     W = n_ops + 2  # more than the largest possible number of pose changes
     fsrc, fdst = _forbidden_arrays(forbidden, n_ops, shape)
     states, key, best, alive = _dp(
-        jnp.asarray(stable4), jnp.asarray(m), jnp.asarray(init), jnp.int32(W),
-        jnp.asarray(fsrc), jnp.asarray(fdst),
+        jnp.asarray(stable4),
+        jnp.asarray(m),
+        jnp.asarray(init),
+        jnp.int32(W),
+        jnp.asarray(fsrc),
+        jnp.asarray(fdst),
     )
     key = int(key)
     if key >= _INF:
@@ -378,13 +406,17 @@ def min_regrasp_sequence(stable, margin=None, initial=None, *, poses: bool = Fal
     configs = _states_to_configs(states, poses, n_arms)
     moves, pose_changes = divmod(key, W)
     # the DP compares margins in JAX's float32; the sequence's margin is read at input precision
-    best = (None if margin4 is None
-            else min(float(margin4[i][tuple(s)]) for i, s in enumerate(states)))
+    best = (
+        None if margin4 is None else min(float(margin4[i][tuple(s)]) for i, s in enumerate(states))
+    )
     result = RegraspSequence(configs, int(moves), best, int(pose_changes))
     # Exact by construction; the cross-check guards the backtrack against silent indexing bugs.
     check_moves, check_poses = count_moves(configs, initial, poses=poses)
     if (check_moves, check_poses) != (result.cost, result.pose_changes):
-        raise AssertionError(f"DP backtrack inconsistent: {(check_moves, check_poses)} vs {(result.cost, result.pose_changes)}")
+        raise AssertionError(
+            f"DP backtrack inconsistent: {(check_moves, check_poses)} vs "
+            f"{(result.cost, result.pose_changes)}"
+        )
     return result
 
 
@@ -482,8 +514,9 @@ def greedy_sequence(stable, margin=None, initial=None, *, poses: bool = False) -
 # Feasibility tensor from a sparse list of valid configurations.
 
 
-def feasibility_tensor(margin, pose_index, left, right, *, n_poses: int, n_left: int,
-                       n_right: int, stable=None):
+def feasibility_tensor(
+    margin, pose_index, left, right, *, n_poses: int, n_left: int, n_right: int, stable=None
+):
     """Scatter per-configuration results into dense ``(n_ops, n_poses, n_left, n_right)`` tensors.
 
     Only valid configurations (reachable, collision-free) are listed; every other
@@ -507,12 +540,21 @@ def feasibility_tensor(margin, pose_index, left, right, *, n_poses: int, n_left:
         raise ValueError("margin contains NaN or inf")
     n_ops, n_configs = margin.shape
     idx = []
-    for name, values, size in (("pose_index", pose_index, n_poses), ("left", left, n_left), ("right", right, n_right)):
+    for name, values, size in (
+        ("pose_index", pose_index, n_poses),
+        ("left", left, n_left),
+        ("right", right, n_right),
+    ):
         values = np.asarray(values)
         if values.shape != (n_configs,) or values.dtype.kind not in "iu":
-            raise ValueError(f"{name} must be an int array of shape ({n_configs},), got {values.dtype} {values.shape}")
+            raise ValueError(
+                f"{name} must be an int array of shape ({n_configs},), got {values.dtype} "
+                f"{values.shape}"
+            )
         if n_configs and (values.min() < 0 or values.max() >= size):
-            raise ValueError(f"{name} indices must lie in [0, {size}), got [{values.min()}, {values.max()}]")
+            raise ValueError(
+                f"{name} indices must lie in [0, {size}), got [{values.min()}, {values.max()}]"
+            )
         idx.append(values.astype(np.int64))
     if stable is None:
         stable = margin >= 1.0
@@ -613,19 +655,23 @@ class Plan:
         if self.record is not None:  # a plan read from a file describes itself as it was written
             sections = dict(self.record)
         else:
-            used = sorted({int(g) for c in self.configurations for g in c[1:]}
-                          | {int(s[2]) for t in self.transitions for s in t.steps
-                             if s[0] == "move_gripper"})
+            used = sorted(
+                {int(g) for c in self.configurations for g in c[1:]}
+                | {int(s[2]) for t in self.transitions for s in t.steps if s[0] == "move_gripper"}
+            )
             sections = {"n_grasps": len(self.grasps), "grasps": _grasps_record(self.grasps, used)}
             if self.task is not None:
-                sections.update(object=_object_record(self.task.object, mesh_file),
-                                operations=_operations_record(self.task),
-                                scene=_scene_record(self.task))
+                sections.update(
+                    object=_object_record(self.task.object, mesh_file),
+                    operations=_operations_record(self.task),
+                    scene=_scene_record(self.task),
+                )
             if self.robot is not None:
                 sections["robot"] = _robot_record(self.robot, urdf)
         poses = np.asarray(self.object_poses)
-        grasp_frames = {int(g): np.asarray(v["object_frame"])
-                        for g, v in sections["grasps"].items()}
+        grasp_frames = {
+            int(g): np.asarray(v["object_frame"]) for g, v in sections["grasps"].items()
+        }
         d = {
             "schema": PLAN_SCHEMA,
             "task": self.task_name,
@@ -633,16 +679,30 @@ class Plan:
             "pose_changes": int(self.pose_changes),
             "min_margin": float(self.min_margin),
             "configurations": [
-                {"op": i, "kind": self.operation_kinds[i], "pose": int(c[0]), "left": int(c[1]),
-                 "right": int(c[2]), "margin": float(m), "q_left": self.q_left[i].tolist(),
-                 "q_right": self.q_right[i].tolist(),
-                 "gripper_frames": {arm: (poses[int(c[0])] @ grasp_frames[int(g)]).tolist()
-                                    for arm, g in (("left", c[1]), ("right", c[2]))}}
+                {
+                    "op": i,
+                    "kind": self.operation_kinds[i],
+                    "pose": int(c[0]),
+                    "left": int(c[1]),
+                    "right": int(c[2]),
+                    "margin": float(m),
+                    "q_left": self.q_left[i].tolist(),
+                    "q_right": self.q_right[i].tolist(),
+                    "gripper_frames": {
+                        arm: (poses[int(c[0])] @ grasp_frames[int(g)]).tolist()
+                        for arm, g in (("left", c[1]), ("right", c[2]))
+                    },
+                }
                 for i, (c, m) in enumerate(zip(self.configurations, self.margins))
             ],
             "transitions": [
-                {"before_op": int(t.before_op), "from": list(t.source), "to": list(t.target),
-                 "steps": [list(s) for s in t.steps], "hold_margins": [float(m) for m in t.hold_margins]}
+                {
+                    "before_op": int(t.before_op),
+                    "from": list(t.source),
+                    "to": list(t.target),
+                    "steps": [list(s) for s in t.steps],
+                    "hold_margins": [float(m) for m in t.hold_margins],
+                }
                 for t in self.transitions
             ],
             "object_poses": poses.tolist(),
@@ -697,8 +757,9 @@ class Plan:
             raise ValueError(f"plan file {str(path)!r} is not valid JSON: {e}") from None
         schema = d.get("schema") if isinstance(d, dict) else None
         if schema != PLAN_SCHEMA:
-            raise ValueError(f"plan file {str(path)!r} has schema {schema!r}; "
-                             f"expected {PLAN_SCHEMA!r}")
+            raise ValueError(
+                f"plan file {str(path)!r} has schema {schema!r}; expected {PLAN_SCHEMA!r}"
+            )
         try:
             return _plan_from_dict(d)
         except (KeyError, TypeError, IndexError) as e:
@@ -711,8 +772,14 @@ _RECORDED = ("n_grasps", "grasps", "robot", "object", "operations", "scene")
 
 
 def _grasps_record(grasps, used) -> dict:
-    return {str(g): {"object_frame": grasps.poses[g].tolist(), "width": float(grasps.widths[g]),
-                     "points": grasps.points[g].tolist()} for g in used}
+    return {
+        str(g): {
+            "object_frame": grasps.poses[g].tolist(),
+            "width": float(grasps.widths[g]),
+            "points": grasps.points[g].tolist(),
+        }
+        for g in used
+    }
 
 
 def _object_record(obj, mesh_file) -> dict:
@@ -721,10 +788,16 @@ def _object_record(obj, mesh_file) -> dict:
     mesh = obj.mesh
     low, high = mesh.bounds
     extents = high - low
-    box = (len(mesh.vertices) == 8 and np.allclose(low, -high, atol=1e-9)
-           and abs(mesh.volume - np.prod(extents)) <= 1e-9 * max(np.prod(extents), 1e-12))
-    shape = ({"shape": "box", "extents": extents.tolist()} if box
-             else {"shape": "mesh", "file": mesh_file})
+    box = (
+        len(mesh.vertices) == 8
+        and np.allclose(low, -high, atol=1e-9)
+        and abs(mesh.volume - np.prod(extents)) <= 1e-9 * max(np.prod(extents), 1e-12)
+    )
+    shape = (
+        {"shape": "box", "extents": extents.tolist()}
+        if box
+        else {"shape": "mesh", "file": mesh_file}
+    )
     return {"name": obj.name, **shape, "mass": float(obj.mass), "com": np.asarray(obj.com).tolist()}
 
 
@@ -734,36 +807,68 @@ def _operations_record(task) -> list:
     ops = task.operations
     n = len(ops)
     direction = ops.forces / np.linalg.norm(ops.forces, axis=1, keepdims=True)
-    primitives = (primitive_forces(ops.forces, ops.half_angles, task.n_primitives)
-                  if task.model == "conic" else np.zeros((n, 0, 3)))
-    return [{"index": i, "kind": ops.kinds[i], "point": ops.points[i].tolist(),
-             "direction": direction[i].tolist(), "force": ops.forces[i].tolist(),
-             "primitives": primitives[i].tolist(),
-             "torque": (ops.torques[i] * direction[i]).tolist()} for i in range(n)]
+    primitives = (
+        primitive_forces(ops.forces, ops.half_angles, task.n_primitives)
+        if task.model == "conic"
+        else np.zeros((n, 0, 3))
+    )
+    return [
+        {
+            "index": i,
+            "kind": ops.kinds[i],
+            "point": ops.points[i].tolist(),
+            "direction": direction[i].tolist(),
+            "force": ops.forces[i].tolist(),
+            "primitives": primitives[i].tolist(),
+            "torque": (ops.torques[i] * direction[i]).tolist(),
+        }
+        for i in range(n)
+    ]
 
 
 def _scene_record(task) -> dict:
-    table = None if task.table is None else {"center": list(map(float, task.table[0])),
-                                             "size": list(map(float, task.table[1]))}
-    return {"table": table, "tool_radius": float(task.tool_radius),
-            "tool_length": float(task.tool_length)}
+    table = (
+        None
+        if task.table is None
+        else {"center": list(map(float, task.table[0])), "size": list(map(float, task.table[1]))}
+    )
+    return {
+        "table": table,
+        "tool_radius": float(task.tool_radius),
+        "tool_length": float(task.tool_length),
+    }
 
 
 def _robot_record(robot, urdf) -> dict:
-    return {"urdf": urdf, "joint_names": list(robot.joint_names),
-            "finger_joint_names": list(robot.finger_joint_names), "left_link": robot.left_link,
-            "right_link": robot.right_link,
-            "base_poses": {arm: robot.base_pose(arm).tolist() for arm in ("left", "right")}}
+    return {
+        "urdf": urdf,
+        "joint_names": list(robot.joint_names),
+        "finger_joint_names": list(robot.finger_joint_names),
+        "left_link": robot.left_link,
+        "right_link": robot.right_link,
+        "base_poses": {arm: robot.base_pose(arm).tolist() for arm in ("left", "right")},
+    }
 
 
 def _step_record(step) -> dict:
     c, tr = step.configuration, step.trajectory
-    return {"kind": step.kind, "op": None if step.op is None else int(step.op), "arm": step.arm,
-            "configuration": {"pose": int(c.pose), "left": int(c.left), "right": int(c.right),
-                              "margin": float(c.margin)},
-            "trajectory": {"t": np.asarray(tr.t).tolist(), "q": np.asarray(tr.q).tolist(),
-                           "object_pose": np.asarray(tr.object_pose).tolist(),
-                           "gripper_width": np.asarray(tr.gripper_width).tolist()}}
+    return {
+        "kind": step.kind,
+        "op": None if step.op is None else int(step.op),
+        "arm": step.arm,
+        "configuration": {
+            "pose": int(c.pose),
+            "left": int(c.left),
+            "right": int(c.right),
+            "margin": float(c.margin),
+        },
+        "trajectory": {
+            "t": np.asarray(tr.t).tolist(),
+            "q": np.asarray(tr.q).tolist(),
+            "object_pose": np.asarray(tr.object_pose).tolist(),
+            "gripper_width": np.asarray(tr.gripper_width).tolist(),
+        },
+    }
 
 
 def _plan_from_dict(d) -> Plan:
@@ -772,19 +877,36 @@ def _plan_from_dict(d) -> Plan:
 
     configs = d["configurations"]
     steps = tuple(
-        Step(s["kind"], s["op"], s["arm"], StepConfiguration(**s["configuration"]),
-             Trajectory(*(np.asarray(s["trajectory"][k], dtype=float)
-                          for k in ("t", "q", "object_pose", "gripper_width"))))
-        for s in d["steps"])
+        Step(
+            s["kind"],
+            s["op"],
+            s["arm"],
+            StepConfiguration(**s["configuration"]),
+            Trajectory(
+                *(
+                    np.asarray(s["trajectory"][k], dtype=float)
+                    for k in ("t", "q", "object_pose", "gripper_width")
+                )
+            ),
+        )
+        for s in d["steps"]
+    )
     transitions = tuple(
-        Transition(t["before_op"], tuple(t["from"]), tuple(t["to"]),
-                   tuple(tuple(x) for x in t["steps"]), tuple(t["hold_margins"]))
-        for t in d["transitions"])
+        Transition(
+            t["before_op"],
+            tuple(t["from"]),
+            tuple(t["to"]),
+            tuple(tuple(x) for x in t["steps"]),
+            tuple(t["hold_margins"]),
+        )
+        for t in d["transitions"]
+    )
     return Plan(
         task_name=d["task"],
         operation_kinds=tuple(c["kind"] for c in configs),
-        configurations=np.array([[c["pose"], c["left"], c["right"]] for c in configs],
-                                dtype=np.int64),
+        configurations=np.array(
+            [[c["pose"], c["left"], c["right"]] for c in configs], dtype=np.int64
+        ),
         margins=np.array([c["margin"] for c in configs], dtype=float),
         q_left=np.array([c["q_left"] for c in configs], dtype=float),
         q_right=np.array([c["q_right"] for c in configs], dtype=float),
@@ -806,7 +928,9 @@ def _plan_from_dict(d) -> Plan:
     )
 
 
-def executable_sequence(stable, margin, transition_of, *, poses: bool = True, max_replans: int = 100):
+def executable_sequence(
+    stable, margin, transition_of, *, poses: bool = True, max_replans: int = 100
+):
     """The regrasp-minimal sequence whose every configuration change is executable.
 
     Lazy edge evaluation: plan with the DP, evaluate the plan's transitions, forbid the ones
@@ -840,8 +964,8 @@ def executable_sequence(stable, margin, transition_of, *, poses: bool = True, ma
         for i in failed:
             forbidden.setdefault(i, []).append((tuple(states[i - 1]), tuple(states[i])))
     raise InfeasibleTaskError(
-        f"no executable sequence found within {max_replans} re-plans ({sum(map(len, forbidden.values()))} "
-        f"transitions were found impossible)"
+        f"no executable sequence found within {max_replans} re-plans "
+        f"({sum(map(len, forbidden.values()))} transitions were found impossible)"
     )
 
 
@@ -851,8 +975,11 @@ def sequence_is_executable(configs, transition_of, *, poses: bool = True) -> boo
     :func:`executable_sequence`."""
     configs = np.asarray(configs)
     states = _configs_to_states(configs, poses, configs.shape[1] - int(poses))
-    return all(transition_of(i, tuple(states[i - 1]), tuple(states[i])) is not None
-               for i in range(1, len(states)) if not np.array_equal(states[i - 1], states[i]))
+    return all(
+        transition_of(i, tuple(states[i - 1]), tuple(states[i])) is not None
+        for i in range(1, len(states))
+        if not np.array_equal(states[i - 1], states[i])
+    )
 
 
 def _verify_joint_limits(task, obj, grasps, reach, configs, verified, stable, margin):
@@ -870,8 +997,15 @@ def _verify_joint_limits(task, obj, grasps, reach, configs, verified, stable, ma
         todo = np.array(sorted(states))
         subset = G.Configurations(todo[:, 0], todo[:, 1], todo[:, 2])
         contacts = subset.contact_set(task.gripper, grasps, reach, joint_limits=True)
-        exact = configuration_margins(contacts, task.operations, obj, reach.object_poses[todo[:, 0], :3, :3],
-                                      model=task.model, n_primitives=task.n_primitives, progress=False)
+        exact = configuration_margins(
+            contacts,
+            task.operations,
+            obj,
+            reach.object_poses[todo[:, 0], :3, :3],
+            model=task.model,
+            n_primitives=task.n_primitives,
+            progress=False,
+        )
         for k, (p, a, b) in enumerate(todo):
             verified[(p, a, b)] = exact.margin[:, k]
             margin[:, p, a, b] = np.minimum(margin[:, p, a, b], exact.margin[:, k])
@@ -879,8 +1013,16 @@ def _verify_joint_limits(task, obj, grasps, reach, configs, verified, stable, ma
     return any(not stable[i, p, a, b] for i, (p, a, b) in enumerate(configs))
 
 
-def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=None,
-              motions: bool = True, motion_settings=None, on_stage=None) -> Plan:
+def plan_task(
+    task,
+    *,
+    progress: bool = True,
+    max_replans: int = 100,
+    cache_dir=None,
+    motions: bool = True,
+    motion_settings=None,
+    on_stage=None,
+) -> Plan:
     """Plan a task end to end: grasp sampling -> IK -> dual-arm configurations -> stability ->
     DP (+ baselines) -> regrasps in the air -> motions of every step.
 
@@ -921,7 +1063,11 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
     grasps = G.sample_grasps(obj, task.gripper, task.n_grasps, seed=task.seed)
     lap("sampling")
     robot = task.load_robot()  # lazy: with every IK result cached, torch is never imported (~3 s)
-    object_poses = task.object_poses if task.object_poses is not None else K.default_object_poses(obj, task.n_poses)
+    object_poses = (
+        task.object_poses
+        if task.object_poses is not None
+        else K.default_object_poses(obj, task.n_poses)
+    )
     reach = K.reachability(robot, object_poses, grasps, progress=progress, cache_dir=cache_dir)
     lap("ik")
     configs = G.dual_arm_configurations(obj, task.gripper, grasps, reach)
@@ -929,8 +1075,15 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
     lap("configurations")
     # Arm links in collision rule a configuration out; an arm or a finger in an operation's
     # keep-out cylinder rules it out for that operation only (``blocked``, applied below).
-    scene = collision_scene(robot, obj, ops, table=task.table, tool_radius=task.tool_radius,
-                            tool_length=task.tool_length, gripper=task.gripper)
+    scene = collision_scene(
+        robot,
+        obj,
+        ops,
+        table=task.table,
+        tool_radius=task.tool_radius,
+        tool_length=task.tool_length,
+        gripper=task.gripper,
+    )
     report = configuration_report(scene, configs, grasps, reach)
     free = ~(report.arm_object | report.arm_arm | report.self_collision | report.table)
     n_colliding = int(np.count_nonzero(~free))
@@ -940,9 +1093,11 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
     if len(configs) == 0:
         raise InfeasibleTaskError(
             f"task {task.name!r}: no valid dual-arm configuration (reachable grasps per pose: left "
-            f"{reach.reachable_left.sum(1).tolist()}, right {reach.reachable_right.sum(1).tolist()} of {n_grasps}; "
+            f"{reach.reachable_left.sum(1).tolist()}, right "
+            f"{reach.reachable_right.sum(1).tolist()} of {n_grasps}; "
             f"{n_colliding} configurations in collision)",
-            range(n_ops), [0.0] * n_ops,
+            range(n_ops),
+            [0.0] * n_ops,
         )
     # Joint-torque limits only shrink the LP's feasible set, so margins without them bound the
     # true margins from above. Check every candidate without limits (6 equality rows instead of
@@ -950,20 +1105,49 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
     # the limits, and re-plan when one fails: lazy constraint generation, exact at the end.
     contacts = configs.contact_set(task.gripper, grasps, reach, joint_limits=False)
     rotations = reach.object_poses[configs.pose_index, :3, :3]
-    result = configuration_margins(contacts, ops, obj, rotations, model=task.model,
-                                   n_primitives=task.n_primitives, progress=None if progress else False)
-    stable, margin = feasibility_tensor(result.margin, configs.pose_index, configs.left, configs.right,
-                                        n_poses=n_poses, n_left=n_grasps, n_right=n_grasps,
-                                        stable=result.stable & ~blocked)
+    result = configuration_margins(
+        contacts,
+        ops,
+        obj,
+        rotations,
+        model=task.model,
+        n_primitives=task.n_primitives,
+        progress=None if progress else False,
+    )
+    stable, margin = feasibility_tensor(
+        result.margin,
+        configs.pose_index,
+        configs.left,
+        configs.right,
+        n_poses=n_poses,
+        n_left=n_grasps,
+        n_right=n_grasps,
+        stable=result.stable & ~blocked,
+    )
     lap("stability")
     hopeless = np.flatnonzero(~stable.reshape(n_ops, -1).any(axis=1))
     if hopeless.size:
         # Screening leaves margins below 1 as upper bounds: name each hopeless operation's best
         # margin exactly before raising.
-        exact = configuration_margins(contacts, ops[hopeless], obj, rotations, model=task.model,
-                                      n_primitives=task.n_primitives, progress=False, screen=False)
-        margin[hopeless] = feasibility_tensor(exact.margin, configs.pose_index, configs.left, configs.right,
-                                              n_poses=n_poses, n_left=n_grasps, n_right=n_grasps)[1]
+        exact = configuration_margins(
+            contacts,
+            ops[hopeless],
+            obj,
+            rotations,
+            model=task.model,
+            n_primitives=task.n_primitives,
+            progress=False,
+            screen=False,
+        )
+        margin[hopeless] = feasibility_tensor(
+            exact.margin,
+            configs.pose_index,
+            configs.left,
+            configs.right,
+            n_poses=n_poses,
+            n_left=n_grasps,
+            n_right=n_grasps,
+        )[1]
     check_feasible(stable, margin)
     valid = np.zeros((n_poses, n_grasps, n_grasps), dtype=bool)
     valid[configs.pose_index, configs.left, configs.right] = True
@@ -971,8 +1155,12 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
     if motions:
         from .motions import MotionError, MotionPlanner, MotionSettings
 
-        mp = MotionPlanner(robot, scene, settings=motion_settings or MotionSettings(),
-                           open_width=task.gripper.max_opening)
+        mp = MotionPlanner(
+            robot,
+            scene,
+            settings=motion_settings or MotionSettings(),
+            open_width=task.gripper.max_opening,
+        )
         lap("motions")  # reading the arms' chains (torch): only motions need them once IK is cached
 
     single_paths = {}  # (source, target, steps) -> the motions of a single gripper move
@@ -984,17 +1172,32 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
         poses = list(tp.poses) + ([np.asarray(new_pose)] if new_pose is not None else [])
         candidate = Transition(0, tuple(source), tuple(target), tuple(steps), tuple(hold_margins))
         try:
-            single_paths[(candidate.source, candidate.target, candidate.steps)] = \
-                mp.transition_paths(candidate, poses, tp.n_task_poses, tp.joints_at, grasps.widths,
-                                    tp.path_hold_margins)
+            single_paths[(candidate.source, candidate.target, candidate.steps)] = (
+                mp.transition_paths(
+                    candidate,
+                    poses,
+                    tp.n_task_poses,
+                    tp.joints_at,
+                    grasps.widths,
+                    tp.path_hold_margins,
+                )
+            )
             ok = True
         except MotionError:
             ok = False
         motion_seconds[0] += time.perf_counter() - start
         return ok
 
-    tp = TransitionPlanner(obj, task.gripper, grasps, robot, reach, valid, cache_dir=cache_dir,
-                           motion_filter=motion_filter if motions else None)
+    tp = TransitionPlanner(
+        obj,
+        task.gripper,
+        grasps,
+        robot,
+        reach,
+        valid,
+        cache_dir=cache_dir,
+        motion_filter=motion_filter if motions else None,
+    )
 
     def transition_of(before_op, source, target):
         found = tp.transition(before_op, source, target)
@@ -1005,9 +1208,18 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
             start = time.perf_counter()
             try:
                 cached = _chain_paths(single_paths, found)
-                motion_paths[key] = [p._replace(op=int(before_op)) for p in cached] if cached else \
-                    mp.transition_paths(found, tp.poses, tp.n_task_poses, tp.joints_at,
-                                        grasps.widths, tp.path_hold_margins)
+                motion_paths[key] = (
+                    [p._replace(op=int(before_op)) for p in cached]
+                    if cached
+                    else mp.transition_paths(
+                        found,
+                        tp.poses,
+                        tp.n_task_poses,
+                        tp.joints_at,
+                        grasps.widths,
+                        tp.path_hold_margins,
+                    )
+                )
             except MotionError as e:
                 motion_paths[key] = e
             motion_seconds[0] += time.perf_counter() - start
@@ -1016,17 +1228,22 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
     verified: dict = {}  # (pose, left, right) -> (n_ops,) margins with joint-torque limits
     approaches: dict = {}  # (pose, left, right) -> the approach's step paths, or its MotionError
     for _ in range(max_replans + 1):
-        sequences = {"dp": min_regrasp_sequence(stable, margin, poses=True),
-                     "greedy": greedy_sequence(stable, margin, poses=True),
-                     "naive": naive_sequence(stable, margin, poses=True)}
+        sequences = {
+            "dp": min_regrasp_sequence(stable, margin, poses=True),
+            "greedy": greedy_sequence(stable, margin, poses=True),
+            "naive": naive_sequence(stable, margin, poses=True),
+        }
         lap("dp")
-        seq, transitions, replans = executable_sequence(stable, margin, transition_of, poses=True,
-                                                        max_replans=max_replans)
+        seq, transitions, replans = executable_sequence(
+            stable, margin, transition_of, poses=True, max_replans=max_replans
+        )
         lap("transitions")
         timings["transitions"] -= motion_seconds[0]
         timings["motions"] = timings.get("motions", 0.0) + motion_seconds[0]
         motion_seconds[0] = 0.0
-        failed = _verify_joint_limits(task, obj, grasps, reach, seq.configs, verified, stable, margin)
+        failed = _verify_joint_limits(
+            task, obj, grasps, reach, seq.configs, verified, stable, margin
+        )
         lap("joint_limits")
         if not failed and mp is not None:
             # The arms come from home to the first configuration; where they cannot, that
@@ -1043,13 +1260,18 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
                 if not stable[0].any():
                     raise InfeasibleTaskError(
                         f"task {task.name!r}: no stable configuration of operation 0 can be "
-                        f"approached from home (the last: {approaches[first]})", [0], [0.0])
+                        f"approached from home (the last: {approaches[first]})",
+                        [0],
+                        [0.0],
+                    )
                 failed = True
         if not failed:
             break
     else:
-        raise InfeasibleTaskError(f"task {task.name!r}: joint-torque limits or the approach from "
-                                  f"home rejected every plan within {max_replans} re-plans")
+        raise InfeasibleTaskError(
+            f"task {task.name!r}: joint-torque limits or the approach from "
+            f"home rejected every plan within {max_replans} re-plans"
+        )
     object_poses, joints = np.stack(tp.poses), dict(tp.joints)  # before the baseline check adds any
     # The baselines are planned on the tensor alone. Check the greedy one's regrasps in the air as
     # well (it makes few), so that the DP's executable plan is compared with what greedy could
@@ -1060,8 +1282,9 @@ def plan_task(task, *, progress: bool = True, max_replans: int = 100, cache_dir=
     margins = margin[np.arange(n_ops), cfg[:, 0], cfg[:, 1], cfg[:, 2]]
     steps = ()
     if mp is not None:
-        steps = _plan_steps(mp, tp, cfg, margins, approaches[tuple(int(v) for v in cfg[0])],
-                            motion_paths)
+        steps = _plan_steps(
+            mp, tp, cfg, margins, approaches[tuple(int(v) for v in cfg[0])], motion_paths
+        )
         lap("motions")
     return Plan(
         task_name=task.name,
@@ -1097,12 +1320,18 @@ def _chain_paths(single_paths, transition):
     target, steps): step paths}``, as the motion filter planned them), or ``None``."""
     out, state, rest = [], tuple(transition.source), tuple(transition.steps)
     while rest:
-        hit = next(((k, v) for k, v in single_paths.items()
-                    if k[0] == state and rest[:len(k[2])] == k[2]), None)
+        hit = next(
+            (
+                (k, v)
+                for k, v in single_paths.items()
+                if k[0] == state and rest[: len(k[2])] == k[2]
+            ),
+            None,
+        )
         if hit is None:
             return None
         out += hit[1]
-        state, rest = hit[0][1], rest[len(hit[0][2]):]
+        state, rest = hit[0][1], rest[len(hit[0][2]) :]
     return out if state == tuple(transition.target) else None
 
 
@@ -1112,9 +1341,15 @@ def _approach(mp, tp, config, margin) -> list:
 
     p, a, b = config
     widths = tp.grasps.widths
-    return mp.approach_paths(home_configuration(mp.robot), config, tp.joints_at(p, "left", a),
-                             tp.joints_at(p, "right", b), tp.poses[p], (widths[a], widths[b]),
-                             margin)
+    return mp.approach_paths(
+        home_configuration(mp.robot),
+        config,
+        tp.joints_at(p, "left", a),
+        tp.joints_at(p, "right", b),
+        tp.poses[p],
+        (widths[a], widths[b]),
+        margin,
+    )
 
 
 def _plan_steps(mp, tp, configs, margins, approach, transition_paths) -> tuple:
@@ -1130,8 +1365,14 @@ def _plan_steps(mp, tp, configs, margins, approach, transition_paths) -> tuple:
         if i and state != tuple(int(v) for v in configs[i - 1]):
             paths += transition_paths[(tuple(int(v) for v in configs[i - 1]), state)]
         p, a, b = state
-        hold = stationary(tp.joints_at(p, "left", a), tp.joints_at(p, "right", b), tp.poses[p],
-                          (widths[a], widths[b]), mp.settings.operation_duration)
-        paths.append(StepPath("operation", i, None, StepConfiguration(p, a, b, float(margins[i])),
-                              hold))
+        hold = stationary(
+            tp.joints_at(p, "left", a),
+            tp.joints_at(p, "right", b),
+            tp.poses[p],
+            (widths[a], widths[b]),
+            mp.settings.operation_duration,
+        )
+        paths.append(
+            StepPath("operation", i, None, StepConfiguration(p, a, b, float(margins[i])), hold)
+        )
     return mp.time_steps(paths)

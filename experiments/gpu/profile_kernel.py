@@ -6,8 +6,8 @@ on its own over one piece of LPs, already on the device, with ``block_until_read
         [--out F.json]
 
 Stages: the preparation (``jaxforce.lp.validation.prepare``: the input checks, and the copy to
-the device where ``--inputs host``; with ``--inputs device`` the LPs are on the device already), the XLA
-start (``_block_start``: the starting tableaus, padded), the Pallas pivot loop
+the device where ``--inputs host``; with ``--inputs device`` the LPs are on the device already),
+the XLA start (``_block_start``: the starting tableaus, padded), the Pallas pivot loop
 (``_pallas_blocks``) and the XLA certificate (``_block_certify``, which computes its own start);
 then the three as the one program that ``solve_blocks`` runs per piece (``_block_piece``). For the
 pivot loop it
