@@ -84,7 +84,7 @@ class UserError(ValueError):
 # Cache every compilation, however quick: besides the solvers a plan compiles ~50 small programs,
 # and at a 0.5 s minimum each new process compiled those again. On the 2-core CPU a repeated
 # `jaxforce plan` took 9.6 s instead of 12.3 (four interleaved rounds), and the cache holds 56
-# programs in 820 KB instead of 5 in 516 KB (experiments/solver_notes.md).
+# programs in 820 KB instead of 5 in 516 KB (experiments/NOTES.md).
 COMPILE_CACHE_MIN_SECONDS = 0.0
 
 
