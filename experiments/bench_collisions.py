@@ -34,7 +34,13 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
 from collision_reference import CATEGORIES, MujocoScene  # noqa: E402
-from experiments.common import add_common_arguments, device_string, format_table, outputs, write_json  # noqa: E402,E501
+from experiments.common import (  # noqa: E402
+    add_common_arguments,
+    device_string,
+    format_table,
+    outputs,
+    write_json,
+)
 from jaxforce import collisions as C  # noqa: E402
 from jaxforce import grasps as G  # noqa: E402
 from jaxforce import kinematics as K  # noqa: E402

@@ -44,7 +44,15 @@ except ImportError:  # a bare GPU machine without trimesh & co.: load only the s
     _pkg.__path__ = [os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "jaxforce")]
     sys.modules["jaxforce"] = _pkg
 from jaxforce import solver  # noqa: E402
-from jaxforce.lp import certify, dispatch, fused, interior_point, kernels, pieces, validation  # noqa: E402
+from jaxforce.lp import (  # noqa: E402
+    certify,
+    dispatch,
+    fused,
+    interior_point,
+    kernels,
+    pieces,
+    validation,
+)
 from jaxforce.lp import simplex as lp_simplex  # noqa: E402
 from jaxforce.contacts import contact_generators  # noqa: E402
 
