@@ -8,7 +8,7 @@ tests/collision_reference.py). Prints the setup and check times of both, their r
 configurations each category removes and whether both agree; also the time of one
 ``state_in_collision`` call (both arms moved since the last call, or only one). Batches of at
 least ``collisions.PARALLEL_MIN_STATES`` states are split over forked processes, one per core:
-such a batch is also timed in one process, and both reports must be equal. Target (issue 72): all
+such a batch is also timed in one process, and both reports must be equal. Target: all
 configurations in at most 2 s on the 2-core CPU.
 
     python experiments/bench_collisions.py [--quick] [--grasps 100] [--repeat 3] [--table]

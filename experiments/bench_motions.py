@@ -5,7 +5,7 @@ warm, the IK cache shared) alternately with and without ``--no-motions``, ``--re
 each, and reports per run the wall time of the command, the planner's stage total, its
 ``motions`` stage (every motion planned: those of the plan's steps and those of the candidate
 regrasps that were rejected because their motions failed), the number of steps and the length
-of the plan's timeline. Targets (issue 72), on the 2-core CPU: all motions of the default plan
+of the plan's timeline. Targets, on the 2-core CPU: all motions of the default plan
 in at most 15 s; ``jaxforce plan`` with motions in at most 1.5x the time without.
 
     python experiments/bench_motions.py [--quick] [--repeat 2] [--grasps 100]
