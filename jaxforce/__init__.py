@@ -19,7 +19,15 @@ from .kinematics import (
     reachability,
 )
 from .motions import MotionError, MotionPlanner, MotionSettings
-from .objects import Object, gravity_wrench, make_pose, rotation_matrix
+from .cache import CacheWarning
+from .objects import (
+    MeshRepairWarning,
+    Object,
+    gravity_wrench,
+    make_pose,
+    repair_mesh,
+    rotation_matrix,
+)
 from .operations import (
     Operations,
     circular_cut,
@@ -53,11 +61,13 @@ from .solver import (
     solve_safety_factor,
 )
 from .stability import StabilityResult, configuration_margins, gravity_margins
-from .tasks import Task, default_task, load_task
+from .tasks import Task, check_operations, default_task, load_task
+from .viewer import write_viewer
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "CacheWarning",
     "CollisionReport",
     "CollisionScene",
     "Configurations",
@@ -66,6 +76,7 @@ __all__ = [
     "HoldPoses",
     "Gripper",
     "InfeasibleTaskError",
+    "MeshRepairWarning",
     "MotionError",
     "MotionPlanner",
     "MotionSettings",
@@ -82,6 +93,7 @@ __all__ = [
     "StabilityResult",
     "Status",
     "Task",
+    "check_operations",
     "circular_cut",
     "collision_scene",
     "configuration_margins",
@@ -110,6 +122,7 @@ __all__ = [
     "puncturing",
     "reachability",
     "refine_grasps",
+    "repair_mesh",
     "rotation_matrix",
     "safety_factor",
     "safety_factor_mixed",
@@ -119,4 +132,5 @@ __all__ = [
     "sharded_map",
     "solve_safety_factor",
     "tangent_basis",
+    "write_viewer",
 ]
