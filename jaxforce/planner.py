@@ -748,22 +748,44 @@ class Plan:
           ValueError: the file is missing, is not JSON, is of another schema than
             :data:`PLAN_SCHEMA`, or lacks a field.
         """
-        path = Path(path)
-        if not path.is_file():
-            raise ValueError(f"plan file {str(path)!r} does not exist")
-        try:
-            d = json.loads(path.read_text())
-        except json.JSONDecodeError as e:
-            raise ValueError(f"plan file {str(path)!r} is not valid JSON: {e}") from None
-        schema = d.get("schema") if isinstance(d, dict) else None
-        if schema != PLAN_SCHEMA:
-            raise ValueError(
-                f"plan file {str(path)!r} has schema {schema!r}; expected {PLAN_SCHEMA!r}"
-            )
+        d, name, _ = read_plan_file(path)
         try:
             return _plan_from_dict(d)
         except (KeyError, TypeError, IndexError) as e:
-            raise ValueError(f"plan file {str(path)!r}: missing or malformed field {e}") from None
+            raise ValueError(f"{name}: missing or malformed field {e}") from None
+
+
+def read_plan_file(plan) -> tuple[dict, str, Path]:
+    """A plan file as a dict, the name messages give it, and the folder its relative paths
+    start from: the one reader of plan files (:meth:`Plan.load`, the viewer, the replay).
+
+    Args:
+      plan: the path of a ``plan.json``, or its already parsed dict (whose relative paths then
+        start from the current folder).
+
+    Raises:
+      ValueError: naming the file: it is missing, is not JSON, is no JSON object, or is of
+        another schema than :data:`PLAN_SCHEMA`.
+    """
+    if isinstance(plan, dict):
+        data, name, base = plan, "plan", Path.cwd()
+    else:
+        path = Path(plan)
+        name = str(path)
+        if not path.is_file():
+            raise ValueError(f"plan file {name!r} does not exist")
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise ValueError(f"plan file {name!r} is not valid JSON: {e}") from None
+        base = path.resolve().parent
+    if not isinstance(data, dict):
+        raise ValueError(f"{name}: a plan is a JSON object, got {type(data).__name__}")
+    schema = data.get("schema")
+    if schema != PLAN_SCHEMA:
+        raise ValueError(f"{name}: schema {schema!r}; expected {PLAN_SCHEMA!r} (write the plan "
+                         "again with `jaxforce plan`)")
+    return data, name, base
 
 
 # The plan file's schema; a file of any other version is refused by Plan.load.

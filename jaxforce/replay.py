@@ -43,7 +43,6 @@ MuJoCo is imported on use only.
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import time
 from pathlib import Path
@@ -52,9 +51,9 @@ from typing import NamedTuple
 import numpy as np
 
 from .physics import SimParams
+from .planner import read_plan_file
 
 __all__ = [
-    "PLAN_SCHEMA",
     "ReplayResult",
     "ReplayScene",
     "ReplaySettings",
@@ -64,7 +63,6 @@ __all__ = [
     "replay_plan",
 ]
 
-PLAN_SCHEMA = "jaxforce.plan/2"
 STEP_KINDS = ("approach", "operation", "move_object", "release", "move_gripper", "close")
 ARMS = ("left", "right")
 # Pad surface standing this far in front of the finger's own collision geometry, so the pad (the
@@ -233,26 +231,7 @@ def load_plan_dict(plan) -> tuple[dict, Path]:
     from the current folder). Raises ``ValueError`` naming the file on a missing file, bad JSON,
     another schema version or a malformed field.
     """
-    if isinstance(plan, dict):
-        data, base, source = plan, Path.cwd(), "plan"
-    else:
-        path = Path(plan)
-        source = str(path)
-        if not path.is_file():
-            raise ValueError(f"plan file {source!r} does not exist")
-        try:
-            data = json.loads(path.read_text())
-        except json.JSONDecodeError as e:
-            raise ValueError(f"plan file {source!r} is not valid JSON: {e}") from None
-        base = path.resolve().parent
-    if not isinstance(data, dict):
-        raise ValueError(f"{source}: a plan is a JSON object")
-    schema = data.get("schema")
-    if schema != PLAN_SCHEMA:
-        found = "no schema (an older plan file)" if schema is None else f"schema {schema!r}"
-        raise ValueError(
-            f"{source}: {found}; replay needs schema {PLAN_SCHEMA!r} (re-run `jaxforce plan`)"
-        )
+    data, source, base = read_plan_file(plan)
     for key in ("robot", "object", "operations", "steps"):
         if key not in data:
             raise ValueError(f"{source}: missing field {key!r}")

@@ -25,7 +25,7 @@ from .collisions import collision_scene
 from .kinematics import load_robot
 from .objects import Object
 from .operations import Operations
-from .planner import PLAN_SCHEMA
+from .planner import read_plan_file
 
 __all__ = ["MAX_FRAMES", "ViewerData", "viewer_data", "viewer_html", "write_viewer"]
 
@@ -163,27 +163,8 @@ def viewer_data(plan, *, config: int | None = None, max_frames: int = MAX_FRAMES
 
 
 def _read_plan(plan, base_dir):
-    if isinstance(plan, (str, Path)):
-        path = Path(plan)
-        try:
-            text = path.read_text(encoding="utf-8")
-        except OSError as e:
-            raise ValueError(f"cannot read the plan file {path}: {e}") from None
-        try:
-            plan = json.loads(text)
-        except json.JSONDecodeError as e:
-            raise ValueError(f"the plan file {path} is not JSON: {e}") from None
-        name = str(path)
-        base_dir = path.parent if base_dir is None else base_dir
-    else:
-        name = "plan"
-    if not isinstance(plan, dict):
-        raise ValueError(f"{name}: a plan is a JSON object, got {type(plan).__name__}")
-    schema = plan.get("schema")
-    if schema != PLAN_SCHEMA:
-        raise ValueError(f"{name}: schema {schema!r} is not the viewer's {PLAN_SCHEMA!r}; "
-                         f"write the plan again with this jaxforce")
-    return plan, name, Path(base_dir if base_dir is not None else ".")
+    plan, name, base = read_plan_file(plan)
+    return plan, name, Path(base_dir) if base_dir is not None else base
 
 
 def _field(d, key, kind, where):
